@@ -1,0 +1,189 @@
+"""The small protocols every component meets through.
+
+No component imports another component's concrete class: a base sees a `TaskFamily`, a
+`VecEnv` made by a `Backend`, a `Relabeler` and a `ValueTarget`, nothing more. Every plugin
+class carries a `Config` dataclass holding its defaults; the config layer builds the
+plugin's section of the run config from it.
+
+Array conventions: environments and reward functions speak numpy (float64 states and
+observations, float32 is accepted); learners speak torch. Actions are always normalised to
+[-1, 1] per dimension; a family scales them to its actuators.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Protocol, runtime_checkable
+
+import numpy as np
+
+PLUGIN_GROUPS: tuple[str, ...] = (
+    "drat.envs",
+    "drat.backends",
+    "drat.bases",
+    "drat.relabelers",
+    "drat.targets",
+)
+
+
+@dataclass(frozen=True)
+class TaskSet:
+    """All tasks of a family as arrays, so rewards and dynamics vectorise over tasks.
+
+    `goals[k]` is task k's goal (shape `[n, goal_dim]`, goal_dim 0 when the family has none);
+    `params[name][k]` is task k's multiplier array for a physics field such as `body_mass`
+    (empty dict when dynamics do not vary). Task ids index these arrays.
+    """
+
+    goals: np.ndarray
+    params: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.goals.shape[0])
+
+
+@dataclass
+class StepOut:
+    """What one batched step returns; every array has the slot dimension first."""
+
+    obs: np.ndarray  # [n, obs_dim]
+    state: np.ndarray  # [n, state_dim] the quantities the reward function reads
+    reward: np.ndarray  # [n] the family's reward (sparse in sparse families)
+    dense_reward: np.ndarray  # [n] the dense shaping reward (equals reward in dense families)
+    terminated: np.ndarray  # [n] bool
+
+
+@runtime_checkable
+class TaskFamily(Protocol):
+    """A distribution of tasks: goals and physics parameters, rewards, terminations.
+
+    Backend-free: simulators live in backends. Task ids `0..n_train-1` are the train
+    tasks, `n_train..n_train+n_test-1` the test tasks (disjoint, from `task_seed`).
+    """
+
+    Config: ClassVar[type]
+    name: str
+    obs_dim: int
+    state_dim: int
+    action_dim: int
+    max_path_length: int
+    sparse: bool
+    shared_reward: bool  # True when tasks differ only in dynamics
+    backends: tuple[str, ...]  # supported backend names; the first is the default
+    tasks: TaskSet
+    train_ids: np.ndarray
+    test_ids: np.ndarray
+
+    def reward(
+        self,
+        task_ids: np.ndarray,
+        state: np.ndarray,
+        action: np.ndarray,
+        next_state: np.ndarray,
+        dense: bool = False,
+    ) -> np.ndarray:
+        """Reward of task(s) `task_ids` (broadcast against `state.shape[:-1]`) for transitions."""
+        ...
+
+    def terminated(self, next_state: np.ndarray) -> np.ndarray:
+        """Termination flags for states `[..., state_dim]` (all False for families that never end)."""
+        ...
+
+    def describe(self) -> dict[str, Any]:
+        """Human-readable facts for `drat envs show`: sizes, horizon, varying parameters, reward."""
+        ...
+
+
+@runtime_checkable
+class VecEnv(Protocol):
+    """`n` environment slots stepped together; each slot runs one task at a time."""
+
+    n: int
+    task_ids: np.ndarray
+
+    def set_tasks(self, task_ids: np.ndarray) -> None:
+        """Assign one task per slot (physics and goal); takes effect from the next reset."""
+        ...
+
+    def reset(
+        self, rng: np.random.Generator, slots: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Reset the given slots (all by default); return `(obs[n], state[n])` for all slots."""
+        ...
+
+    def step(self, actions: np.ndarray) -> StepOut:
+        """Step every slot with `actions[n, action_dim]` in [-1, 1]."""
+        ...
+
+
+@runtime_checkable
+class Backend(Protocol):
+    """A simulator that builds batched environments for a family."""
+
+    Config: ClassVar[type]
+    name: str
+
+    def make(self, family: TaskFamily, n_slots: int) -> VecEnv: ...
+
+
+@dataclass
+class TransferBatch:
+    """Trajectories moved from their source tasks to target tasks, with relabelled rewards.
+
+    Shapes: `[M, T, ...]` for M trajectories of (padded) length T; `valid[M, T]` masks the
+    steps that exist. `target_task[M]` and `source_task[M]` are task ids. `reward` is the
+    reward under the target task (the family's reward), `dense_reward` its dense version.
+    """
+
+    obs: np.ndarray
+    action: np.ndarray
+    pre_tanh_action: np.ndarray
+    next_obs: np.ndarray
+    state: np.ndarray
+    next_state: np.ndarray
+    reward: np.ndarray
+    dense_reward: np.ndarray
+    terminal: np.ndarray
+    behaviour_logp: np.ndarray
+    valid: np.ndarray
+    source_task: np.ndarray
+    target_task: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.obs.shape[0])
+
+
+@runtime_checkable
+class Relabeler(Protocol):
+    """Chooses, for each target task, the informative set of trajectories from other tasks."""
+
+    Config: ClassVar[type]
+    name: str
+
+
+@runtime_checkable
+class ValueTarget(Protocol):
+    """Turns transferred windows into critic targets plus diagnostics."""
+
+    Config: ClassVar[type]
+    name: str
+
+
+@runtime_checkable
+class Base(Protocol):
+    """A meta-RL learner: owns its networks, buffers and RNG-driven collection."""
+
+    Config: ClassVar[type]
+    name: str
+
+    def initial_collection(self) -> dict[str, float]: ...
+
+    def train_iteration(self, iteration: int) -> dict[str, float]: ...
+
+    def evaluate(self, split: str, episodes: int, rng: np.random.Generator) -> dict[str, Any]: ...
+
+    def env_steps(self) -> int: ...
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
