@@ -187,3 +187,32 @@ class Base(Protocol):
     def state_dict(self) -> dict[str, Any]: ...
 
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+@dataclass
+class TransferWindows:
+    """`B` windows of `H` consecutive transferred transitions, seen from their target task.
+
+    A base builds these from a TransferBatch with its own networks, all evaluated with the
+    target task's latent z_j and without gradient; a ValueTarget turns them into critic
+    targets. Every field is a torch tensor of shape `[B, H]` unless noted.
+
+    Windows lie inside one trajectory. A window shorter than H (its trajectory terminated
+    early) is padded after its terminal step: `valid` is False there and the padded values
+    are ignored because `done` is True at the last valid step. `w_d` is the dynamics weight
+    the target computed for these transitions when the transfer set was built (ones for
+    targets that use none).
+    """
+
+    reward: Any  # target-task reward, reward_scale already applied
+    done: Any  # bool: s_{t+1} is terminal
+    valid: Any  # bool: the step exists
+    v: Any  # V(s_t, z_j)
+    q: Any  # min(Q1, Q2)(s_t, a_t, z_j)
+    v_next: Any  # V(s_{t+1}, z_j)
+    v_target_next: Any  # target network V̄(s_{t+1}, z_j)
+    log_pi: Any  # log π(a_t | s_t, z_j) of the stored action
+    behaviour_logp: Any  # log μ(a_t | s_t) stored at collection
+    w_d: Any  # dynamics weight
+    source_task: Any  # [B] long
+    target_task: Any  # [B] long

@@ -1,0 +1,3 @@
+# The SPEC's defaults: oyster's settings per family (registry/envs) and 500 iterations.
+run:
+  iterations: 500

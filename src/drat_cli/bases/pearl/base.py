@@ -1,0 +1,296 @@
+"""The `pearl` base: PEARL (Rakelly et al. 2019) as oyster runs it, collection batched over tasks.
+
+One iteration: sample `num_tasks_sample` train tasks, clear their encoder buffers, collect
+prior / posterior / extra-posterior data for all of them together, then take
+`num_train_steps_per_itr` gradient steps on `meta_batch` tasks. Evaluation follows oyster's
+`_do_eval` on every test task at once (SPEC §2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from drat_cli.bases.pearl.agent import PearlAgent
+from drat_cli.bases.pearl.learner import PearlLearner
+from drat_cli.bases.pearl.rollout import ONLINE, POSTERIOR, PRIOR, Phase, run_phases
+from drat_cli.buffers import TaskBuffers, transition_fields
+
+
+@dataclass
+class PearlConfig:
+    """oyster's `configs/default.py` values; per-family refinements live in registry/envs/."""
+
+    name: str = "pearl"
+    latent_dim: int = 5
+    net_size: int = 300
+    net_depth: int = 3
+    encoder_hidden: list[int] = field(default_factory=lambda: [200, 200, 200])
+    meta_batch: int = 16
+    batch_size: int = 256
+    embedding_batch_size: int = 64
+    num_initial_steps: int = 2000
+    num_tasks_sample: int = 5
+    num_steps_prior: int = 400
+    num_steps_posterior: int = 0
+    num_extra_rl_steps_posterior: int = 400
+    num_train_steps_per_itr: int = 2000
+    num_evals: int = 2
+    num_steps_per_eval: int = 600
+    num_exp_traj_eval: int = 1
+    discount: float = 0.99
+    soft_target_tau: float = 0.005
+    policy_lr: float = 3e-4
+    qf_lr: float = 3e-4
+    vf_lr: float = 3e-4
+    context_lr: float = 3e-4
+    reward_scale: float = 5.0
+    kl_lambda: float = 0.1
+    use_next_obs_in_context: bool = False
+    policy_mean_reg_weight: float = 1e-3
+    policy_std_reg_weight: float = 1e-3
+    replay_buffer_size: int = 1_000_000
+    # "family": the family's own reward (sparse in sparse families, what DRaT is about);
+    # "dense": oyster's choice of training the critic on the dense reward.
+    critic_reward: str = "family"
+    # transferred transitions mixed into each task's critic batch (SPEC §3)
+    transfer_batch_size: int = 64
+
+
+CRITIC_REWARDS = ("family", "dense")
+
+
+class Pearl:
+    """PEARL base plugin. `cfg` is the whole resolved run config (an omegaconf DictConfig)."""
+
+    Config = PearlConfig
+    name = "pearl"
+
+    def __init__(self, cfg: Any, family: Any, backend: Any, relabeler: Any, target: Any) -> None:
+        self.cfg = cfg
+        c = cfg.base
+        if c.critic_reward not in CRITIC_REWARDS:
+            raise ValueError(
+                f"base.critic_reward={c.critic_reward!r} is not valid; "
+                f"valid values: {', '.join(CRITIC_REWARDS)}."
+            )
+        self.c = c
+        self.family = family
+        self.relabeler = relabeler
+        self.target = target
+        seed = int(cfg.run.seed)
+        torch.manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.agent = PearlAgent(
+            obs_dim=family.obs_dim,
+            action_dim=family.action_dim,
+            latent_dim=int(c.latent_dim),
+            net_size=int(c.net_size),
+            net_depth=int(c.net_depth),
+            encoder_hidden=tuple(int(h) for h in c.encoder_hidden),
+            use_next_obs_in_context=bool(c.use_next_obs_in_context),
+        )
+        self.learner = PearlLearner(
+            self.agent,
+            policy_lr=c.policy_lr,
+            qf_lr=c.qf_lr,
+            vf_lr=c.vf_lr,
+            context_lr=c.context_lr,
+            discount=c.discount,
+            reward_scale=c.reward_scale,
+            kl_lambda=c.kl_lambda,
+            soft_target_tau=c.soft_target_tau,
+            policy_mean_reg_weight=c.policy_mean_reg_weight,
+            policy_std_reg_weight=c.policy_std_reg_weight,
+        )
+        n_tasks = len(family.tasks)
+        fields = transition_fields(family.obs_dim, family.state_dim, family.action_dim)
+        self.replay = TaskBuffers(n_tasks, fields, int(c.replay_buffer_size))
+        self.encoder_buffer = TaskBuffers(n_tasks, fields, int(c.replay_buffer_size))
+        n_eval = len(family.test_ids)
+        self.n_slots = max(int(c.num_tasks_sample), n_eval, 1)
+        self.env = backend.make(family, self.n_slots)
+        self.total_env_steps = 0
+        self.critic_key = "dense_reward" if c.critic_reward == "dense" else "reward"
+
+    # -- data ---------------------------------------------------------------------------
+    def collect(self, task_ids: np.ndarray, phases: list[Phase]) -> int:
+        """Collect for `task_ids` (in chunks of n_slots) into the buffers; returns env steps."""
+        steps = 0
+
+        def store(slot: int, path: dict[str, np.ndarray], phase: Phase, chunk: np.ndarray):
+            nonlocal steps
+            task = int(chunk[slot])
+            steps += len(path["obs"])
+            self.replay.add_path(task, path)
+            if phase.to_encoder:
+                self.encoder_buffer.add_path(task, path)
+
+        for start in range(0, len(task_ids), self.n_slots):
+            chunk = np.asarray(task_ids[start : start + self.n_slots])
+            run_phases(
+                self.env,
+                self.agent,
+                chunk,
+                phases,
+                self.rng,
+                self.gen,
+                self.family.max_path_length,
+                deterministic=False,
+                on_path=lambda s, p, ph, chunk=chunk: store(s, p, ph, chunk),
+                sample_context=self.sample_context,
+            )
+        return steps
+
+    def sample_context(self, task_ids: np.ndarray) -> torch.Tensor:
+        """Context [k, embedding_batch_size, ctx] from the encoder buffers (family reward)."""
+        b = self.encoder_buffer.sample(
+            task_ids,
+            int(self.c.embedding_batch_size),
+            self.gen,
+            names=("obs", "action", "reward", "next_obs"),
+        )
+        return self.agent.context_rows(b["obs"], b["action"], b["reward"], b["next_obs"])
+
+    def initial_collection(self) -> dict[str, float]:
+        c = self.c
+        steps = self.collect(self.family.train_ids, [Phase(int(c.num_initial_steps), PRIOR)])
+        self.total_env_steps += steps
+        return {"collect/steps": float(steps)}
+
+    def collection_phases(self) -> list[Phase]:
+        c = self.c
+        phases = []
+        if c.num_steps_prior > 0:
+            phases.append(Phase(int(c.num_steps_prior), PRIOR, to_encoder=True))
+        if c.num_steps_posterior > 0:
+            phases.append(Phase(int(c.num_steps_posterior), POSTERIOR, to_encoder=True))
+        if c.num_extra_rl_steps_posterior > 0:
+            phases.append(Phase(int(c.num_extra_rl_steps_posterior), POSTERIOR, to_encoder=False))
+        return phases
+
+    # -- one iteration ----------------------------------------------------------------
+    def train_iteration(self, iteration: int) -> dict[str, float]:
+        c = self.c
+        train_ids = self.family.train_ids
+        k = min(int(c.num_tasks_sample), len(train_ids))
+        tasks = self.rng.choice(train_ids, size=k, replace=False)
+        for t in tasks:
+            self.encoder_buffer.clear(int(t))
+        steps = self.collect(tasks, self.collection_phases())
+        self.total_env_steps += steps
+        sums: dict[str, torch.Tensor] = {}
+        n_steps = int(c.num_train_steps_per_itr)
+        for _ in range(n_steps):
+            metrics = self.gradient_step()
+            for key, value in metrics.items():
+                sums[key] = sums.get(key, 0.0) + value
+        out = {key: float(v) / max(n_steps, 1) for key, v in sums.items()}
+        out["collect/steps"] = float(steps)
+        return out
+
+    def gradient_step(self) -> dict[str, torch.Tensor]:
+        c = self.c
+        indices = self.rng.choice(self.family.train_ids, size=int(c.meta_batch))
+        context = self.sample_context(indices)
+        batch = self.replay.sample(
+            indices,
+            int(c.batch_size),
+            self.gen,
+            names=("obs", "action", self.critic_key, "next_obs", "terminal"),
+        )
+        return self.learner.update(
+            batch["obs"],
+            batch["action"],
+            batch[self.critic_key],
+            batch["next_obs"],
+            batch["terminal"],
+            context,
+            self.gen,
+        )
+
+    # -- evaluation -------------------------------------------------------------------
+    def evaluate(self, split: str, episodes: int | None, rng: np.random.Generator) -> dict:
+        """oyster's `_do_eval` on every task of `split` ("train": as many as test tasks)."""
+        c = self.c
+        fam = self.family
+        if split == "test":
+            task_ids = fam.test_ids
+        elif split == "train":
+            task_ids = rng.choice(fam.train_ids, size=min(len(fam.test_ids), len(fam.train_ids)),
+                                  replace=False)
+        else:
+            raise ValueError(f"unknown task split {split!r}; valid splits: train, test.")
+        repeats = int(c.num_evals) if episodes is None else int(episodes)
+        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        phases = [Phase(int(c.num_steps_per_eval), ONLINE, to_encoder=False)]
+        finals = np.zeros((repeats, len(task_ids)))
+        curves: list[np.ndarray] = []
+        for r in range(repeats):
+            for start in range(0, len(task_ids), self.n_slots):
+                chunk = task_ids[start : start + self.n_slots]
+                trace = run_phases(
+                    self.env,
+                    self.agent,
+                    chunk,
+                    phases,
+                    rng,
+                    gen,
+                    fam.max_path_length,
+                    deterministic=True,
+                    num_exp_traj=int(c.num_exp_traj_eval),
+                    context_reward="reward",
+                )
+                for i, rets in enumerate(trace.returns):
+                    finals[r, start + i] = rets[-1]
+                    curves.append(np.asarray(rets))
+        per_task = finals.mean(axis=0)
+        width = max(len(x) for x in curves)
+        padded = np.full((len(curves), width), np.nan)
+        for i, x in enumerate(curves):
+            padded[i, : len(x)] = x
+        return {
+            "split": split,
+            "task_ids": [int(t) for t in task_ids],
+            "per_task": [float(x) for x in per_task],
+            "mean": float(per_task.mean()),
+            "std": float(per_task.std()),
+            "online": [float(x) for x in np.nanmean(padded, axis=0)],
+        }
+
+    # -- state ------------------------------------------------------------------------
+    def env_steps(self) -> int:
+        return self.total_env_steps
+
+    def state_dict(self, buffers: bool = True) -> dict[str, Any]:
+        """Everything a resume needs; `buffers=False` keeps only what evaluation needs."""
+        state = {
+            "agent": self.agent.state_dict(),
+            "total_env_steps": self.total_env_steps,
+        }
+        if buffers:
+            state.update(
+                {
+                    "optim": self.learner.state_dict(),
+                    "replay": self.replay.state_dict(),
+                    "encoder_buffer": self.encoder_buffer.state_dict(),
+                    "rng": self.rng.bit_generator.state,
+                    "gen": self.gen.get_state(),
+                }
+            )
+        return state
+
+    def load_state_dict(self, state: dict[str, Any], weights_only: bool = False) -> None:
+        self.agent.load_state_dict(state["agent"])
+        self.total_env_steps = int(state["total_env_steps"])
+        if weights_only:
+            return
+        self.learner.load_state_dict(state["optim"])
+        self.replay.load_state_dict(state["replay"])
+        self.encoder_buffer.load_state_dict(state["encoder_buffer"])
+        self.rng.bit_generator.state = state["rng"]
+        self.gen.set_state(state["gen"])

@@ -1,0 +1,155 @@
+"""One PEARL gradient step (oyster's `_take_step`), with room for transferred transitions.
+
+Order and losses follow the reference: encoder + twin Q step on the Q loss plus
+kl_lambda·KL, then V towards min Q(s, ã) − log π(ã) with the *updated* Q, soft target
+update, then the policy. Transferred transitions (sample transfer) join the Q loss only,
+with critic targets a ValueTarget computed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch.nn import functional as F
+
+from drat_cli.bases.pearl.agent import PearlAgent
+from drat_cli.bases.pearl.networks import kl_to_standard_normal
+
+
+@dataclass
+class TransferRows:
+    """Extra critic rows: transitions of task slot `slot[k]` with fixed critic `target[k]`."""
+
+    obs: torch.Tensor  # [K, obs_dim]
+    action: torch.Tensor  # [K, action_dim]
+    slot: torch.Tensor  # [K] long, index into the meta-batch
+    target: torch.Tensor  # [K]
+
+
+def make_adam(params, lr: float) -> torch.optim.Adam:
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError):  # fused Adam unavailable for this build / device
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
+class PearlLearner:
+    """Optimisers and the update rule; owns no data."""
+
+    def __init__(
+        self,
+        agent: PearlAgent,
+        *,
+        policy_lr: float,
+        qf_lr: float,
+        vf_lr: float,
+        context_lr: float,
+        discount: float,
+        reward_scale: float,
+        kl_lambda: float,
+        soft_target_tau: float,
+        policy_mean_reg_weight: float,
+        policy_std_reg_weight: float,
+    ) -> None:
+        self.agent = agent
+        self.discount = float(discount)
+        self.reward_scale = float(reward_scale)
+        self.kl_lambda = float(kl_lambda)
+        self.tau = float(soft_target_tau)
+        self.mean_reg = float(policy_mean_reg_weight)
+        self.std_reg = float(policy_std_reg_weight)
+        self.optimizers = {
+            "policy": make_adam(agent.policy.parameters(), policy_lr),
+            "qf": make_adam(agent.qf.parameters(), qf_lr),
+            "vf": make_adam(agent.vf.parameters(), vf_lr),
+            "context": make_adam(agent.encoder.parameters(), context_lr),
+        }
+        self._qf_params = list(agent.qf.parameters())
+        self._vf_params = list(agent.vf.parameters())
+        self._target_params = list(agent.target_vf.parameters())
+
+    def update(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor,
+        next_obs: torch.Tensor,
+        terminal: torch.Tensor,
+        context: torch.Tensor,
+        generator: torch.Generator,
+        transfer: TransferRows | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """obs etc. `[T, b, ...]` for T tasks; context `[T, L, ctx]`. Returns loss tensors."""
+        agent = self.agent
+        n_tasks, b = obs.shape[:2]
+        mean, var = agent.encoder.posterior(context)
+        z = mean + var.sqrt() * torch.randn(mean.shape, generator=generator)
+        task_z = z.unsqueeze(1).expand(n_tasks, b, z.shape[-1]).reshape(n_tasks * b, -1)
+        task_z_d = task_z.detach()
+        obs = obs.reshape(n_tasks * b, -1)
+        action = action.reshape(n_tasks * b, -1)
+        next_obs = next_obs.reshape(n_tasks * b, -1)
+        reward = reward.reshape(-1)
+        terminal = terminal.reshape(-1).to(obs.dtype)
+
+        pi_in = torch.cat([obs, task_z_d], dim=-1)
+        new_action, _, log_pi, pi_mean, pi_log_std = agent.policy(pi_in, generator)
+
+        q_in = torch.cat([obs, action, task_z], dim=-1)
+        with torch.no_grad():
+            target_v = agent.target_vf(torch.cat([next_obs, task_z_d], dim=-1)).squeeze(-1)
+            q_target = self.reward_scale * reward + (1.0 - terminal) * self.discount * target_v
+        if transfer is not None and len(transfer.slot):
+            z_t = z[transfer.slot]
+            q_in = torch.cat([q_in, torch.cat([transfer.obs, transfer.action, z_t], dim=-1)])
+            q_target = torch.cat([q_target, transfer.target.to(q_target.dtype)])
+        q_pred = agent.qf(q_in)
+        qf_loss = F.mse_loss(q_pred[0], q_target) + F.mse_loss(q_pred[1], q_target)
+        kl = kl_to_standard_normal(mean, var)
+
+        opt = self.optimizers
+        opt["context"].zero_grad(set_to_none=True)
+        opt["qf"].zero_grad(set_to_none=True)
+        (qf_loss + self.kl_lambda * kl).backward()
+        opt["qf"].step()
+        opt["context"].step()
+
+        v_pred = agent.vf(pi_in).squeeze(-1)
+        for p in self._qf_params:
+            p.requires_grad_(False)
+        try:
+            q_new = agent.qf(torch.cat([obs, new_action, task_z_d], dim=-1)).min(dim=0).values
+        finally:
+            for p in self._qf_params:
+                p.requires_grad_(True)
+        v_target = (q_new - log_pi).detach()
+        vf_loss = F.mse_loss(v_pred, v_target)
+        opt["vf"].zero_grad(set_to_none=True)
+        vf_loss.backward()
+        opt["vf"].step()
+        with torch.no_grad():
+            torch._foreach_lerp_(self._target_params, self._vf_params, self.tau)
+
+        policy_loss = (log_pi - q_new).mean()
+        policy_loss = policy_loss + self.mean_reg * (pi_mean**2).mean()
+        policy_loss = policy_loss + self.std_reg * (pi_log_std**2).mean()
+        opt["policy"].zero_grad(set_to_none=True)
+        policy_loss.backward()
+        opt["policy"].step()
+
+        return {
+            "loss/qf": qf_loss.detach(),
+            "loss/vf": vf_loss.detach(),
+            "loss/policy": policy_loss.detach(),
+            "loss/kl": kl.detach(),
+            "q/mean": q_pred.detach().mean(),
+            "z/var_mean": var.detach().mean(),
+        }
+
+    def state_dict(self) -> dict:
+        return {name: o.state_dict() for name, o in self.optimizers.items()}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name, o in self.optimizers.items():
+            o.load_state_dict(state[name])

@@ -1,0 +1,257 @@
+"""The `drat` command line. Every command turns known failures into one-paragraph errors."""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from datetime import datetime
+from pathlib import Path
+
+import click
+from rich.console import Console
+from rich.table import Table
+
+from drat_cli import __version__
+
+console = Console()
+err_console = Console(stderr=True)
+
+DEFAULTS = {"base": "pearl", "relabel": "none", "target": "td"}
+
+
+class UserError(click.ClickException):
+    """Printed as a single paragraph (no traceback), exit code 2."""
+
+    exit_code = 2
+
+    def show(self, file=None) -> None:
+        err_console.print(f"[bold red]error:[/] {self.message}", highlight=False)
+
+
+def friendly_errors(fn):
+    """Turn the library's own error types into UserError."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from drat_cli.checkpoint import CheckpointError
+        from drat_cli.config import ConfigError
+        from drat_cli.registry import PluginError
+        from drat_cli.train import RunError
+
+        try:
+            return fn(*args, **kwargs)
+        except (ConfigError, PluginError, CheckpointError, RunError) as exc:
+            raise UserError(str(exc)) from None
+
+    return wrapper
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="drat")
+def main() -> None:
+    """drat: sample-transfer meta-RL (DRaT and the baselines it is compared with)."""
+
+
+# -- train ---------------------------------------------------------------------------
+def plugin_options(fn):
+    fn = click.option("--env", "env", default=None, help="task family (see `drat list envs`)")(fn)
+    fn = click.option("--base", default=None, help=f"meta-RL base [{DEFAULTS['base']}]")(fn)
+    fn = click.option("--relabel", default=None, help=f"relabeler [{DEFAULTS['relabel']}]")(fn)
+    fn = click.option("--target", default=None, help=f"value target [{DEFAULTS['target']}]")(fn)
+    fn = click.option("--preset", default=None, help="registry preset: paper, quick, smoke, ...")(fn)
+    fn = click.option("--config", "config_file", type=click.Path(), default=None,
+                      help="YAML file merged after the preset")(fn)
+    fn = click.option("--backend", default=None, help="simulator backend (config env.backend)")(fn)
+    return fn
+
+
+def compose_from_options(env, base, relabel, target, preset, config_file, backend, overrides,
+                         seed=None):
+    from drat_cli.config import ConfigError, compose
+
+    if env is None:
+        from drat_cli import registry
+
+        raise ConfigError(f"--env is required; valid envs: {', '.join(registry.names('envs'))}.")
+    overrides = list(overrides)
+    if seed is not None:
+        overrides.append(f"run.seed={seed}")
+    return compose(
+        env,
+        base or DEFAULTS["base"],
+        relabel or DEFAULTS["relabel"],
+        target or DEFAULTS["target"],
+        preset=preset,
+        config_file=config_file,
+        overrides=overrides,
+        backend=backend,
+    )
+
+
+@main.command(context_settings={"ignore_unknown_options": False})
+@plugin_options
+@click.option("--seed", type=int, default=None, help="run.seed")
+@click.option("--run-dir", type=click.Path(file_okay=False), default=None,
+              help="where the run is written [runs/ENV-BASE-RELABEL-TARGET-sSEED-TIME]")
+@click.option("--resume", "resume_dir", type=click.Path(file_okay=False), default=None,
+              help="continue the run in this directory from its latest checkpoint")
+@click.option("--quiet", is_flag=True, help="no live display")
+@click.argument("overrides", nargs=-1)
+@friendly_errors
+def train(env, base, relabel, target, preset, config_file, backend, seed, run_dir, resume_dir,
+          quiet, overrides):
+    """Train an agent. OVERRIDES are key=value pairs, e.g. base.meta_batch=8 run.iterations=50."""
+    from drat_cli.config import ConfigError, _merge, parse_overrides, to_yaml
+    from drat_cli.train import load_run_config
+    from drat_cli.train import train as run_training
+
+    if resume_dir:
+        given = [n for n, v in (("--env", env), ("--base", base), ("--relabel", relabel),
+                                ("--target", target), ("--preset", preset),
+                                ("--config", config_file), ("--backend", backend),
+                                ("--seed", seed), ("--run-dir", run_dir)) if v is not None]
+        if given:
+            raise ConfigError(
+                f"--resume continues a run with its own config; drop {', '.join(given)} "
+                "(only run.* overrides such as run.iterations=100 may be given)."
+            )
+        bad = [o for o in overrides if not o.startswith("run.")]
+        if bad:
+            raise ConfigError(
+                f"override {bad[0]!r} would change the algorithm of a run being resumed; only "
+                "run.* keys (run.iterations, run.eval_every, run.checkpoint_every, ...) may change."
+            )
+        path = Path(resume_dir)
+        cfg = load_run_config(path)
+        if overrides:
+            cfg = _merge(cfg, parse_overrides(list(overrides)), "the command-line overrides")
+            (path / "config.yaml").write_text(to_yaml(cfg))
+        last = run_training(cfg, path, resume=True, quiet=quiet, console=console)
+    else:
+        cfg = compose_from_options(env, base, relabel, target, preset, config_file, backend,
+                                   overrides, seed)
+        if run_dir is None:
+            stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+            run_dir = (f"runs/{cfg.env.name}-{cfg.base.name}-{cfg.relabel.name}-"
+                       f"{cfg.target.name}-s{cfg.run.seed}-{stamp}")
+        path = Path(run_dir)
+        console.print(f"run directory: [bold]{path}[/]")
+        last = run_training(cfg, path, resume=False, quiet=quiet, console=console)
+    if last:
+        console.print(
+            f"finished iteration {int(last['iteration'])}: env steps {int(last['env_steps']):,}, "
+            f"test return {last.get('eval/return_test', float('nan')):.3f}, "
+            f"train return {last.get('eval/return_train', float('nan')):.3f}"
+        )
+
+
+# -- eval ----------------------------------------------------------------------------
+@main.command("eval")
+@click.argument("checkpoint", type=click.Path())
+@click.option("--tasks", "split", type=click.Choice(["test", "train"]), default="test",
+              show_default=True)
+@click.option("--episodes", type=int, default=None,
+              help="evaluation repeats per task [base.num_evals]")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--backend", default=None, help="evaluate on another simulator backend")
+@friendly_errors
+def eval_cmd(checkpoint, split, episodes, seed, backend):
+    """Evaluate a saved agent on the test (or train) tasks; writes eval.json beside it."""
+    from drat_cli.config import ConfigError
+    from drat_cli.train import evaluate_checkpoint
+
+    if episodes is not None and episodes < 1:
+        raise ConfigError(f"--episodes must be at least 1 (got {episodes}).")
+    path = Path(checkpoint)
+    with console.status(f"evaluating {path} on the {split} tasks"):
+        result = evaluate_checkpoint(path, split, episodes, seed, backend)
+    table = Table(title=f"{result['env']} · {split} tasks · iteration {result['iteration']}")
+    table.add_column("task", justify="right")
+    table.add_column("return", justify="right")
+    for task, ret in zip(result["task_ids"], result["per_task"], strict=True):
+        table.add_row(str(task), f"{ret:.4f}")
+    table.add_section()
+    table.add_row("mean ± std", f"{result['mean']:.4f} ± {result['std']:.4f}")
+    console.print(table)
+    out = path.parent / "eval.json"
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    console.print(f"wrote {out}")
+
+
+# -- list / config / envs ------------------------------------------------------------
+@main.command("list")
+@click.argument("group", required=False)
+@friendly_errors
+def list_cmd(group):
+    """List plugins (envs, backends, bases, relabelers, targets) and whether they load."""
+    from drat_cli.registry import list_plugins
+
+    rows = list_plugins(group)
+    table = Table(title="drat plugins")
+    for col in ("name", "group", "distribution", "version", "status"):
+        table.add_column(col, overflow="fold")
+    for r in rows:
+        style = "" if r.status == "ok" else "red"
+        table.add_row(r.name, r.group, r.distribution, r.version, r.status, style=style)
+    console.print(table)
+
+
+@main.group("config")
+def config_group():
+    """Inspect composed configs."""
+
+
+@config_group.command("show")
+@plugin_options
+@click.option("--seed", type=int, default=None)
+@click.argument("overrides", nargs=-1)
+@friendly_errors
+def config_show(env, base, relabel, target, preset, config_file, backend, seed, overrides):
+    """Print the resolved YAML for these choices."""
+    from drat_cli.config import to_yaml
+
+    cfg = compose_from_options(env, base, relabel, target, preset, config_file, backend,
+                               overrides, seed)
+    click.echo(to_yaml(cfg), nl=False)
+
+
+@main.group("envs")
+def envs_group():
+    """Task families."""
+
+
+@envs_group.command("show")
+@click.argument("name")
+@friendly_errors
+def envs_show(name):
+    """Describe a task family: sizes, horizon, varying parameters, reward."""
+    from drat_cli import registry
+
+    family = registry.load("envs", name)()
+    table = Table(title=name, show_header=False)
+    table.add_column("what", style="bold")
+    table.add_column("value", overflow="fold")
+    for key, value in family.describe().items():
+        table.add_row(str(key), str(value))
+    console.print(table)
+
+
+# -- plot ----------------------------------------------------------------------------
+@main.command("plot")
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
+@friendly_errors
+def plot_cmd(run_dir):
+    """Draw PNGs for a run directory (learning curves, losses) into RUN_DIR/plots."""
+    from drat_cli.plots import plot_run
+    from drat_cli.train import RunError
+
+    path = Path(run_dir)
+    if not (path / "progress.csv").is_file():
+        raise RunError(f"{str(path)!r} has no progress.csv to plot.")
+    for p in plot_run(path):
+        console.print(f"wrote {p}")
+
+
+def entry() -> None:  # pragma: no cover - console script shim
+    sys.exit(main())

@@ -1,0 +1,214 @@
+"""Compose one run config from plugin defaults, registry YAML, a user file and overrides.
+
+Layers, later wins:
+
+    plugin Config defaults ← env YAML ← base YAML ← the env YAML's `bases.<base>` section
+    ← relabeler YAML ← target YAML ← --preset (its generic part, then `envs.<env>`)
+    ← --config FILE ← key=value overrides
+
+The env YAML's `bases.<base>` section holds a family's settings for one base (oyster's
+per-env configs), so it must beat the base's generic YAML; that is why it is applied right
+after it. The result is in struct mode: an unknown key is an error naming the closest key.
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, fields, is_dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import yaml
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
+
+from drat_cli import registry
+
+SECTIONS = ("run", "env", "base", "relabel", "target")
+REGISTRY_DIRS = {"env": "envs", "base": "bases", "relabel": "relabelers", "target": "targets"}
+PLUGIN_GROUP_OF = {"env": "envs", "base": "bases", "relabel": "relabelers", "target": "targets"}
+
+
+class ConfigError(Exception):
+    """A config that cannot be composed; the message names the bad value and valid ones."""
+
+
+@dataclass
+class RunConfig:
+    """Keys under `run:`: what the trainer does around the algorithm."""
+
+    seed: int = 0
+    iterations: int = 500
+    eval_every: int = 1
+    checkpoint_every: int = 10  # keep checkpoints/iter_NNNNNN.pt every K iterations
+    threads: int = 2  # torch CPU threads
+    tensorboard: bool = False
+
+
+def registry_root():
+    return resources.files("drat_cli.registry_yaml")
+
+
+def registry_names(kind: str) -> list[str]:
+    folder = registry_root() / kind
+    if not folder.is_dir():
+        return []
+    return sorted(p.name[: -len(".yaml")] for p in folder.iterdir() if p.name.endswith(".yaml"))
+
+
+def read_registry_yaml(kind: str, name: str) -> dict[str, Any] | None:
+    path = registry_root() / kind / f"{name}.yaml"
+    if not path.is_file():
+        return None
+    return _parse_yaml(path.read_text(), f"registry/{kind}/{name}.yaml")
+
+
+def _parse_yaml(text: str, where: str) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{where} is not valid YAML: {exc}") from exc
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where} must hold a mapping of config sections, not {type(data).__name__}.")
+    return data
+
+
+def _schema_node(cls: type, name: str) -> DictConfig:
+    config_cls = getattr(cls, "Config", None)
+    if config_cls is None or not is_dataclass(config_cls):
+        raise ConfigError(f"plugin {name!r} ({cls.__module__}.{cls.__qualname__}) has no Config dataclass.")
+    node = OmegaConf.structured(config_cls)
+    if "name" in [f.name for f in fields(config_cls)]:
+        node.name = name
+    return node
+
+
+def _keys_of(node: Any, prefix: str = "") -> list[str]:
+    out = []
+    if isinstance(node, DictConfig):
+        for key in node.keys():
+            full = f"{prefix}{key}"
+            out.append(full)
+            out.extend(_keys_of(node._get_node(key), f"{full}."))
+    return out
+
+
+def _merge(cfg: DictConfig, layer: dict[str, Any] | DictConfig, where: str) -> DictConfig:
+    try:
+        return OmegaConf.merge(cfg, layer)
+    except ConfigKeyError as exc:
+        key = exc.full_key or str(exc.key)
+        close = difflib.get_close_matches(key, _keys_of(cfg), n=1, cutoff=0.4)
+        hint = f"; the closest valid key is {close[0]!r}" if close else ""
+        raise ConfigError(f"unknown config key {key!r} in {where}{hint}.") from None
+    except ValidationError as exc:
+        key = exc.full_key or "?"
+        raise ConfigError(
+            f"bad value for config key {key!r} in {where}: {exc.msg.splitlines()[0]}"
+        ) from None
+    except OmegaConfBaseException as exc:
+        raise ConfigError(f"cannot apply {where}: {exc}") from None
+
+
+def parse_overrides(overrides: list[str]) -> DictConfig:
+    bad = [o for o in overrides if "=" not in o or o.startswith("=")]
+    if bad:
+        raise ConfigError(
+            f"override {bad[0]!r} is not of the form key=value (for example base.meta_batch=8)."
+        )
+    try:
+        return OmegaConf.from_dotlist(list(overrides))
+    except OmegaConfBaseException as exc:
+        raise ConfigError(f"cannot parse overrides {overrides}: {exc}") from None
+
+
+def _split_section(data: dict[str, Any], key: str, where: str) -> tuple[dict, dict]:
+    data = dict(data)
+    special = data.pop(key, None) or {}
+    if not isinstance(special, dict):
+        raise ConfigError(f"{where}: `{key}` must be a mapping.")
+    return data, special
+
+
+def compose(
+    env: str,
+    base: str,
+    relabel: str,
+    target: str,
+    preset: str | None = None,
+    config_file: str | Path | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+    backend: str | None = None,
+) -> DictConfig:
+    """The resolved run config for these plugins (see the module docstring for the order)."""
+    chosen = {"env": env, "base": base, "relabel": relabel, "target": target}
+    classes = {}
+    for section, name in chosen.items():
+        try:
+            classes[section] = registry.load(PLUGIN_GROUP_OF[section], name)
+        except registry.PluginError as exc:
+            raise ConfigError(str(exc)) from None
+    schema = OmegaConf.create({"run": OmegaConf.structured(RunConfig)})
+    for section in ("env", "base", "relabel", "target"):
+        schema[section] = _schema_node(classes[section], chosen[section])
+    OmegaConf.set_struct(schema, True)
+    cfg = schema
+
+    env_yaml = read_registry_yaml("envs", env) or {}
+    env_yaml, env_bases = _split_section(env_yaml, "bases", f"registry/envs/{env}.yaml")
+    cfg = _merge(cfg, env_yaml, f"registry/envs/{env}.yaml")
+    base_yaml = read_registry_yaml("bases", base)
+    if base_yaml:
+        cfg = _merge(cfg, base_yaml, f"registry/bases/{base}.yaml")
+    if base in env_bases:
+        cfg = _merge(cfg, {"base": env_bases[base]}, f"registry/envs/{env}.yaml (bases.{base})")
+    for section, kind in (("relabel", "relabelers"), ("target", "targets")):
+        layer = read_registry_yaml(kind, chosen[section])
+        if layer:
+            cfg = _merge(cfg, layer, f"registry/{kind}/{chosen[section]}.yaml")
+    if preset:
+        data = read_registry_yaml("presets", preset)
+        if data is None:
+            valid = registry_names("presets")
+            raise ConfigError(
+                f"unknown preset {preset!r}{registry.closest_hint(preset, valid)}; "
+                f"valid presets: {', '.join(valid)}."
+            )
+        generic, per_env = _split_section(data, "envs", f"registry/presets/{preset}.yaml")
+        cfg = _merge(cfg, generic, f"preset {preset!r}")
+        if env in per_env:
+            cfg = _merge(cfg, per_env[env], f"preset {preset!r} (envs.{env})")
+    if config_file:
+        path = Path(config_file)
+        if not path.is_file():
+            raise ConfigError(f"config file {str(path)!r} does not exist.")
+        cfg = _merge(cfg, _parse_yaml(path.read_text(), str(path)), f"config file {path}")
+    if backend:
+        cfg = _merge(cfg, {"env": {"backend": backend}}, "--backend")
+    if overrides:
+        cfg = _merge(cfg, parse_overrides(list(overrides)), "the command-line overrides")
+    for section, name in chosen.items():
+        if "name" in cfg[section] and cfg[section].name != name:
+            raise ConfigError(
+                f"{section}.name is {cfg[section].name!r} but the {section} chosen is {name!r}; "
+                f"choose plugins with --{section} rather than by overriding {section}.name."
+            )
+    return cfg
+
+
+def to_yaml(cfg: DictConfig) -> str:
+    return OmegaConf.to_yaml(cfg, resolve=True)
+
+
+def load_resolved(text: str, where: str) -> DictConfig:
+    """Re-compose a saved config (config.yaml or a checkpoint's) against today's schemas."""
+    data = _parse_yaml(text, where)
+    try:
+        names = {s: data[s]["name"] for s in ("env", "base", "relabel", "target")}
+    except (KeyError, TypeError):
+        raise ConfigError(f"{where} is not a drat run config (no env/base/relabel/target names).") from None
+    cfg = compose(names["env"], names["base"], names["relabel"], names["target"])
+    return _merge(cfg, data, where)

@@ -1,0 +1,169 @@
+"""Run logs: progress.csv (one row per iteration), optional TensorBoard, a rich live display."""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+
+TIMING_PREFIX = "time/"
+
+
+class ProgressCSV:
+    """Append-only CSV whose columns are fixed by the first row.
+
+    On resume, rows of iterations after the checkpoint are dropped first, so a crash
+    between writing a row and writing its checkpoint never duplicates an iteration.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.columns: list[str] | None = None
+        if self.path.exists() and self.path.stat().st_size > 0:
+            with self.path.open(newline="") as fh:
+                header = next(csv.reader(fh), None)
+            self.columns = header
+
+    def truncate_after(self, iteration: int) -> None:
+        if not self.path.exists():
+            return
+        with self.path.open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        kept = [r for r in rows if int(r["iteration"]) <= iteration]
+        tmp = self.path.with_suffix(".csv.tmp")
+        with tmp.open("w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=self.columns or [])
+            writer.writeheader()
+            writer.writerows(kept)
+        tmp.replace(self.path)
+
+    def append(self, row: dict[str, Any]) -> None:
+        new = self.columns is None
+        if new:
+            self.columns = list(row)
+        extra = [k for k in row if k not in self.columns]
+        if extra:  # a metric that appears later: rewrite with the wider header
+            with self.path.open(newline="") as fh:
+                rows = list(csv.DictReader(fh))
+            self.columns = self.columns + extra
+            with self.path.open("w", newline="") as fh:
+                writer = csv.DictWriter(fh, fieldnames=self.columns)
+                writer.writeheader()
+                writer.writerows(rows)
+            new = False
+        with self.path.open("a", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=self.columns)
+            if new:
+                writer.writeheader()
+            writer.writerow({k: _fmt(row.get(k, "")) for k in self.columns})
+
+
+def _fmt(value: Any) -> Any:
+    if isinstance(value, float):
+        return repr(value)
+    return value
+
+
+def read_progress(path: Path) -> list[dict[str, float]]:
+    with Path(path).open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    out = []
+    for r in rows:
+        out.append({k: (float(v) if v not in ("", None) else math.nan) for k, v in r.items()})
+    return out
+
+
+class TensorBoardLog:
+    """Scalars to TensorBoard when the `tb` extra is installed (silently off otherwise)."""
+
+    def __init__(self, folder: Path, enabled: bool, console: Console) -> None:
+        self.writer = None
+        if not enabled:
+            return
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            console.print("[yellow]run.tensorboard is on but tensorboard is not installed "
+                          "(pip install 'drat-cli[tb]'); writing progress.csv only.[/]")
+            return
+        self.writer = SummaryWriter(str(folder))
+
+    def log(self, row: dict[str, Any], step: int) -> None:
+        if self.writer is None:
+            return
+        for key, value in row.items():
+            if isinstance(value, (int, float)) and key not in ("iteration",):
+                self.writer.add_scalar(key, value, step)
+        self.writer.flush()
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+class LiveDisplay:
+    """Iteration, env steps, latest returns, losses and ETA, refreshed once per iteration."""
+
+    SHOWN = ("eval/return_test", "eval/return_train", "loss/qf", "loss/vf", "loss/policy", "loss/kl")
+
+    def __init__(self, console: Console, total: int, start: int, quiet: bool, title: str) -> None:
+        self.console = console
+        self.total = total
+        self.start_iter = start
+        self.quiet = quiet
+        self.title = title
+        self.t0 = time.perf_counter()
+        self.live: Live | None = None
+        self.phase = "starting"
+        self.last: dict[str, Any] = {}
+
+    def __enter__(self) -> LiveDisplay:
+        if not self.quiet:
+            self.live = Live(self._render(), console=self.console, refresh_per_second=4,
+                             transient=False)
+            self.live.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.live is not None:
+            self.live.__exit__(*exc)
+
+    def status(self, phase: str) -> None:
+        self.phase = phase
+        if self.live is not None:
+            self.live.update(self._render())
+
+    def update(self, row: dict[str, Any]) -> None:
+        self.last = row
+        self.phase = "training"
+        if self.live is not None:
+            self.live.update(self._render())
+
+    def _render(self) -> Table:
+        table = Table(title=self.title, show_header=False, expand=False)
+        table.add_column("what", style="bold")
+        table.add_column("value")
+        done = int(self.last.get("iteration", self.start_iter - 1)) + 1
+        elapsed = time.perf_counter() - self.t0
+        finished = done - self.start_iter
+        eta = "?"
+        if finished > 0:
+            remaining = (self.total - done) * elapsed / finished
+            eta = f"{remaining:,.0f} s"
+        bar_width = 30
+        frac = done / max(self.total, 1)
+        bar = "█" * int(frac * bar_width) + "░" * (bar_width - int(frac * bar_width))
+        table.add_row("iteration", f"{bar} {done}/{self.total}  ({self.phase})")
+        table.add_row("env steps", f"{int(self.last.get('env_steps', 0)):,}")
+        for key in self.SHOWN:
+            value = self.last.get(key)
+            if isinstance(value, float) and not math.isnan(value):
+                table.add_row(key, f"{value:.4g}")
+        table.add_row("elapsed / ETA", f"{elapsed:,.0f} s / {eta}")
+        return table

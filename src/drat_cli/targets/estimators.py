@@ -1,0 +1,239 @@
+"""Pure tensor functions behind the value targets: DR / IS recursions and the DRaE weights.
+
+Everything here is batched over a leading dimension B, works in float32 and float64, and
+uses no autograd state (callers run it under `torch.no_grad()`). Ratios are formed in log
+space and clamped before `exp`, so extreme log-densities give finite weights.
+
+Conventions (SPEC §5): `rho_pi[b, t] = π(a_t|s_t, z_j) / μ(a_t|s_t)`, `w_d[b, t]` the
+dynamics weight of (s_t, a_t, s_{t+1}), `bootstrap[b] = V̄(s_{t+H})`, `dones[b, t]` True when
+s_{t+1} is terminal (its value is then 0).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+
+RHO_VAR_EPS = 1e-8  # |denominator| below this leaves a transition out of the ρ_l mean
+LOG_RATIO_MODES = ("joint", "per_dim")
+
+
+def _next_value(nxt: torch.Tensor, dones: torch.Tensor | None, t: int) -> torch.Tensor:
+    if dones is None:
+        return nxt
+    return torch.where(dones[:, t], torch.zeros_like(nxt), nxt)
+
+
+def dr_values(
+    rewards: torch.Tensor,
+    values: torch.Tensor,
+    q_values: torch.Tensor,
+    rho_pi: torch.Tensor,
+    w_d: torch.Tensor,
+    bootstrap: torch.Tensor,
+    gamma: float,
+    dones: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Per-decision DR estimates V_DR(s_t) for every step of `[B, H]` windows (Eq. 5).
+
+    `out[:, t] = V(s_t) + ρπ(t) (r(t) + γ w_d(t) V_DR(s_{t+1}) − Q(s_t, a_t))`, recursing
+    backwards from `bootstrap` and cutting at terminal steps. A loop over H, batched over B.
+    """
+    horizon = rewards.shape[1]
+    out = torch.empty_like(rewards)
+    nxt = bootstrap
+    for t in range(horizon - 1, -1, -1):
+        nxt_t = _next_value(nxt, dones, t)
+        out[:, t] = values[:, t] + rho_pi[:, t] * (
+            rewards[:, t] + gamma * w_d[:, t] * nxt_t - q_values[:, t]
+        )
+        nxt = out[:, t]
+    return out
+
+
+def is_values(
+    rewards: torch.Tensor,
+    rho_pi: torch.Tensor,
+    w_d: torch.Tensor,
+    bootstrap: torch.Tensor,
+    gamma: float,
+    dones: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Per-decision IS estimates `ρπ(t) (r(t) + γ w_d(t) V_IS(s_{t+1}))`: DR, no control variate."""
+    horizon = rewards.shape[1]
+    out = torch.empty_like(rewards)
+    nxt = bootstrap
+    for t in range(horizon - 1, -1, -1):
+        nxt_t = _next_value(nxt, dones, t)
+        out[:, t] = rho_pi[:, t] * (rewards[:, t] + gamma * w_d[:, t] * nxt_t)
+        nxt = out[:, t]
+    return out
+
+
+def next_values(
+    estimates: torch.Tensor, bootstrap: torch.Tensor, dones: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The estimate of s_{t+1} each step sees: `estimates[:, t+1]`, `bootstrap` last, 0 if done.
+
+    The critic target of step t is `r(t) + γ w_d(t) next_values(...)[:, t]`.
+    """
+    nxt = torch.cat([estimates[:, 1:], bootstrap[:, None].to(estimates.dtype)], dim=1)
+    if dones is not None:
+        nxt = torch.where(dones, torch.zeros_like(nxt), nxt)
+    return nxt
+
+
+def policy_ratio(
+    log_pi: torch.Tensor, behaviour_logp: torch.Tensor, max_log_rho: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """ρπ = exp(min(log π − log μ, max_log_rho)) and the mask of ratios the clamp cut.
+
+    A NaN log-ratio (e.g. −inf − −inf) is treated as −inf, i.e. ρπ = 0, so it cannot reach
+    a loss; +inf is cut to the clamp.
+    """
+    log_rho = torch.nan_to_num(log_pi - behaviour_logp, nan=-math.inf)
+    clipped = log_rho > max_log_rho
+    return torch.exp(log_rho.clamp(max=max_log_rho)), clipped
+
+
+def log_ratio_to_weight(log_ratio: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+    """`clip(exp(log_ratio), lo, hi)` computed as `exp(clip(log_ratio, log lo, log hi))`.
+
+    Never NaN or inf: NaN counts as −inf (weight `lo`), ±inf are clamped like any value.
+    `lo = 0` is allowed (the lower clamp is then −inf and exp gives exactly 0).
+    """
+    if not (0.0 <= lo <= hi) or not math.isfinite(hi):
+        raise ValueError(f"need 0 <= lo <= hi < inf, got lo={lo}, hi={hi}")
+    log_lo = math.log(lo) if lo > 0 else -math.inf
+    log_hi = math.log(hi) if hi > 0 else -math.inf
+    x = torch.nan_to_num(log_ratio, nan=-math.inf)
+    return torch.exp(x.clamp(min=log_lo, max=log_hi)).clamp(min=lo, max=hi)
+
+
+def gaussian_peak_log_density(sigma: float | torch.Tensor, state_dim: int) -> torch.Tensor:
+    """log N(s'; s', σ I) = −(d/2) log(2πσ²): the isotropic Gaussian at its own mean."""
+    sigma_t = torch.as_tensor(sigma, dtype=torch.float64)
+    return -0.5 * state_dim * torch.log(2.0 * math.pi * sigma_t * sigma_t)
+
+
+def drae_log_ratio(
+    log_p_target: torch.Tensor,
+    sigma: float | torch.Tensor,
+    state_dim: int,
+    log_ratio: str = "joint",
+) -> torch.Tensor:
+    """log(p^j(s'|s,a) / N(s'; s', σ)), joint or per state dimension (the joint one over d).
+
+    `per_dim` is the geometric mean of the per-dimension ratios, which equals the joint
+    ratio to the power 1/d when p^j is a diagonal Gaussian (SPEC §5, our variant).
+    """
+    if log_ratio not in LOG_RATIO_MODES:
+        raise ValueError(f"log_ratio must be one of {LOG_RATIO_MODES}, got {log_ratio!r}")
+    peak = gaussian_peak_log_density(sigma, state_dim)
+    joint = log_p_target - peak.to(device=log_p_target.device, dtype=log_p_target.dtype)
+    return joint / state_dim if log_ratio == "per_dim" else joint
+
+
+def drae_weights(
+    log_p_target: torch.Tensor,
+    sigma: float | torch.Tensor,
+    state_dim: int,
+    rho_l: float,
+    rho_max: float = 1.0,
+    log_ratio: str = "joint",
+) -> torch.Tensor:
+    """DRaE dynamics weight `clip(p^j(s'|s,a) / N(s'; s', σ), ρ_l, ρ_max)` (Alg. 1 line 10).
+
+    `log_p_target` is log p_ψ^j(s'|s,a) summed over the d state dims, in the normalised
+    space the dynamics model uses; with σ at most the model's smallest std the ratio lies in
+    [0, 1], so ρ_max = 1 only guards against a σ chosen too large.
+    """
+    return log_ratio_to_weight(
+        drae_log_ratio(log_p_target, sigma, state_dim, log_ratio), rho_l, rho_max
+    )
+
+
+def rho_var(
+    rho_pi: torch.Tensor,
+    v_t: torch.Tensor,
+    v_next: torch.Tensor,
+    v_dr_next: torch.Tensor,
+    gamma: float,
+    eps: float = RHO_VAR_EPS,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 10 with the critic standing in for V_j: `(ρπ γ V(s') − V(s)) / (γ ρπ V_DR(s'))`.
+
+    Returns `(values, keep)`. `keep` marks transitions whose denominator magnitude is at
+    least `eps` and whose value is finite; excluded entries hold 0 (not NaN), so the values
+    can be logged or summed without masking first. Use `rho_l_update` for the mean.
+    """
+    denom = gamma * rho_pi * v_dr_next
+    keep = denom.abs() >= eps
+    safe = torch.where(keep, denom, torch.ones_like(denom))
+    values = (rho_pi * gamma * v_next - v_t) / safe
+    keep = keep & torch.isfinite(values)
+    return torch.where(keep, values, torch.zeros_like(values)), keep
+
+
+def rho_l_update(rho_var_values: torch.Tensor, mask: torch.Tensor) -> float:
+    """ρ_l = mean of clip(ρ_var, 0, 1) over the kept transitions (0 when none is kept)."""
+    count = int(mask.sum())
+    if count == 0:
+        return 0.0
+    return float(rho_var_values.clamp(0.0, 1.0)[mask].sum()) / count
+
+
+class PreparedWindows:
+    """TransferWindows tensors with padded steps neutralised, ready for the recursions.
+
+    Padded (invalid) steps get ρπ = 0 and V = `carry` (V̄ of the state after the last valid
+    step, 0 if that step is terminal), every other field 0. A recursion then passes the carry
+    through the padding unchanged, so the last valid step bootstraps from V̄(s_{t+1}) exactly
+    as a full window does from `bootstrap = V̄(s_{t+H})`. Valid steps are assumed to form a
+    prefix of each window (windows lie inside one trajectory, padded after its end).
+    """
+
+    def __init__(self, windows: Any, max_log_rho_pi: float) -> None:
+        reward = torch.as_tensor(windows.reward)
+        dtype, device = reward.dtype if reward.is_floating_point() else torch.float32, reward.device
+
+        def f(x: Any) -> torch.Tensor:
+            return torch.as_tensor(x).to(device=device, dtype=dtype)
+
+        valid = torch.as_tensor(windows.valid).to(device=device, dtype=torch.bool)
+        done = torch.as_tensor(windows.done).to(device=device, dtype=torch.bool) & valid
+        zero = torch.zeros_like(valid, dtype=dtype)
+        vtn = torch.where(valid, f(windows.v_target_next), zero)
+        last = valid.sum(dim=1) - 1
+        has_valid = last >= 0
+        rows = torch.arange(valid.shape[0], device=device)
+        last_c = last.clamp(min=0)
+        carry = torch.where(
+            has_valid & ~done[rows, last_c], vtn[rows, last_c], torch.zeros_like(vtn[:, 0])
+        )
+        rho_pi, clipped = policy_ratio(f(windows.log_pi), f(windows.behaviour_logp), max_log_rho_pi)
+        self.valid, self.done = valid, done
+        self.reward = torch.where(valid, f(windows.reward), zero)
+        self.q = torch.where(valid, f(windows.q), zero)
+        self.v_raw = torch.where(valid, f(windows.v), zero)
+        self.v = torch.where(valid, self.v_raw, carry[:, None].expand_as(zero))
+        self.v_next = torch.where(valid & ~done, f(windows.v_next), zero)
+        self.v_target_next = vtn
+        self.rho_pi = torch.where(valid, rho_pi, zero)
+        self.rho_pi_clipped = clipped & valid
+        self.w_d = torch.where(valid, f(windows.w_d), zero)
+        self.bootstrap = carry
+
+    def masked_stats(self, x: torch.Tensor) -> tuple[float, float]:
+        """Mean and (population) std of `x` over the valid steps (0, 0 when none)."""
+        vals = x[self.valid]
+        if vals.numel() == 0:
+            return 0.0, 0.0
+        return float(vals.mean()), float(vals.std(unbiased=False))
+
+    def frac(self, mask: torch.Tensor) -> float:
+        """Fraction of valid steps where `mask` holds."""
+        n = int(self.valid.sum())
+        return float((mask & self.valid).sum()) / n if n else 0.0

@@ -1,0 +1,63 @@
+"""`td`: the plain relabelled TD target `r_j + γ (1 − d) V̄(s')` (what HTR, HFR and AIR use).
+
+No importance weights and no dynamics model: transferred transitions are treated as if
+they had been collected in the target task.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import torch
+
+from drat_cli.targets.estimators import PreparedWindows
+
+
+@dataclass
+class TDConfig:
+    """Keys under `target:` for `td`."""
+
+    name: str = "td"
+    horizon: int = 20  # window length H the base samples; td reads each step on its own
+
+
+class TDTarget:
+    """One-step relabelled TD target; stateless."""
+
+    Config: ClassVar[type] = TDConfig
+    needs_dynamics: bool = False
+
+    def __init__(self, cfg: Any = None) -> None:
+        self.cfg = cfg if cfg is not None else self.Config()
+        self.name: str = str(self.cfg.name)
+
+    def dynamics_weights(
+        self,
+        source_task: Any,
+        target_task: Any,
+        obs: Any,
+        act: Any,
+        next_obs: Any,
+        dynamics: Any = None,
+    ) -> torch.Tensor:
+        """All ones `[M, T]`: td uses no dynamics weight."""
+        return torch.ones(tuple(torch.as_tensor(obs).shape[:2]), dtype=torch.float32)
+
+    @torch.no_grad()
+    def targets(self, windows: Any, gamma: float) -> tuple[torch.Tensor, dict[str, float]]:
+        """`r + γ (1 − done) V̄(s_{t+1})` per step `[B, H]`; padded steps get 0."""
+        p = PreparedWindows(windows, max_log_rho_pi=0.0)
+        not_done = (~p.done).to(p.reward.dtype)
+        y = torch.where(p.valid, p.reward + gamma * not_done * p.v_target_next, 0.0)
+        mean, std = p.masked_stats(y)
+        return y, {"target_mean": mean, "target_std": std}
+
+    def end_iteration(self) -> dict[str, float]:
+        return {}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        del state
