@@ -8,9 +8,7 @@ unpickling arbitrary objects. It embeds the resolved config as YAML text, which 
 from __future__ import annotations
 
 import os
-import pickle
 import tempfile
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +52,7 @@ def load(path: str | Path) -> dict[str, Any]:
         )
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
-    except (EOFError, RuntimeError, zipfile.BadZipFile, pickle.UnpicklingError, ValueError) as exc:
+    except Exception as exc:  # torch raises many types for a bad file; all mean the same here
         raise CheckpointError(
             f"{str(path)!r} is not a readable drat checkpoint (truncated or a different kind of "
             f"file): {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"

@@ -12,8 +12,9 @@ Design choices (documented here because the value targets depend on them):
   normalised and the raw space; per-task statistics would break that.
 - Log-densities are reported in the normalised delta space (the space in which DRaE's
   reference N(s'; s', σ) is defined), summed over state dims unless `per_dim=True`.
-- Log-std is soft-clamped to (min_logstd, max_logstd) as in PETS (softplus on both sides),
-  so gradients never vanish at the bounds; predictions stay strictly inside them.
+- Log-std is soft-clamped to [min_logstd, max_logstd] as in PETS (softplus on both sides,
+  so gradients do not vanish near the bounds), then hard-clamped: the soft clamp overshoots
+  its upper bound by log(1 + e^−(max−min)) (0.011 for the defaults), the hard one removes that.
 - `shared=True` replaces the members by one network conditioned on a learned task
   embedding (the paper's Sec. 6 "meta-dynamics" suggestion). It is stored as an ensemble
   of one member, so the same code runs it.
@@ -83,7 +84,8 @@ class DynamicsEnsemble(nn.Module):
     # ----------------------------------------------------------------- networks
     def _soft_clamp(self, raw: torch.Tensor) -> torch.Tensor:
         logstd = self.max_logstd - F.softplus(self.max_logstd - raw)
-        return self.min_logstd + F.softplus(logstd - self.min_logstd)
+        logstd = self.min_logstd + F.softplus(logstd - self.min_logstd)
+        return logstd.clamp(self.min_logstd, self.max_logstd)
 
     def _net(self, x: torch.Tensor, members: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Normalised inputs `[P, N, in]` of the tasks `members[P]` → (mean, logstd) `[P, N, d]`."""
@@ -235,17 +237,20 @@ class DynamicsEnsemble(nn.Module):
             lead,
         )
 
+    @torch.no_grad()
     def predict(self, task_ids: Any, obs: Any, act: Any) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and std of the normalised state change for `obs[B, ..., d]` under `task_ids[B]`."""
         tid, o, a, lead = self._flat(task_ids, obs, act)
         mean, logstd = self._rows(tid, self._inputs(o, a))
         return mean.reshape(*lead, -1), logstd.exp().reshape(*lead, -1)
 
+    @torch.no_grad()
     def predict_next_obs(self, task_ids: Any, obs: Any, act: Any) -> torch.Tensor:
         """Mean prediction of s' in raw units (the mean delta mapped back and added to s)."""
         mean, _ = self.predict(task_ids, obs, act)
         return self._tensor(obs) + mean * self.out_std + self.out_mean
 
+    @torch.no_grad()
     def log_prob(
         self, task_ids: Any, obs: Any, act: Any, next_obs: Any, per_dim: bool = False
     ) -> torch.Tensor:
@@ -268,8 +273,7 @@ class DynamicsEnsemble(nn.Module):
         """
         if obs is None:
             return math.exp(self.min_logstd)
-        with torch.no_grad():
-            _, std = self.predict(task_ids, obs, act)
+        _, std = self.predict(task_ids, obs, act)
         return float(std.min()) if std.numel() else math.exp(self.min_logstd)
 
     @torch.no_grad()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -22,6 +23,13 @@ from drat_cli.config import ConfigError, load_resolved, to_yaml
 from drat_cli.logging import LiveDisplay, ProgressCSV, TensorBoardLog
 
 LATEST = "latest.pt"
+FAULT_ENV = "DRAT_FAULT"  # test hook: "before-checkpoint:K" or "after-checkpoint:K" kills the process
+
+
+def inject_fault(point: str, iteration: int) -> None:
+    """Die like a killed process at `point` of iteration K when DRAT_FAULT asks (tests only)."""
+    if os.environ.get(FAULT_ENV) == f"{point}:{iteration}":
+        os._exit(137)
 
 
 class RunError(Exception):
@@ -53,6 +61,8 @@ def build(cfg: DictConfig) -> Components:
         target = registry.load("targets", cfg.target.name)(cfg.target)
         base = registry.load("bases", cfg.base.name)(cfg, family, backend, relabeler, target)
     except registry.PluginError as exc:
+        raise ConfigError(str(exc)) from None
+    except ValueError as exc:  # plugins reject bad config values with ValueError
         raise ConfigError(str(exc)) from None
     return Components(family, backend, relabeler, target, base)
 
@@ -156,9 +166,11 @@ def train(
                 "the run stopped before its first iteration finished, so start it again."
             )
         payload = checkpoint.load(latest)
-    else:
+    elif run_dir.exists() and any(run_dir.iterdir()):
+        prepare_new_run(run_dir, cfg)  # raises: never write into an existing run
+    comps = build(cfg)  # bad plugin config fails here, before anything is written
+    if payload is None:
         prepare_new_run(run_dir, cfg)
-    comps = build(cfg)
     progress = ProgressCSV(run_dir / "progress.csv")
     start = 0
     if payload is not None:
@@ -195,7 +207,9 @@ def train(
             row["time/iteration_s"] = time.perf_counter() - t0
             progress.append(row)
             tb.log(row, row["env_steps"])
+            inject_fault("before-checkpoint", it)
             checkpoint.save(ckpt_dir / LATEST, checkpoint_payload(cfg, comps, it, buffers=True))
+            inject_fault("after-checkpoint", it)
             every = int(cfg.run.checkpoint_every)
             if every > 0 and (it + 1) % every == 0:
                 checkpoint.save(

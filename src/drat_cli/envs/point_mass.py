@@ -7,7 +7,7 @@ set how it accelerates. It cannot roll (no hinge joints), so it slides like a pu
 
 Tuning (checked by a test): timestep 0.01 s (Euler, implicit damping) × frame_skip 5 =
 0.05 s per step, gear 10 N, nominal mass 1 kg, friction 0.1, damping 1 N·s/m. Under
-nominal physics a P-controller reaches a goal at distance 1 in about 19 of the 50 steps
+nominal physics a P-controller gets within 0.1 of a goal at distance 1 in 18 of the 50 steps
 (the requirement is 60 %, 30 steps); extreme tasks (heavy and high friction) are slow.
 
 Observation = state = [qpos (x, y, z), qvel (x, y, z)]; the reward reads (x, y) after the

@@ -71,6 +71,7 @@ class RecursiveTarget:
 
     Config: ClassVar[type]
     weight_kind: str = "drae"
+    needs_dynamics: bool = True  # instance value follows weight_kind
 
     def __init__(self, cfg: Any = None) -> None:
         self.cfg = cfg if cfg is not None else self.Config()
@@ -139,7 +140,7 @@ class RecursiveTarget:
 
     @torch.no_grad()
     def targets(self, windows: Any, gamma: float) -> tuple[torch.Tensor, dict[str, float]]:
-        """Critic targets `r(t) + γ w_d(t) V̂(s_{t+1})` `[B, H]` (0 on padded steps) + diagnostics."""
+        """Critic targets `r(t) + γ w_d(t) V̂(s_{t+1})` `[B, H]` (0 where padded), diagnostics."""
         p = PreparedWindows(windows, float(self.cfg.max_log_rho_pi))
         est = self._estimate(p, gamma)
         nxt = next_values(est, p.bootstrap, p.done)
@@ -154,7 +155,10 @@ class RecursiveTarget:
         w_mean, w_std = p.masked_stats(p.w_d)
         est_mean, est_std = p.masked_stats(est)
         y_mean, y_std = p.masked_stats(y)
-        at_low = p.w_d <= self.rho_l * (1.0 + 1e-6) if self.weight_kind == "drae" else p.w_d < 0
+        if self.weight_kind == "drae":
+            at_low = p.w_d <= self.rho_l * (1.0 + 1e-6)
+        else:
+            at_low = torch.zeros_like(p.valid)
         diag = {
             "rho_pi_mean": rho_mean,
             "rho_pi_std": rho_std,

@@ -1,0 +1,90 @@
+"""The `mujoco` backend: native MuJoCo bindings, one MjModel/MjData per slot.
+
+The nominal MJCF is compiled once and copied per slot, so each slot can carry its own
+task's physics. One `step` call advances every slot with `mj_step(nstep=frame_skip)` in a
+plain loop and copies qpos/qvel into a preallocated state array; rewards, terminations
+and observations are then computed once for the whole batch. (Threads and
+`mujoco.rollout` were not worth their overhead at PEARL's 10-slot batches on small
+models; see bench/bench_backends.py.)
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from drat_cli.backends.slots import SlotVecEnv, check_pairing
+from drat_cli.envs.rand_params import apply_params
+
+
+@dataclass
+class MujocoConfig:
+    pass
+
+
+class MujocoVecEnv(SlotVecEnv):
+    """Slots backed by native `mujoco.MjModel` / `mujoco.MjData` pairs."""
+
+    def _build(self) -> None:
+        import mujoco
+
+        self._mj_step = mujoco.mj_step
+        self._mj_forward = mujoco.mj_forward
+        self._mj_reset = mujoco.mj_resetData
+        base = mujoco.MjModel.from_xml_string(
+            self.family.model_xml(), self.family.model_assets()
+        )
+        self.models = [copy.deepcopy(base) for _ in range(self.n)]
+        self.datas = [mujoco.MjData(m) for m in self.models]
+        self._nq = int(base.nq)
+        self._nqv = int(base.nq + base.nv)
+
+    def _apply_task(self, slot: int, task_id: int) -> None:
+        apply_params(
+            self.models[slot], self.datas[slot], self.family.nominal,
+            self.family.task_params(task_id),
+        )
+
+    def _set_state(self, slot: int, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        m, d = self.models[slot], self.datas[slot]
+        self._mj_reset(m, d)
+        d.qpos[:] = qpos
+        d.qvel[:] = qvel
+        self._mj_forward(m, d)
+        self._read(slot)
+
+    def _read(self, slot: int) -> None:
+        d = self.datas[slot]
+        self.state[slot, : self._nq] = d.qpos
+        self.state[slot, self._nq : self._nqv] = d.qvel
+        if self.family.n_obs_extra:
+            self.family.obs_extra(self.models[slot], d, self.extra[slot])
+
+    def _advance(self, ctrl: np.ndarray) -> None:
+        step, nstep = self._mj_step, int(self.family.frame_skip)
+        nq, nqv, state = self._nq, self._nqv, self.state
+        for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
+            d.ctrl[:] = ctrl[i]
+            step(m, d, nstep)
+            state[i, :nq] = d.qpos
+            state[i, nq:nqv] = d.qvel
+        if self.family.n_obs_extra:
+            for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
+                self.family.obs_extra(m, d, self.extra[i])
+
+
+class MujocoBackend:
+    """Builds `MujocoVecEnv`s for families that list "mujoco" among their backends."""
+
+    Config = MujocoConfig
+    name = "mujoco"
+
+    def __init__(self, cfg: MujocoConfig | None = None) -> None:
+        self.cfg = cfg or MujocoConfig()
+
+    def make(self, family: Any, n_slots: int) -> MujocoVecEnv:
+        check_pairing(self.name, family)
+        return MujocoVecEnv(family, n_slots)

@@ -1,0 +1,248 @@
+"""Value-target plugins on hand-built TransferWindows, against plain-Python hand computations."""
+
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import asdict, replace
+from importlib import metadata
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from drat_cli.api import TransferWindows
+from drat_cli.dynamics import DynamicsEnsemble
+from drat_cli.targets.drae import DRAETarget, DRTarget
+from drat_cli.targets.estimators import drae_log_ratio, drae_weights
+from drat_cli.targets.importance import ISTarget
+from drat_cli.targets.td import TDTarget
+
+GAMMA = 0.9
+NAN, INF = math.nan, math.inf
+REGISTRY = Path(__file__).resolve().parents[1] / "registry" / "targets"
+
+# three windows of H = 4: full; terminal at t=1 then padding; truncated after t=2 (no done)
+VALID = [[1, 1, 1, 1], [1, 1, 0, 0], [1, 1, 1, 0]]
+DONE = [[0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 0]]
+REWARD = [[0.5, -1.0, 2.0, 0.3], [1.0, 0.2, NAN, NAN], [0.0, 1.5, -0.5, NAN]]
+V = [[1.0, 2.0, 0.5, -0.3], [0.7, 1.1, NAN, INF], [2.0, -1.0, 0.4, NAN]]
+Q = [[0.8, 2.5, 0.1, 0.2], [0.9, 0.3, INF, NAN], [1.5, -0.7, 0.9, NAN]]
+V_NEXT = [[1.9, 0.6, -0.2, 1.2], [1.0, 5.0, NAN, NAN], [-1.2, 0.5, 0.8, NAN]]
+V_TARGET_NEXT = [[1.8, 0.5, -0.1, 1.3], [1.2, 4.0, NAN, NAN], [-1.1, 0.4, 0.7, NAN]]
+LOG_PI = [[-1.0, -0.5, -2.0, -1.2], [-0.3, -0.9, NAN, NAN], [-1.5, 9.0, -0.4, NAN]]
+BEHAVIOUR = [[-1.2, -0.8, -1.0, -1.5], [-0.5, -0.4, NAN, -INF], [-1.0, -1.0, -0.6, NAN]]
+W_D = [[0.9, 1.2, 0.4, 1.0], [0.5, 0.8, NAN, NAN], [1.1, 0.3, 0.7, NAN]]
+
+
+def windows(dtype=torch.float64, **changes) -> TransferWindows:
+    f = {"dtype": dtype}
+    fields = dict(
+        reward=torch.tensor(REWARD, **f),
+        done=torch.tensor(DONE, dtype=torch.bool),
+        valid=torch.tensor(VALID, dtype=torch.bool),
+        v=torch.tensor(V, **f),
+        q=torch.tensor(Q, **f),
+        v_next=torch.tensor(V_NEXT, **f),
+        v_target_next=torch.tensor(V_TARGET_NEXT, **f),
+        log_pi=torch.tensor(LOG_PI, **f),
+        behaviour_logp=torch.tensor(BEHAVIOUR, **f),
+        w_d=torch.tensor(W_D, **f),
+        source_task=torch.tensor([1, 2, 0]),
+        target_task=torch.tensor([0, 0, 2]),
+    )
+    fields.update(changes)
+    return TransferWindows(**fields)
+
+
+def hand(kind: str, max_log_rho: float = 3.0, reward=REWARD, w_d=W_D):
+    """Plain-Python recursion per window: targets, estimates and the kept clip(ρ_var, 0, 1)."""
+    targets = [[0.0] * 4 for _ in range(3)]
+    kept = []
+    for b in range(3):
+        n = sum(VALID[b])
+        nxt_est = None
+        for t in reversed(range(n)):
+            rho = math.exp(min(LOG_PI[b][t] - BEHAVIOUR[b][t], max_log_rho))
+            if DONE[b][t]:
+                nxt = 0.0
+            elif t == n - 1:
+                nxt = V_TARGET_NEXT[b][t]
+            else:
+                nxt = nxt_est
+            r, w = reward[b][t], w_d[b][t]
+            if kind == "td":
+                targets[b][t] = r + GAMMA * (1 - DONE[b][t]) * V_TARGET_NEXT[b][t]
+                continue
+            targets[b][t] = r + GAMMA * w * nxt
+            if kind == "is":
+                nxt_est = rho * (r + GAMMA * w * nxt)
+            else:
+                nxt_est = V[b][t] + rho * (r + GAMMA * w * nxt - Q[b][t])
+            denom = GAMMA * rho * nxt
+            if abs(denom) >= 1e-8:
+                v_next = 0.0 if DONE[b][t] else V_NEXT[b][t]
+                kept.append(min(max((rho * GAMMA * v_next - V[b][t]) / denom, 0.0), 1.0))
+    return torch.tensor(targets, dtype=torch.float64), kept
+
+
+def test_td_target():
+    y, diag = TDTarget().targets(windows(), GAMMA)
+    ref, _ = hand("td")
+    torch.testing.assert_close(y, ref, rtol=0, atol=1e-12)
+    assert torch.isfinite(y).all() and y[1, 2] == 0 and y[1, 3] == 0
+    assert TDTarget.needs_dynamics is False and math.isfinite(diag["target_mean"])
+
+
+@pytest.mark.parametrize("cls,kind", [(DRTarget, "dr"), (DRAETarget, "dr"), (ISTarget, "is")])
+def test_recursive_targets_match_hand(cls, kind):
+    target = cls()
+    y, diag = target.targets(windows(), GAMMA)
+    ref, kept = hand(kind)
+    assert y.shape == (3, 4) and y.dtype == torch.float64
+    torch.testing.assert_close(y, ref, rtol=0, atol=1e-12)
+    assert torch.isfinite(y).all() and (y[~torch.tensor(VALID, dtype=torch.bool)] == 0).all()
+    assert all(math.isfinite(v) for v in diag.values()), diag
+    assert diag["rho_pi_frac_clipped"] == pytest.approx(1 / 9)  # 9 - (-1) > 3, clamped
+    assert diag["rho_var_frac_kept"] == pytest.approx(len(kept) / 9)
+    assert len(kept) == 8  # the terminal step has V_DR(s') = 0 and is left out
+
+
+def test_hand_computation_is_sensitive():
+    """The reference differs between estimators, clamp settings and weights (no tautology)."""
+    dr, _ = hand("dr")
+    assert (dr - hand("is")[0]).abs().max() > 0.1
+    assert (dr - hand("dr", max_log_rho=20.0)[0]).abs().max() > 0.1
+    y, _ = DRTarget(replace(DRTarget.Config(), max_log_rho_pi=20.0)).targets(windows(), GAMMA)
+    torch.testing.assert_close(y, hand("dr", max_log_rho=20.0)[0], rtol=0, atol=1e-10)
+    w2 = [[2.0 * w for w in row] for row in W_D]
+    y2, _ = DRTarget().targets(windows(w_d=torch.tensor(w2, dtype=torch.float64)), GAMMA)
+    torch.testing.assert_close(y2, hand("dr", w_d=w2)[0], rtol=0, atol=1e-12)
+    assert (y2 - dr).abs().max() > 0.1
+
+
+def test_float32_windows():
+    y, _ = DRAETarget().targets(windows(torch.float32), GAMMA)
+    assert y.dtype == torch.float32 and torch.isfinite(y).all()
+    torch.testing.assert_close(y.double(), hand("dr")[0], rtol=1e-5, atol=1e-5)
+
+
+def test_drae_rho_l_update_and_state_dict():
+    target = DRAETarget()
+    assert target.rho_l == 0.0
+    _, kept = hand("dr")
+    r2 = [
+        [x + 0.5 if isinstance(x, float) and math.isfinite(x) else x for x in row] for row in REWARD
+    ]
+    _, kept2 = hand("dr", reward=r2)
+    target.targets(windows(), GAMMA)
+    target.targets(windows(reward=torch.tensor(r2, dtype=torch.float64)), GAMMA)
+    out = target.end_iteration()
+    expected = (sum(kept) + sum(kept2)) / (len(kept) + len(kept2))
+    assert 0.0 < expected < 1.0
+    assert target.rho_l == pytest.approx(expected, abs=1e-12)
+    assert out["rho_l"] == pytest.approx(expected) and out["rho_var_count"] == 16
+    assert target.end_iteration()["rho_l"] == pytest.approx(expected)  # nothing seen: kept
+    _, diag = target.targets(windows(), GAMMA)
+    assert diag["rho_l"] == pytest.approx(expected)
+
+    buf = io.BytesIO()
+    torch.save(target.state_dict(), buf)
+    buf.seek(0)
+    other = DRAETarget()
+    other.load_state_dict(torch.load(buf, weights_only=True))
+    assert other.rho_l == target.rho_l and other.state_dict() == target.state_dict()
+
+
+def test_dr_and_is_do_not_move_rho_l_unless_drae_weights():
+    dr = DRTarget()
+    dr.targets(windows(), GAMMA)
+    out = dr.end_iteration()
+    assert dr.rho_l == 0.0 and out["rho_var_mean"] > 0.0  # reported, not applied
+    is_direct = ISTarget(replace(ISTarget.Config(), dynamics_weight="direct"))
+    is_direct.targets(windows(), GAMMA)
+    is_direct.end_iteration()
+    assert is_direct.rho_l == 0.0
+    is_drae = ISTarget()
+    is_drae.targets(windows(), GAMMA)
+    is_drae.end_iteration()
+    assert is_drae.rho_l > 0.0
+
+
+@pytest.fixture(scope="module")
+def dynamics():
+    torch.manual_seed(0)
+    ens = DynamicsEnsemble(3, 2, 1, hidden=(16,), generator=torch.Generator().manual_seed(0))
+    g = torch.Generator().manual_seed(1)
+    obs, act = torch.randn(3, 64, 2, generator=g), torch.randn(3, 64, 1, generator=g)
+    ens.fit(obs, act, obs + 0.1 * act, steps=30, batch_size=32, generator=g)
+    batch = (torch.randn(4, 5, 2, generator=g), torch.randn(4, 5, 1, generator=g))
+    return ens, batch
+
+
+def test_dynamics_weights(dynamics):
+    ens, (obs, act) = dynamics
+    nxt = obs + 0.1 * act + 0.05
+    src, tgt = torch.tensor([0, 1, 2, 0]), torch.tensor([1, 2, 0, 2])
+    lp_j = ens.log_prob(tgt, obs, act, nxt)
+    lp_i = ens.log_prob(src, obs, act, nxt)
+
+    w_dr = DRTarget().dynamics_weights(src, tgt, obs, act, nxt, ens)
+    assert w_dr.shape == (4, 5)
+    torch.testing.assert_close(w_dr, torch.exp((lp_j - lp_i).clamp(-10, 10)))
+    cfg_pd = replace(DRTarget.Config(), log_ratio="per_dim")
+    w_pd = DRTarget(cfg_pd).dynamics_weights(src, tgt, obs, act, nxt, ens)
+    torch.testing.assert_close(w_pd, torch.exp((lp_j - lp_i) / 2))
+
+    drae = DRAETarget()
+    drae.load_state_dict({"rho_l": 0.05})
+    w = drae.dynamics_weights(src, tgt, obs, act, nxt, ens)
+    sigma = ens.min_std(tgt, obs, act)
+    torch.testing.assert_close(w, drae_weights(lp_j, sigma, 2, rho_l=0.05))
+    assert (w >= 0.05).all() and (w <= 1.0).all()
+    # σ = the smallest predicted std makes the raw ratio ≤ 1, so rho_max never bites
+    assert (drae_log_ratio(lp_j, sigma, 2) <= 1e-6).all()
+    w_sig = DRAETarget(replace(DRAETarget.Config(), sigma=0.01)).dynamics_weights(
+        src, tgt, obs, act, nxt, ens
+    )
+    torch.testing.assert_close(w_sig, drae_weights(lp_j, 0.01, 2, rho_l=0.0))
+
+    # IST keeps DRaT's weights by default; `direct` and `none` are the alternatives
+    torch.testing.assert_close(
+        ISTarget().dynamics_weights(src, tgt, obs, act, nxt, ens),
+        DRAETarget().dynamics_weights(src, tgt, obs, act, nxt, ens),
+    )
+    is_direct = ISTarget(replace(ISTarget.Config(), dynamics_weight="direct"))
+    torch.testing.assert_close(is_direct.dynamics_weights(src, tgt, obs, act, nxt, ens), w_dr)
+    is_none = ISTarget(replace(ISTarget.Config(), dynamics_weight="none"))
+    assert is_none.needs_dynamics is False and ISTarget().needs_dynamics is True
+    assert (is_none.dynamics_weights(src, tgt, obs, act, nxt, None) == 1).all()
+    assert (TDTarget().dynamics_weights(src, tgt, obs, act, nxt, None) == 1).all()
+    with pytest.raises(ValueError):
+        DRAETarget().dynamics_weights(src, tgt, obs, act, nxt, None)
+
+
+def test_extreme_dynamics_weights_are_finite(dynamics):
+    ens, (obs, act) = dynamics
+    far = obs + 1e4  # log-densities of order −1e9
+    src, tgt = torch.tensor([0, 1, 2, 0]), torch.tensor([1, 2, 0, 2])
+    for target in (DRTarget(), DRAETarget()):
+        w = target.dynamics_weights(src, tgt, obs, act, far, ens)
+        assert torch.isfinite(w).all()
+
+
+def test_configs_entry_points_and_registry_yaml():
+    for cls, name in ((TDTarget, "td"), (ISTarget, "is"), (DRTarget, "dr"), (DRAETarget, "drae")):
+        cfg = cls.Config()
+        assert cfg.name == name and cfg.horizon == 20 and cls(cfg).name == name
+        data = yaml.safe_load((REGISTRY / f"{name}.yaml").read_text())
+        assert list(data) == ["target"]
+        assert data["target"] == asdict(cfg)  # the YAML repeats the defaults, key for key
+    found = {ep.name: ep.load() for ep in metadata.entry_points(group="drat.targets")}
+    assert found["td"] is TDTarget and found["is"] is ISTarget
+    assert found["dr"] is DRTarget and found["drae"] is DRAETarget
+    drae_cfg = DRAETarget.Config()
+    assert drae_cfg.sigma is None and drae_cfg.rho_max == 1.0 and drae_cfg.log_ratio == "joint"
+    with pytest.raises(ValueError):
+        DRAETarget(replace(drae_cfg, log_ratio="bogus"))
