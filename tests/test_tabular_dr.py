@@ -154,3 +154,39 @@ def test_biased(setup, case):
     assert abs(mean - expected) < 4 * se, (case, mean, expected, se)  # sampler and DP agree
     assert abs(mean - truth) > 6 * se, (case, mean, truth, se)
     assert abs(expected - truth) > 6 * se
+
+
+def test_theory_check_moments_match_enumeration():
+    """bench/theory_check.py's exact first/second-moment recursion equals brute-force
+    enumeration of every trajectory of a 3-step window (DR and IS, arbitrary weights)."""
+    import importlib.util
+    import itertools
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "theory_check.py"
+    spec = importlib.util.spec_from_file_location("theory_check", path)
+    tc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tc)
+    rng = np.random.default_rng(1)
+    m = tc.draw_pair(rng, "sparse")
+    q_hat, v_hat = tc.critic(m, 0.3, rng)
+    w = rng.uniform(0.0, 2.0, size=(tc.S, tc.A, tc.S))
+    h, s0 = 3, 2
+    for qh, vh in ((q_hat, v_hat), (0 * q_hat, 0 * v_hat)):
+        mean, sq = tc.moments(m, w, qh, vh, h, v_hat)
+        e1 = e2 = 0.0
+        for acts in itertools.product(range(tc.A), repeat=h):
+            for states in itertools.product(range(tc.S), repeat=h):
+                p, s, path_ = 1.0, s0, []
+                for a, s2 in zip(acts, states, strict=True):
+                    p *= m["mu"][s, a] * m["p_i"][s, a, s2]
+                    path_.append((s, a, s2))
+                    s = s2
+                x = v_hat[s]
+                for s, a, s2 in reversed(path_):
+                    x = vh[s] + m["rho"][s, a] * (
+                        m["r_j"][s, a] + tc.GAMMA * w[s, a, s2] * x - qh[s, a]
+                    )
+                e1, e2 = e1 + p * x, e2 + p * x * x
+        assert mean[s0] == pytest.approx(e1, rel=1e-10)
+        assert sq[s0] == pytest.approx(e2, rel=1e-10)

@@ -1,11 +1,11 @@
-# oyster's point-robot.json
-env:
+env:            # keys of the family's Config
   name: point-robot
+  backend: ""
   n_train_tasks: 80
   n_test_tasks: 20
   task_seed: 1337
-bases:
-  pearl:
+bases:          # per-base refinements for this family, applied right after the base's own YAML
+  pearl:        # oyster configs/point-robot.json (max_path_length 20)
     num_initial_steps: 200
     num_steps_prior: 200
     num_extra_rl_steps_posterior: 200

@@ -93,6 +93,10 @@ class TaskFamily(Protocol):
         """Human-readable facts for `drat envs show`: sizes, horizon, varying parameters, reward."""
         ...
 
+    # Goal families (goal_dim > 0) also provide, for hindsight relabelling (HTR):
+    #   reward_for_goals(goals[..., G], state, action, next_state, dense=False) -> reward
+    #   goal_from_state(state[..., state_dim]) -> goals[..., G]   (the goal a state achieves)
+
 
 @runtime_checkable
 class VecEnv(Protocol):
@@ -147,18 +151,77 @@ class TransferBatch:
     behaviour_logp: np.ndarray
     valid: np.ndarray
     source_task: np.ndarray
-    target_task: np.ndarray
+    target_task: np.ndarray  # -1 for a hindsight episode (its own task, see `goal`)
+    goal: np.ndarray | None = None  # [M, goal_dim] hindsight goals (HTR), else None
 
     def __len__(self) -> int:
         return int(self.obs.shape[0])
 
 
+class CriticView(Protocol):
+    """What a base lends a relabeler that scores trajectories with its critic (HFR, AIR-adv).
+
+    Arrays are numpy; the base runs its networks without gradient.
+    """
+
+    def utility(
+        self,
+        obs: np.ndarray,  # [K, L, obs_dim] context transitions of K candidates
+        action: np.ndarray,  # [K, L, action_dim]
+        reward: np.ndarray,  # [K, L] rewards under the candidate task
+        next_obs: np.ndarray,  # [K, L, obs_dim]
+        mask: np.ndarray,  # [K, L] bool, valid context entries
+        start_obs: np.ndarray,  # [K, S, obs_dim]
+    ) -> np.ndarray:
+        """[K]: mean over S start states of min(Q1, Q2)(s0, a ~ π(·|s0, z), z), z ~ q(z | context)."""
+        ...
+
+    def start_obs(self, task_ids: np.ndarray, n: int) -> np.ndarray:
+        """[K, n, obs_dim] start observations drawn from each task's replay buffer."""
+        ...
+
+    def own_context(self, task_ids: np.ndarray, n: int) -> dict[str, np.ndarray]:
+        """n transitions per task from its encoder buffer: obs, action, reward, next_obs [K, n, ...]."""
+        ...
+
+
 @runtime_checkable
 class Relabeler(Protocol):
-    """Chooses, for each target task, the informative set of trajectories from other tasks."""
+    """Chooses, for each target task, the informative set of trajectories from other tasks.
+
+    `mode` says how a base uses what `select` returns:
+    - "none": no transfer (plain PEARL);
+    - "transfer": D_j for every train task j, one TransferBatch whose `target_task` names j;
+      the base mixes windows of it into task j's critic batch with the value target's values;
+    - "hindsight" (HTR): a pool of relabelled episodes with `target_task = -1`, each one a
+      task of its own; the base turns a meta-batch slot into such an episode with
+      probability `cfg.relabel_prob` (context and RL batch both from the episode).
+
+    The relabeler keeps its own cache of recent trajectories from `observe`, which is part
+    of its `state_dict` so that a resumed run selects exactly as an uninterrupted one.
+    """
 
     Config: ClassVar[type]
     name: str
+    mode: str
+
+    def observe(self, task: int, path: dict[str, np.ndarray]) -> None:
+        """Every trajectory collected on a train task, as arrays `[L, ...]` (buffer fields)."""
+        ...
+
+    def select(
+        self,
+        family: TaskFamily,
+        train_ids: np.ndarray,
+        rng: np.random.Generator,
+        critic: CriticView | None,
+    ) -> TransferBatch | None:
+        """Once per iteration, after collection: the trajectories to transfer (None: nothing)."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
 
 @runtime_checkable

@@ -51,6 +51,9 @@ def friendly_errors(fn):
 @click.version_option(__version__, prog_name="drat")
 def main() -> None:
     """drat: sample-transfer meta-RL (DRaT and the baselines it is compared with)."""
+    from drat_cli.perf import tune_allocator
+
+    tune_allocator()
 
 
 # -- train ---------------------------------------------------------------------------

@@ -34,9 +34,7 @@ class MujocoVecEnv(SlotVecEnv):
         self._mj_step = mujoco.mj_step
         self._mj_forward = mujoco.mj_forward
         self._mj_reset = mujoco.mj_resetData
-        base = mujoco.MjModel.from_xml_string(
-            self.family.model_xml(), self.family.model_assets()
-        )
+        base = mujoco.MjModel.from_xml_string(self.family.model_xml(), self.family.model_assets())
         self.models = [copy.deepcopy(base) for _ in range(self.n)]
         self.datas = [mujoco.MjData(m) for m in self.models]
         self._nq = int(base.nq)
@@ -44,7 +42,9 @@ class MujocoVecEnv(SlotVecEnv):
 
     def _apply_task(self, slot: int, task_id: int) -> None:
         apply_params(
-            self.models[slot], self.datas[slot], self.family.nominal,
+            self.models[slot],
+            self.datas[slot],
+            self.family.nominal,
             self.family.task_params(task_id),
         )
 

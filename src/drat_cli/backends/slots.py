@@ -33,7 +33,9 @@ class SlotVecEnv:
     """`n` slots, each with its own simulator, stepped together by one `step` call.
 
     Slots start on task 0. `set_tasks` applies the new tasks' physics at once (only to
-    slots whose task changed) and takes full effect from the next `reset` of those slots.
+    slots whose task changed); `mj_setConst` disturbs the simulator state, so those slots
+    must be reset before the next `step`, which refuses otherwise (as before the first
+    reset) rather than step from a stale state.
     """
 
     def __init__(self, family: Any, n_slots: int) -> None:
@@ -44,6 +46,7 @@ class SlotVecEnv:
         self.state = np.zeros((self.n, family.state_dim))
         self.extra = np.zeros((self.n, family.n_obs_extra))
         self.task_ids = np.full(self.n, -1, dtype=np.int64)
+        self._needs_reset = np.ones(self.n, dtype=bool)
         self._build()
         self.set_tasks(np.zeros(self.n, dtype=np.int64))
 
@@ -75,8 +78,10 @@ class SlotVecEnv:
         n_tasks = len(self.family.tasks)
         if task_ids.min() < 0 or task_ids.max() >= n_tasks:
             raise ValueError(f"task ids must lie in [0, {n_tasks}), got {task_ids.tolist()}")
-        for slot in np.flatnonzero(task_ids != self.task_ids):
+        changed = np.flatnonzero(task_ids != self.task_ids)
+        for slot in changed:
             self._apply_task(int(slot), int(task_ids[slot]))
+        self._needs_reset[changed] = True
         self.task_ids = task_ids.copy()
 
     def reset(
@@ -85,6 +90,7 @@ class SlotVecEnv:
         slots = np.arange(self.n) if slots is None else np.asarray(slots, dtype=np.int64)
         if len(slots):
             self._reset_slots(rng, slots)
+            self._needs_reset[slots] = False
         return self.family.observe(self.state, self.extra), self.state.copy()
 
     def step(self, actions: np.ndarray) -> StepOut:
@@ -93,6 +99,11 @@ class SlotVecEnv:
             raise ValueError(
                 f"step needs actions of shape {(self.n, self.family.action_dim)}, "
                 f"got {actions.shape}"
+            )
+        if self._needs_reset.any():
+            raise RuntimeError(
+                f"slots {np.flatnonzero(self._needs_reset).tolist()} have a new task (or were "
+                "never reset); reset them before stepping."
             )
         state = self.state.copy()
         self._advance(self.family.action_to_ctrl(actions))

@@ -59,9 +59,10 @@ class DmcSuiteFamily(MujocoTaskFamily):
     domain: ClassVar[str] = ""
     n_features: ClassVar[int] = 0
 
-    def __init__(self, cfg: Any = None) -> None:
-        self._suite = import_suite_domain(self.domain)
-        super().__init__(cfg)
+    @property
+    def _suite(self) -> ModuleType:
+        # looked up on use (imports are cached) so the family stays picklable
+        return import_suite_domain(self.domain)
 
     def _state_size(self) -> int:
         return self.nq + self.nv + self.n_features
@@ -112,7 +113,7 @@ class DmcSuiteFamily(MujocoTaskFamily):
         info = super().describe()
         info.update(
             {
-                "state": f"[qpos ({self.nq}), qvel ({self.nv}), {self.feature_note}]",
+                "state": f"qpos ({self.nq}), qvel ({self.nv}), then {self.feature_note}",
                 "termination": "never (time limit only)",
                 "model": f"dm_control suite {self.domain}.xml",
             }

@@ -79,7 +79,6 @@ def make_gymnasium_env(
     ids = fam.split_ids(split)
     if not 0 <= int(task) < len(ids):
         raise ValueError(
-            f"env {fam.name}: task {task} is out of range for the {split} split "
-            f"({len(ids)} tasks)."
+            f"env {fam.name}: task {task} is out of range for the {split} split ({len(ids)} tasks)."
         )
     return FamilyTaskEnv(fam, int(ids[int(task)]), backend or fam.backends[0])

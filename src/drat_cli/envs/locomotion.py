@@ -186,9 +186,7 @@ class AntGoalParamsSparse(_GoalParams):
     def model_xml(self) -> str:
         return gymnasium_asset("ant.xml")
 
-    def initial_qpos_qvel(
-        self, rng: np.random.Generator, n: int
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def initial_qpos_qvel(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Gymnasium v5 ant: U(±0.1) on qpos, N(0, 0.1²) on qvel."""
         s = self.reset_noise_scale
         qpos = self.init_qpos + rng.uniform(-s, s, size=(n, self.nq))
@@ -207,7 +205,7 @@ class AntGoalParamsSparse(_GoalParams):
         r, g = self.cfg.goal_radius, self.cfg.goal_distance
         info.update(
             {
-                "obs": "[xy, qpos[2:], qvel] = [qpos, qvel]",
+                "obs": "xy, qpos[2:], qvel (= qpos, qvel)",
                 "goals": f"on the upper half circle of radius {g:g} (evenly spaced, shuffled)",
                 "reward": f"(1 - d/{r:g} if d <= {r:g} else 0) + 0.05 - 0.005·||a||^2, "
                 "d = ||xy' - g||_2; dense: -||xy' - g||_1 + 0.05 - 0.005·||a||^2",
@@ -272,7 +270,7 @@ class HumanoidGoalParamsSparse(_GoalParams):
         r, g = self.cfg.goal_radius, self.cfg.goal_distance
         info.update(
             {
-                "obs": "[torso xy, Gymnasium v5 humanoid obs (348)]",
+                "obs": "torso xy (2), then Gymnasium v5 humanoid obs (348)",
                 "goals": f"on the upper half circle of radius {g:g} (evenly spaced, shuffled)",
                 "reward": f"(1 - d/{r:g} if d <= {r:g} else 0) + 5·healthy(s') - 0.1·||ctrl||^2, "
                 "d = ||torso xy' - g||_2; dense: -d + the same terms",

@@ -150,9 +150,7 @@ class MujocoTaskFamily(TaskFamilyBase):
         """Normalised actions (any leading shape) to controls inside the actuator ranges."""
         return self.ctrl_center + self.ctrl_half_range * np.clip(action, -1.0, 1.0)
 
-    def initial_qpos_qvel(
-        self, rng: np.random.Generator, n: int
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def initial_qpos_qvel(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Gymnasium v5's reset: nominal qpos0 and zero velocity plus U(±scale) noise."""
         s = self.reset_noise_scale
         qpos = self.init_qpos + rng.uniform(-s, s, size=(n, self.nq))
@@ -183,7 +181,7 @@ class MujocoTaskFamily(TaskFamilyBase):
         info.update(
             {
                 "state_dim": self.state_dim,
-                "state": f"[qpos ({self.nq}), qvel ({self.nv})]",
+                "state": f"qpos ({self.nq}), qvel ({self.nv})",
                 "timestep": f"{self.timestep:g} s x frame_skip {self.frame_skip} "
                 f"= {self.dt:g} s per step",
                 "varying parameters": describe_params(float(self.cfg.log_scale_limit)),

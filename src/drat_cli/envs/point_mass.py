@@ -90,9 +90,7 @@ class PointRobotParams(MujocoTaskFamily):
     def sample_goals(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(-1.0, 1.0, size=(n, 2))
 
-    def initial_qpos_qvel(
-        self, rng: np.random.Generator, n: int
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def initial_qpos_qvel(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Origin plus U(±0.01) on x and y position and velocity; z starts at rest."""
         s = self.reset_noise_scale
         qpos = np.tile(self.init_qpos, (n, 1))
@@ -108,7 +106,7 @@ class PointRobotParams(MujocoTaskFamily):
         info = super().describe()
         info.update(
             {
-                "obs": "[qpos (x, y, z), qvel (x, y, z)]",
+                "obs": "qpos (x, y, z), qvel (x, y, z)",
                 "goals": "uniform in [-1, 1]^2; start at the origin + U(±0.01) noise",
                 "reward": "-||xy' - g||",
                 "termination": "never",

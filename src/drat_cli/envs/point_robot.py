@@ -60,7 +60,13 @@ class PointRobot(TaskFamilyBase):
 
     # -- rewards ----------------------------------------------------------------------
     def reward(self, task_ids, state, action, next_state, dense: bool = False) -> np.ndarray:
-        return -goal_distance(self.goal_of(task_ids), next_state)
+        return self.reward_for_goals(self.goal_of(task_ids), state, action, next_state, dense)
+
+    def reward_for_goals(self, goals, state, action, next_state, dense: bool = False):
+        return -goal_distance(goals, next_state)
+
+    def goal_from_state(self, state: np.ndarray) -> np.ndarray:
+        return np.asarray(state)[..., :2].copy()
 
     def describe(self) -> dict:
         info = super().describe()
@@ -89,8 +95,8 @@ class SparsePointRobot(PointRobot):
     def initial_state(self, task_ids: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return np.zeros((len(task_ids), 2))
 
-    def reward(self, task_ids, state, action, next_state, dense: bool = False) -> np.ndarray:
-        d = goal_distance(self.goal_of(task_ids), next_state)
+    def reward_for_goals(self, goals, state, action, next_state, dense: bool = False):
+        d = goal_distance(goals, next_state)
         if dense:
             return -d
         radius = float(self.cfg.goal_radius)

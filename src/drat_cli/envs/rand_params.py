@@ -66,10 +66,11 @@ def apply_params(
     mujoco.mj_setConst(model, data)
 
 
-def describe_params(log_scale_limit: float) -> dict[str, str]:
-    """One line per varying field: its rule and multiplier range."""
+def describe_params(log_scale_limit: float) -> str:
+    """The varying fields with their rule and multiplier range, on one line."""
     lim = float(log_scale_limit)
-    out = {}
-    for name, (lo, hi) in multiplier_ranges(lim).items():
-        out[name] = f"x {PARAM_BASES[name]}^U(-{lim:g}, {lim:g}) in [{lo:.3f}, {hi:.3f}], per element"
-    return out
+    parts = [
+        f"{name} x {PARAM_BASES[name]}^U(-{lim:g}, {lim:g}) in [{lo:.3f}, {hi:.3f}]"
+        for name, (lo, hi) in multiplier_ranges(lim).items()
+    ]
+    return "; ".join(parts) + " (every element independently, on the nominal values)"

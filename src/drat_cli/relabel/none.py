@@ -11,14 +11,20 @@ class NoRelabelConfig:
 
 
 class NoRelabel:
-    """Selects nothing; a base skips transfer entirely when `transfers` is False."""
+    """Selects nothing: a base with this relabeler is the plain base."""
 
     Config = NoRelabelConfig
     name = "none"
-    transfers = False
+    mode = "none"
 
     def __init__(self, cfg: NoRelabelConfig | None = None) -> None:
         self.cfg = cfg or NoRelabelConfig()
+
+    def observe(self, task: int, path: dict) -> None:
+        pass
+
+    def select(self, family, train_ids, rng, critic) -> None:
+        return None
 
     def state_dict(self) -> dict:
         return {}

@@ -145,7 +145,7 @@ class RecursiveTarget:
         est = self._estimate(p, gamma)
         nxt = next_values(est, p.bootstrap, p.done)
         y = torch.where(p.valid, p.reward + gamma * p.w_d * nxt, 0.0)
-        rv, keep = rho_var(p.rho_pi, p.v_raw, p.v_next, nxt, gamma, RHO_VAR_EPS)
+        rv, keep = rho_var(p.rho_pi, p.v, p.v_next, nxt, gamma, RHO_VAR_EPS)
         keep = keep & p.valid
         n_keep = int(keep.sum())
         rv_sum = float(rv.clamp(0.0, 1.0)[keep].sum())
@@ -171,7 +171,7 @@ class RecursiveTarget:
             "rho_var_frac_kept": p.frac(keep),
             "v_est_mean": est_mean,
             "v_est_std": est_std,
-            "v_mean": p.masked_stats(p.v_raw)[0],
+            "v_mean": p.masked_stats(p.v)[0],
             "target_mean": y_mean,
             "target_std": y_std,
             **self._weight_diag,

@@ -188,11 +188,12 @@ def rho_l_update(rho_var_values: torch.Tensor, mask: torch.Tensor) -> float:
 class PreparedWindows:
     """TransferWindows tensors with padded steps neutralised, ready for the recursions.
 
-    Padded (invalid) steps get ρπ = 0 and V = `carry` (V̄ of the state after the last valid
-    step, 0 if that step is terminal), every other field 0. A recursion then passes the carry
-    through the padding unchanged, so the last valid step bootstraps from V̄(s_{t+1}) exactly
-    as a full window does from `bootstrap = V̄(s_{t+H})`. Valid steps are assumed to form a
-    prefix of each window (windows lie inside one trajectory, padded after its end).
+    Padded (invalid) steps get ρπ = 1, w_d = 0, V = Q = 0 and reward = `carry` (V̄ of the
+    state after the last valid step, 0 if that step is terminal). Both recursions then give
+    exactly `carry` on padding, so the last valid step bootstraps from V̄(s_{t+1}) just as a
+    full window does from `bootstrap = V̄(s_{t+H})`; garbage (NaN, inf) in padded entries
+    never enters. Valid steps are assumed to form a prefix of each window (windows lie inside
+    one trajectory, padded after its end). Critic targets on padding must be masked (set 0).
     """
 
     def __init__(self, windows: Any, max_log_rho_pi: float) -> None:
@@ -215,13 +216,12 @@ class PreparedWindows:
         )
         rho_pi, clipped = policy_ratio(f(windows.log_pi), f(windows.behaviour_logp), max_log_rho_pi)
         self.valid, self.done = valid, done
-        self.reward = torch.where(valid, f(windows.reward), zero)
+        self.reward = torch.where(valid, f(windows.reward), carry[:, None].expand_as(zero))
         self.q = torch.where(valid, f(windows.q), zero)
-        self.v_raw = torch.where(valid, f(windows.v), zero)
-        self.v = torch.where(valid, self.v_raw, carry[:, None].expand_as(zero))
+        self.v = torch.where(valid, f(windows.v), zero)
         self.v_next = torch.where(valid & ~done, f(windows.v_next), zero)
         self.v_target_next = vtn
-        self.rho_pi = torch.where(valid, rho_pi, zero)
+        self.rho_pi = torch.where(valid, rho_pi, torch.ones_like(zero))
         self.rho_pi_clipped = clipped & valid
         self.w_d = torch.where(valid, f(windows.w_d), zero)
         self.bootstrap = carry

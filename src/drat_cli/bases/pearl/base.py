@@ -15,8 +15,15 @@ import numpy as np
 import torch
 
 from drat_cli.bases.pearl.agent import PearlAgent
-from drat_cli.bases.pearl.learner import PearlLearner
+from drat_cli.bases.pearl.critic_view import PearlCriticView
+from drat_cli.bases.pearl.learner import PearlLearner, TransferRows
 from drat_cli.bases.pearl.rollout import ONLINE, POSTERIOR, PRIOR, Phase, run_phases
+from drat_cli.bases.pearl.transfer import (
+    TransferSet,
+    evaluate_windows,
+    hindsight_tensors,
+    sample_windows,
+)
 from drat_cli.buffers import TaskBuffers, transition_fields
 
 
@@ -58,6 +65,11 @@ class PearlConfig:
     critic_reward: str = "family"
     # transferred transitions mixed into each task's critic batch (SPEC §3)
     transfer_batch_size: int = 64
+    # per-task dynamics ensemble p_ψ (used by the dr and drae value targets)
+    dynamics_hidden: list[int] = field(default_factory=lambda: [200, 200])
+    dynamics_train_steps: int = 100  # Adam steps per iteration on each task's own buffer
+    dynamics_batch_size: int = 256
+    dynamics_shared: bool = False  # one network conditioned on the task (paper Sec. 6)
 
 
 CRITIC_REWARDS = ("family", "dense")
@@ -116,6 +128,26 @@ class Pearl:
         self.env = backend.make(family, self.n_slots)
         self.total_env_steps = 0
         self.critic_key = "dense_reward" if c.critic_reward == "dense" else "reward"
+        self.mode = getattr(relabeler, "mode", "none")
+        self.needs_critic = bool(getattr(target, "needs_critic", target.name != "td"))
+        horizon = int(getattr(target.cfg, "horizon", 1)) if self.needs_critic else 1
+        self.horizon = max(1, min(horizon, family.max_path_length))
+        self.dynamics = None
+        if self.mode == "transfer" and getattr(target, "needs_dynamics", False):
+            from drat_cli.dynamics import DynamicsEnsemble
+
+            self.dynamics = DynamicsEnsemble(
+                n_tasks=len(family.train_ids),
+                obs_dim=family.obs_dim,
+                action_dim=family.action_dim,
+                hidden=tuple(int(h) for h in c.dynamics_hidden),
+                shared=bool(c.dynamics_shared),
+                generator=self.gen,
+            )
+        self.transfer_set: TransferSet | None = None
+        self.hindsight: dict[str, torch.Tensor] | None = None
+        self._diag_sums: dict[str, float] = {}
+        self._diag_count = 0
 
     # -- data ---------------------------------------------------------------------------
     def collect(self, task_ids: np.ndarray, phases: list[Phase]) -> int:
@@ -129,6 +161,8 @@ class Pearl:
             self.replay.add_path(task, path)
             if phase.to_encoder:
                 self.encoder_buffer.add_path(task, path)
+            if self.mode != "none":
+                self.relabeler.observe(task, path)
 
         for start in range(0, len(task_ids), self.n_slots):
             chunk = np.asarray(task_ids[start : start + self.n_slots])
@@ -183,14 +217,118 @@ class Pearl:
             self.encoder_buffer.clear(int(t))
         steps = self.collect(tasks, self.collection_phases())
         self.total_env_steps += steps
+        out: dict[str, float] = {"collect/steps": float(steps)}
+        out.update(self.prepare_transfer())
         sums: dict[str, torch.Tensor] = {}
         n_steps = int(c.num_train_steps_per_itr)
         for _ in range(n_steps):
             metrics = self.gradient_step()
             for key, value in metrics.items():
                 sums[key] = sums.get(key, 0.0) + value
-        out = {key: float(v) / max(n_steps, 1) for key, v in sums.items()}
-        out["collect/steps"] = float(steps)
+        out.update({key: float(v) / max(n_steps, 1) for key, v in sums.items()})
+        if self._diag_count:
+            out.update({k: v / self._diag_count for k, v in self._diag_sums.items()})
+        self._diag_sums, self._diag_count = {}, 0
+        if self.transfer_set is not None:
+            out.update(self.value_error_diagnostics())
+        out.update({f"target/{k}": float(v) for k, v in self.target.end_iteration().items()})
+        return out
+
+    # -- sample transfer --------------------------------------------------------------
+    def prepare_transfer(self) -> dict[str, float]:
+        """Algorithm 1 lines 7–8 and the dynamics model: D_j for every train task, once."""
+        self.transfer_set = None
+        self.hindsight = None
+        if self.mode == "none":
+            return {}
+        out: dict[str, float] = {}
+        if self.dynamics is not None:
+            out.update(self.fit_dynamics())
+        critic = PearlCriticView(self)
+        batch = self.relabeler.select(self.family, self.family.train_ids, self.rng, critic)
+        if batch is None or len(batch) == 0:
+            out["transfer/trajectories"] = 0.0
+            return out
+        out["transfer/trajectories"] = float(len(batch))
+        if self.mode == "hindsight":
+            self.hindsight = hindsight_tensors(batch)
+            return out
+        w_d = self.target.dynamics_weights(
+            torch.as_tensor(batch.source_task), torch.as_tensor(batch.target_task),
+            torch.as_tensor(batch.obs, dtype=torch.float32),
+            torch.as_tensor(batch.action, dtype=torch.float32),
+            torch.as_tensor(batch.next_obs, dtype=torch.float32),
+            self.dynamics,
+        )
+        self.transfer_set = TransferSet.from_batch(batch, len(self.family.tasks), w_d)
+        return out
+
+    def fit_dynamics(self) -> dict[str, float]:
+        """Train p_ψ^k on task k's own replay data for every train task (one batched model)."""
+        c = self.c
+        ids = self.family.train_ids
+        views = [self.replay.task_view(int(k)) for k in ids]
+        return self.dynamics.fit(
+            [v["obs"] for v in views], [v["action"] for v in views],
+            [v["next_obs"] for v in views],
+            steps=int(c.dynamics_train_steps), batch_size=int(c.dynamics_batch_size),
+            generator=self.gen,
+        )
+
+    def transfer_rows(self, indices: np.ndarray):
+        """A callback for the learner: transferred critic rows for the meta-batch slots."""
+        ts = self.transfer_set
+        if ts is None or len(ts) == 0:
+            return None
+        per_slot = max(1, int(self.c.transfer_batch_size) // self.horizon)
+        win, slots, rows = sample_windows(ts, indices, per_slot, self.horizon, self.rng)
+        if len(slots) == 0:
+            return None
+        key = self.critic_key
+
+        def rows_for(z: torch.Tensor) -> TransferRows:
+            w = evaluate_windows(self.agent, win, z[slots], key, float(self.c.reward_scale),
+                                 self.needs_critic, ts.source_task[rows], ts.target_task[rows])
+            target, diag = self.target.targets(w, float(self.c.discount))
+            for k, v in diag.items():
+                self._diag_sums[f"target/{k}"] = self._diag_sums.get(f"target/{k}", 0.0) + v
+            self._diag_count += 1
+            valid = w.valid
+            n_rows = valid.shape
+            return TransferRows(
+                obs=win["obs"][valid],
+                action=win["action"][valid],
+                slot=slots[:, None].expand(n_rows)[valid],
+                target=target[valid],
+            )
+
+        return rows_for
+
+    def value_error_diagnostics(self, n: int = 64) -> dict[str, float]:
+        """|mean V̂ − mean Monte-Carlo return| at trajectory starts of transferred data.
+
+        The paper's Figs. 4–5: for V_DR (the target's recursion over whole trajectories)
+        and for the plain critic V, both under the target task's latent and reward.
+        """
+        ts = self.transfer_set
+        m = min(n, len(ts))
+        rows = torch.from_numpy(self.rng.choice(len(ts), size=m, replace=False))
+        T = ts.data["valid"].shape[1]
+        win = {name: t[rows] for name, t in ts.data.items()}
+        win["w_d"] = ts.w_d[rows]
+        targets = ts.target_task[rows].numpy()
+        with torch.no_grad():
+            z = self.agent.sample_z(self.sample_context(targets), None, self.gen)
+            w = evaluate_windows(self.agent, win, z, self.critic_key, float(self.c.reward_scale),
+                                 True, ts.source_task[rows], ts.target_task[rows])
+        gamma = float(self.c.discount)
+        disc = gamma ** torch.arange(T, dtype=torch.float32)
+        mc = (w.reward * w.valid * disc).sum(-1)
+        out = {"diag/value_error_v": float((w.v[:, 0].mean() - mc.mean()).abs())}
+        values = getattr(self.target, "values", None)
+        if values is not None:
+            v_dr = values(w, gamma)[:, 0]
+            out["diag/value_error_dr"] = float((v_dr.mean() - mc.mean()).abs())
         return out
 
     def gradient_step(self) -> dict[str, torch.Tensor]:
@@ -203,6 +341,8 @@ class Pearl:
             self.gen,
             names=("obs", "action", self.critic_key, "next_obs", "terminal"),
         )
+        if self.hindsight is not None:
+            self.apply_hindsight_slots(context, batch)
         return self.learner.update(
             batch["obs"],
             batch["action"],
@@ -211,7 +351,34 @@ class Pearl:
             batch["terminal"],
             context,
             self.gen,
+            transfer=self.transfer_rows(indices),
         )
+
+    def apply_hindsight_slots(self, context: torch.Tensor, batch: dict[str, torch.Tensor]):
+        """HTR: with probability relabel_prob a slot becomes one relabelled episode, used for
+        both its context and its RL batch (in place)."""
+        prob = float(self.relabeler.cfg.relabel_prob)
+        n_slots = context.shape[0]
+        chosen = np.flatnonzero(self.rng.random(n_slots) < prob)
+        if len(chosen) == 0:
+            return
+        pool = self.hindsight
+        ep = torch.from_numpy(self.rng.integers(0, pool["length"].shape[0], size=len(chosen)))
+        lengths = pool["length"][ep].to(torch.float64)
+        for size, target in ((context.shape[1], "context"), (batch["obs"].shape[1], "batch")):
+            u = torch.rand((len(chosen), size), generator=self.gen, dtype=torch.float64)
+            t = (u * lengths[:, None]).long()
+            e = ep[:, None]
+            obs, act = pool["obs"][e, t], pool["action"][e, t]
+            rew, nxt = pool[self.critic_key if target == "batch" else "reward"][e, t], \
+                pool["next_obs"][e, t]
+            slots = torch.from_numpy(chosen)
+            if target == "context":
+                context[slots] = self.agent.context_rows(obs, act, rew, nxt)
+            else:
+                batch["obs"][slots], batch["action"][slots] = obs, act
+                batch[self.critic_key][slots], batch["next_obs"][slots] = rew, nxt
+                batch["terminal"][slots] = pool["terminal"][e, t]
 
     # -- evaluation -------------------------------------------------------------------
     def evaluate(self, split: str, episodes: int | None, rng: np.random.Generator) -> dict:
@@ -282,6 +449,9 @@ class Pearl:
                     "gen": self.gen.get_state(),
                 }
             )
+            if self.dynamics is not None:
+                state["dynamics"] = self.dynamics.state_dict()
+                state["dynamics_optim"] = self.dynamics.optimizer.state_dict()
         return state
 
     def load_state_dict(self, state: dict[str, Any], weights_only: bool = False) -> None:
@@ -294,3 +464,6 @@ class Pearl:
         self.encoder_buffer.load_state_dict(state["encoder_buffer"])
         self.rng.bit_generator.state = state["rng"]
         self.gen.set_state(state["gen"])
+        if self.dynamics is not None:
+            self.dynamics.load_state_dict(state["dynamics"])
+            self.dynamics.optimizer.load_state_dict(state["dynamics_optim"])

@@ -8,6 +8,7 @@ with critic targets a ValueTarget computed.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -78,9 +79,13 @@ class PearlLearner:
         terminal: torch.Tensor,
         context: torch.Tensor,
         generator: torch.Generator,
-        transfer: TransferRows | None = None,
+        transfer: Callable[[torch.Tensor], TransferRows | None] | None = None,
     ) -> dict[str, torch.Tensor]:
-        """obs etc. `[T, b, ...]` for T tasks; context `[T, L, ctx]`. Returns loss tensors."""
+        """obs etc. `[T, b, ...]` for T tasks; context `[T, L, ctx]`. Returns loss tensors.
+
+        `transfer(z)` is called with the sampled latents (detached, one per task slot) and
+        returns extra critic rows whose targets it computed under those latents.
+        """
         agent = self.agent
         n_tasks, b = obs.shape[:2]
         mean, var = agent.encoder.posterior(context)
@@ -100,10 +105,11 @@ class PearlLearner:
         with torch.no_grad():
             target_v = agent.target_vf(torch.cat([next_obs, task_z_d], dim=-1)).squeeze(-1)
             q_target = self.reward_scale * reward + (1.0 - terminal) * self.discount * target_v
-        if transfer is not None and len(transfer.slot):
-            z_t = z[transfer.slot]
-            q_in = torch.cat([q_in, torch.cat([transfer.obs, transfer.action, z_t], dim=-1)])
-            q_target = torch.cat([q_target, transfer.target.to(q_target.dtype)])
+        rows = transfer(z.detach()) if transfer is not None else None
+        if rows is not None and len(rows.slot):
+            z_t = z[rows.slot]
+            q_in = torch.cat([q_in, torch.cat([rows.obs, rows.action, z_t], dim=-1)])
+            q_target = torch.cat([q_target, rows.target.to(q_target.dtype)])
         q_pred = agent.qf(q_in)
         qf_loss = F.mse_loss(q_pred[0], q_target) + F.mse_loss(q_pred[1], q_target)
         kl = kl_to_standard_normal(mean, var)

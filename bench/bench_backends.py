@@ -1,0 +1,172 @@
+"""Throughput of the simulator backends' VecEnvs against a bare `mujoco.mj_step` loop.
+
+    .venv/bin/python bench/bench_backends.py [--quick] [--out bench/results/backends.json]
+
+For each family (hopper-params, point-robot-params), 10 slots run 10 different tasks with
+uniform random actions. Each round times one episode block (the family's horizon) per
+mode, in rotating order so slow drifts hit every mode alike:
+
+- `bare`: `d.ctrl[:] = ctrl; mj_step(m, d, frame_skip)` over the mujoco VecEnv's own
+  models and datas, nothing else;
+- `mujoco`, `dm-control`: `VecEnv.step(actions)` (state read-out, batched reward,
+  termination and observation included);
+- `+policy` variants: the same plus one batched forward of a PEARL-sized policy (MLP 300×3
+  on obs + a 5-d latent, tanh) per step, as PEARL's collection does. The policy output is
+  computed but the random actions are stepped, so every mode simulates the same physics.
+
+Reported: environment steps per second (slot-steps), and each mode's ratio to `bare`
+(to `bare+policy` for the policy variants), from the best (minimum) time per block over
+the rounds, which rejects interference from other processes on a shared machine; the
+median-based ratio is stored as well. Torch runs on `--torch-threads` threads (1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from importlib.metadata import version
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+import torch
+
+from drat_cli.backends.dm_control import DmControlBackend
+from drat_cli.backends.mujoco import MujocoBackend
+from drat_cli.envs.locomotion import HopperParams
+from drat_cli.envs.point_mass import PointRobotParams
+
+N_SLOTS = 10
+LATENT = 5
+
+
+def make_policy(obs_dim: int, action_dim: int) -> torch.nn.Module:
+    layers: list[torch.nn.Module] = []
+    width = obs_dim + LATENT
+    for _ in range(3):
+        layers += [torch.nn.Linear(width, 300), torch.nn.ReLU()]
+        width = 300
+    layers.append(torch.nn.Linear(width, 2 * action_dim))
+    return torch.nn.Sequential(*layers).eval()
+
+
+def policy_forward(policy: torch.nn.Module, obs: np.ndarray, z: torch.Tensor) -> np.ndarray:
+    with torch.no_grad():
+        x = torch.cat([torch.as_tensor(obs, dtype=torch.float32), z], dim=-1)
+        mean, _ = policy(x).chunk(2, dim=-1)
+        return torch.tanh(mean).numpy().astype(np.float64)
+
+
+def time_bare(env: Any, fam: Any, ctrl: np.ndarray, policy_args: tuple | None) -> float:
+    pairs = list(zip(env.models, env.datas, strict=True))
+    step, nstep = mujoco.mj_step, fam.frame_skip
+    fixed_obs = np.zeros((N_SLOTS, fam.obs_dim))
+    start = time.perf_counter()
+    for t in range(ctrl.shape[0]):
+        if policy_args is not None:
+            policy_forward(*policy_args[:1], fixed_obs, policy_args[1])
+        row = ctrl[t]
+        for i, (m, d) in enumerate(pairs):
+            d.ctrl[:] = row[i]
+            step(m, d, nstep)
+    return time.perf_counter() - start
+
+
+def time_vecenv(env: Any, actions: np.ndarray, obs: np.ndarray, policy_args: tuple | None) -> float:
+    start = time.perf_counter()
+    for t in range(actions.shape[0]):
+        if policy_args is not None:
+            policy_forward(policy_args[0], obs, policy_args[1])
+        obs = env.step(actions[t]).obs
+    return time.perf_counter() - start
+
+
+def bench_family(cls: type, rounds: int) -> dict[str, Any]:
+    fam = cls()
+    envs = {
+        "mujoco": MujocoBackend().make(fam, N_SLOTS),
+        "dm-control": DmControlBackend().make(fam, N_SLOTS),
+    }
+    for env in envs.values():
+        env.set_tasks(np.arange(N_SLOTS))
+    horizon = fam.max_path_length
+    policy = make_policy(fam.obs_dim, fam.action_dim)
+    z = torch.zeros(N_SLOTS, LATENT)
+    modes = ["bare", "mujoco", "dm-control", "bare+policy", "mujoco+policy", "dm-control+policy"]
+    times: dict[str, list[float]] = {m: [] for m in modes}
+    for r in range(rounds + 1):  # round 0 warms up and is discarded
+        actions = np.random.default_rng(r).uniform(-1, 1, size=(horizon, N_SLOTS, fam.action_dim))
+        ctrl = fam.action_to_ctrl(actions)
+        for k in range(len(modes)):
+            mode = modes[(k + r) % len(modes)]
+            backend, _, with_policy = mode.partition("+")
+            args = (policy, z) if with_policy else None
+            env = envs["mujoco" if backend == "bare" else backend]
+            obs, _ = env.reset(np.random.default_rng(1000 + r))
+            if backend == "bare":
+                elapsed = time_bare(env, fam, ctrl, args)
+            else:
+                elapsed = time_vecenv(env, actions, obs, args)
+            if r > 0:
+                times[mode].append(elapsed)
+    best = {m: min(v) for m, v in times.items()}
+    median = {m: statistics.median(v) for m, v in times.items()}
+    out: dict[str, Any] = {"horizon": horizon, "frame_skip": fam.frame_skip, "modes": {}}
+    for mode in modes:
+        ref = "bare+policy" if mode.endswith("+policy") else "bare"
+        out["modes"][mode] = {
+            "env_steps_per_s": round(N_SLOTS * horizon / best[mode], 1),
+            "us_per_batched_step": round(1e6 * best[mode] / horizon, 1),
+            "ratio": round(best[ref] / best[mode], 3),
+            "ratio_median": round(median[ref] / median[mode], 3),
+            "ratio_to": ref,
+        }
+    out["policy_forward_us"] = round(1e6 * (best["bare+policy"] - best["bare"]) / horizon, 1)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="3 rounds instead of 10")
+    parser.add_argument("--torch-threads", type=int, default=1)
+    parser.add_argument(
+        "--out", type=Path, default=Path(__file__).parent / "results" / "backends.json"
+    )
+    args = parser.parse_args()
+    rounds = 3 if args.quick else 10
+    torch.set_num_threads(args.torch_threads)
+
+    report = {
+        "command": "bench/bench_backends.py" + (" --quick" if args.quick else ""),
+        "slots": N_SLOTS,
+        "rounds": rounds,
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "mujoco": mujoco.__version__,
+            "dm_control": version("dm-control"),
+            "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(),
+        },
+        "families": {},
+    }
+    for cls in (HopperParams, PointRobotParams):
+        report["families"][cls.name] = bench_family(cls, rounds)
+        for mode, row in report["families"][cls.name]["modes"].items():
+            print(
+                f"{cls.name:20s} {mode:18s} {row['env_steps_per_s']:>10.0f} steps/s  "
+                f"ratio {row['ratio']:.3f} (median {row['ratio_median']:.3f}) to {row['ratio_to']}"
+            )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

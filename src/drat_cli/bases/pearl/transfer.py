@@ -1,0 +1,151 @@
+"""Sample transfer inside PEARL: the iteration's transfer set as tensors, window sampling,
+window evaluation under the target task's latent, and HTR's hindsight slots.
+
+Everything here is vectorised over the meta-batch: windows for all slots are drawn by one
+index computation and evaluated by one forward pass per network.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from drat_cli.api import TransferBatch, TransferWindows
+from drat_cli.bases.pearl.agent import PearlAgent
+from drat_cli.bases.pearl.networks import tanh_gaussian_log_prob
+
+FIELDS = ("obs", "action", "pre_tanh_action", "next_obs", "reward", "dense_reward", "terminal",
+          "behaviour_logp", "valid")
+
+
+@dataclass
+class TransferSet:
+    """One iteration's D_j for all train tasks, as tensors `[M, T, ...]` sorted by target."""
+
+    data: dict[str, torch.Tensor]
+    length: torch.Tensor  # [M] valid steps per trajectory
+    source_task: torch.Tensor  # [M]
+    target_task: torch.Tensor  # [M]
+    w_d: torch.Tensor  # [M, T] dynamics weights from the value target
+    offset: np.ndarray  # [n_tasks] first row of each target task
+    count: np.ndarray  # [n_tasks] rows per target task
+
+    @classmethod
+    def from_batch(cls, batch: TransferBatch, n_tasks: int, w_d: torch.Tensor | None):
+        order = np.argsort(batch.target_task, kind="stable")
+        data = {}
+        for name in FIELDS:
+            arr = np.asarray(getattr(batch, name))[order]
+            data[name] = torch.from_numpy(np.ascontiguousarray(arr))
+        for name in ("obs", "action", "pre_tanh_action", "next_obs", "reward", "dense_reward",
+                     "behaviour_logp"):
+            data[name] = data[name].float()
+        data["terminal"] = data["terminal"].bool()
+        data["valid"] = data["valid"].bool()
+        target = np.asarray(batch.target_task)[order]
+        count = np.bincount(target, minlength=n_tasks)[:n_tasks]
+        offset = np.concatenate([[0], np.cumsum(count)[:-1]])
+        if w_d is None:
+            w = torch.ones(data["reward"].shape)
+        else:
+            w = torch.as_tensor(w_d, dtype=torch.float32)[torch.from_numpy(order)]
+        return cls(
+            data=data,
+            length=data["valid"].sum(-1),
+            source_task=torch.from_numpy(np.asarray(batch.source_task)[order]),
+            target_task=torch.from_numpy(target),
+            w_d=w,
+            offset=offset,
+            count=count,
+        )
+
+    def __len__(self) -> int:
+        return int(self.length.shape[0])
+
+
+def sample_windows(
+    ts: TransferSet, slot_tasks: np.ndarray, per_slot: int, horizon: int, rng: np.random.Generator
+) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """`per_slot` windows of `horizon` steps for every meta-batch slot whose task has data.
+
+    Returns the gathered fields `[B, H, ...]`, the slot index of each window `[B]` and the
+    window's rows `[B]` in the transfer set. A window starts uniformly where it fits inside
+    its trajectory (the whole trajectory when it is shorter than H).
+    """
+    counts = ts.count[slot_tasks]
+    has = np.flatnonzero(counts > 0)
+    if len(has) == 0:
+        empty = torch.zeros(0, dtype=torch.long)
+        return {}, empty, empty
+    slots = np.repeat(has, per_slot)
+    pick = np.floor(rng.random(len(slots)) * counts[slots]).astype(np.int64)
+    rows = ts.offset[slot_tasks[slots]] + pick
+    rows_t = torch.from_numpy(rows)
+    lengths = ts.length[rows_t].numpy()
+    span = np.maximum(lengths - horizon, 0)
+    start = np.floor(rng.random(len(rows)) * (span + 1)).astype(np.int64)
+    steps = torch.from_numpy(start[:, None] + np.arange(horizon)[None, :])
+    T = ts.data["valid"].shape[1]
+    in_range = steps < T
+    steps_c = steps.clamp_max(T - 1)
+    out = {name: t[rows_t[:, None], steps_c] for name, t in ts.data.items()}
+    out["valid"] = out["valid"] & in_range
+    out["w_d"] = ts.w_d[rows_t[:, None], steps_c]
+    return out, torch.from_numpy(slots), rows_t
+
+
+@torch.no_grad()
+def evaluate_windows(
+    agent: PearlAgent,
+    win: dict[str, torch.Tensor],
+    z: torch.Tensor,
+    reward_key: str,
+    reward_scale: float,
+    needs_critic: bool,
+    source_task: torch.Tensor,
+    target_task: torch.Tensor,
+) -> TransferWindows:
+    """The networks' values on the windows, every one under its target task's latent z."""
+    B, H = win["valid"].shape
+    zz = z[:, None, :].expand(B, H, z.shape[-1]).reshape(B * H, -1)
+    obs = win["obs"].reshape(B * H, -1)
+    nxt = win["next_obs"].reshape(B * H, -1)
+    v_target_next = agent.target_vf(torch.cat([nxt, zz], -1)).view(B, H)
+    if needs_critic:
+        v_both = agent.vf(torch.cat([torch.cat([obs, nxt]), torch.cat([zz, zz])], -1)).view(2, B, H)
+        q = agent.qf(torch.cat([obs, win["action"].reshape(B * H, -1), zz], -1))
+        q = q.min(0).values.view(B, H)
+        mean, log_std = agent.policy.distribution(torch.cat([obs, zz], -1))
+        log_pi = tanh_gaussian_log_prob(win["pre_tanh_action"].reshape(B * H, -1), mean, log_std)
+        log_pi = log_pi.view(B, H)
+        v, v_next = v_both[0], v_both[1]
+    else:
+        v = v_next = q = log_pi = torch.zeros(B, H)
+    return TransferWindows(
+        reward=reward_scale * win[reward_key],
+        done=win["terminal"],
+        valid=win["valid"],
+        v=v,
+        q=q,
+        v_next=v_next,
+        v_target_next=v_target_next,
+        log_pi=log_pi,
+        behaviour_logp=win["behaviour_logp"],
+        w_d=win["w_d"],
+        source_task=source_task,
+        target_task=target_task,
+    )
+
+
+def hindsight_tensors(batch: TransferBatch) -> dict[str, torch.Tensor]:
+    """HTR's episode pool as tensors; each episode is its own task (target_task = -1)."""
+    out = {name: torch.from_numpy(np.ascontiguousarray(getattr(batch, name)))
+           for name in FIELDS}
+    for name in ("obs", "action", "pre_tanh_action", "next_obs", "reward", "dense_reward",
+                 "behaviour_logp"):
+        out[name] = out[name].float()
+    out["terminal"] = out["terminal"].bool()
+    out["length"] = out["valid"].bool().sum(-1).clamp_min(1)
+    return out

@@ -1,0 +1,183 @@
+"""Benchmarks of the PEARL base: gradient-step throughput against this machine's matmul rate,
+and environment steps per second during batched collection.
+
+The matmul rate is measured in the same run, on exactly the GEMM shapes the update
+executes (forward and backward), and the update's FLOPs are counted analytically from the
+layer sizes, so the reported fraction is "how close the update runs to the machine's
+own GEMM speed on these shapes". Measurements alternate so machine noise hits both alike.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+PAPER = {"meta_batch": 16, "batch_size": 256, "embedding_batch_size": 64, "net_size": 300,
+         "net_depth": 3, "latent_dim": 5, "encoder_hidden": [200, 200, 200]}
+
+
+@dataclass(frozen=True)
+class Gemm:
+    m: int
+    k: int
+    n: int
+    batch: int = 1  # bmm batch (the twin Q's two nets)
+
+    @property
+    def flops(self) -> int:
+        return 2 * self.m * self.k * self.n * self.batch
+
+
+def mlp_gemms(rows: int, sizes: list[int], batch: int, fwd: bool, wgrad: bool,
+              igrad_first: bool, igrad: bool) -> list[Gemm]:
+    """GEMMs of an MLP with layer sizes [in, h1, ..., out] over `rows` inputs."""
+    out = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+        if fwd:
+            out.append(Gemm(rows, a, b, batch))
+        if wgrad:
+            out.append(Gemm(a, rows, b, batch))
+        if igrad and (i > 0 or igrad_first):
+            out.append(Gemm(rows, b, a, batch))
+    return out
+
+
+def pearl_update_gemms(obs_dim: int, action_dim: int, cfg: dict[str, Any]) -> list[Gemm]:
+    """Every GEMM of one PearlLearner.update, from the layer sizes (see learner.py)."""
+    n = cfg["meta_batch"] * cfg["batch_size"]
+    nc = cfg["meta_batch"] * cfg["embedding_batch_size"]
+    lat, h, depth = cfg["latent_dim"], cfg["net_size"], cfg["net_depth"]
+    ctx = obs_dim + action_dim + 1
+    hidden = [h] * depth
+    g: list[Gemm] = []
+    # encoder: forward and backward (weights, inputs of all but the first layer)
+    g += mlp_gemms(nc, [ctx, *cfg["encoder_hidden"], 2 * lat], 1, True, True, False, True)
+    # policy trunk + mean head, plus the log-std head
+    pol = [obs_dim + lat, *hidden]
+    g += mlp_gemms(n, pol, 1, True, True, False, True)
+    for _ in range(2):
+        g += mlp_gemms(n, [h, action_dim], 1, True, True, False, True)
+    q_sizes = [obs_dim + action_dim + lat, *hidden, 1]
+    # twin Q on the batch: forward, weight grads, input grads down to z (encoder gradient)
+    g += mlp_gemms(n, q_sizes, 2, True, True, True, True)
+    # target V forward only
+    v_sizes = [obs_dim + lat, *hidden, 1]
+    g += mlp_gemms(n, v_sizes, 1, True, False, False, False)
+    # V forward and backward
+    g += mlp_gemms(n, v_sizes, 1, True, True, False, True)
+    # twin Q on the policy's actions: forward and input grads only (weights frozen)
+    g += mlp_gemms(n, q_sizes, 2, True, False, True, True)
+    return g
+
+
+def gemm_rate(gemms: list[Gemm], repeats: int = 3) -> float:
+    """FLOP/s of executing these GEMM shapes back to back."""
+    mats = []
+    for gm in gemms:
+        if gm.batch == 1:
+            mats.append((torch.randn(gm.m, gm.k), torch.randn(gm.k, gm.n), torch.empty(gm.m, gm.n)))
+        else:
+            mats.append((torch.randn(gm.batch, gm.m, gm.k), torch.randn(gm.batch, gm.k, gm.n),
+                         torch.empty(gm.batch, gm.m, gm.n)))
+    flops = sum(gm.flops for gm in gemms)
+    for a, b, c in mats:  # warm-up
+        torch.matmul(a, b, out=c)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        for a, b, c in mats:
+            torch.matmul(a, b, out=c)
+    return flops * repeats / (time.perf_counter() - t0)
+
+
+def build_pearl(env: str, overrides: dict[str, Any], seed: int = 0):
+    from drat_cli.config import compose
+    from drat_cli.train import build
+
+    dotlist = [f"base.{k}={json.dumps(v) if isinstance(v, list) else v}"
+               for k, v in overrides.items()]
+    cfg = compose(env, "pearl", "none", "td", overrides=[*dotlist, f"run.seed={seed}"])
+    return cfg, build(cfg)
+
+
+def bench_updates(threads: int = 2, rounds: int = 5, steps_per_round: int = 10) -> dict[str, Any]:
+    """Gradient steps per second at the paper sizes on point-robot, and the GEMM fraction."""
+    torch.set_num_threads(threads)
+    cfg, comps = build_pearl("point-robot", {**PAPER, "num_initial_steps": 200})
+    base = comps.base
+    base.initial_collection()
+    fam = comps.family
+    gemms = pearl_update_gemms(fam.obs_dim, fam.action_dim, PAPER)
+    flops = sum(g.flops for g in gemms)
+    for _ in range(3):
+        base.gradient_step()
+    step_times, rates = [], []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(steps_per_round):
+            base.gradient_step()
+        step_times.append((time.perf_counter() - t0) / steps_per_round)
+        rates.append(gemm_rate(gemms))
+    step = statistics.median(step_times)
+    rate = statistics.median(rates)
+    achieved = flops / step
+    return {
+        "sizes": PAPER,
+        "threads": threads,
+        "gradient_steps_per_s": 1.0 / step,
+        "seconds_per_step": step,
+        "update_gflop": flops / 1e9,
+        "achieved_gflops": achieved / 1e9,
+        "gemm_rate_gflops": rate / 1e9,
+        "fraction_of_gemm_rate": achieved / rate,
+        "per_round": {"seconds_per_step": step_times, "gemm_gflops": [r / 1e9 for r in rates]},
+        "target_fraction": 0.70,
+    }
+
+
+def bench_collection(n_tasks: int = 16, steps_per_task: int = 2000, rounds: int = 3,
+                     threads: int = 2) -> dict[str, Any]:
+    """Env steps per second of batched collection (one policy forward for all tasks)."""
+    from drat_cli.bases.pearl.rollout import PRIOR, Phase
+
+    torch.set_num_threads(threads)
+    cfg, comps = build_pearl("point-robot", {**PAPER, "num_tasks_sample": n_tasks})
+    base = comps.base
+    tasks = comps.family.train_ids[:n_tasks]
+    rates = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        steps = base.collect(tasks, [Phase(steps_per_task, PRIOR)])
+        rates.append(steps / (time.perf_counter() - t0))
+    return {
+        "env": "point-robot",
+        "tasks": n_tasks,
+        "net_size": PAPER["net_size"],
+        "env_steps_per_s": statistics.median(rates),
+        "per_round": rates,
+        "reference_env_steps_per_s": "2.8-4.6 thousand (oyster, one forward per task per step)",
+        "target_env_steps_per_s": 20000,
+    }
+
+
+def run_pearl_bench(out_dir: Path, quick: bool = False) -> dict[str, Any]:
+    from drat_cli.perf import tune_allocator
+
+    tune_allocator()
+    rounds = 2 if quick else 5
+    result = {
+        "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                    "torch": torch.__version__},
+        "updates": bench_updates(rounds=rounds, steps_per_round=3 if quick else 10),
+        "collection": bench_collection(steps_per_task=400 if quick else 2000,
+                                       rounds=2 if quick else 3),
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "pearl.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result

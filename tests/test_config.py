@@ -1,0 +1,71 @@
+"""Config composition order, struct mode, and the registry files inside the wheel."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+import yaml
+
+from drat_cli.config import ConfigError, compose, registry_names
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_layers_apply_in_documented_order(tmp_path):
+    base = compose("point-robot", "pearl", "none", "td")
+    assert base.base.reward_scale == 100.0  # env YAML's bases.pearl beats registry/bases/pearl.yaml
+    assert base.base.meta_batch == 16  # base YAML / plugin default
+    assert base.env.n_train_tasks == 80
+    preset = compose("point-robot", "pearl", "none", "td", preset="quick")
+    assert preset.base.net_size == 128  # preset generic part
+    assert preset.base.num_train_steps_per_itr == 200  # preset envs.point-robot part
+    f = tmp_path / "mine.yaml"
+    f.write_text("base:\n  net_size: 64\n  meta_batch: 8\n")
+    filed = compose("point-robot", "pearl", "none", "td", preset="quick", config_file=f)
+    assert filed.base.net_size == 64 and filed.base.meta_batch == 8
+    over = compose("point-robot", "pearl", "none", "td", preset="quick", config_file=f,
+                   overrides=["base.meta_batch=4", "run.seed=9"])
+    assert over.base.meta_batch == 4 and over.base.net_size == 64 and over.run.seed == 9
+
+
+def test_struct_mode_in_files_and_overrides(tmp_path):
+    f = tmp_path / "bad.yaml"
+    f.write_text("base:\n  netsize: 64\n")
+    with pytest.raises(ConfigError, match=r"'base.netsize'.*closest valid key is 'base.net_size'"):
+        compose("point-robot", "pearl", "none", "td", config_file=f)
+    f.write_text("[1, 2]")
+    with pytest.raises(ConfigError, match="mapping"):
+        compose("point-robot", "pearl", "none", "td", config_file=f)
+    f.write_text("base: {net_size: [}")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        compose("point-robot", "pearl", "none", "td", config_file=f)
+    with pytest.raises(ConfigError, match="plugins with --env"):
+        compose("point-robot", "pearl", "none", "td", overrides=["env.name=sparse-point-robot"])
+
+
+def test_presets_exist():
+    assert {"paper", "quick", "smoke"} <= set(registry_names("presets"))
+    paper = compose("point-robot", "pearl", "none", "td", preset="paper")
+    assert paper.run.iterations == 500
+
+
+def test_wheel_ships_registry_yaml(tmp_path):
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+         "-w", str(tmp_path), str(ROOT)],
+        check=True, capture_output=True, timeout=240,
+    )
+    wheel = next(tmp_path.glob("drat_cli-*.whl"))
+    names = zipfile.ZipFile(wheel).namelist()
+    for rel in ("envs/point-robot.yaml", "bases/pearl.yaml", "presets/quick.yaml",
+                "presets/smoke.yaml", "presets/paper.yaml"):
+        assert f"drat_cli/registry_yaml/{rel}" in names, rel
+    entry = [n for n in names if n.endswith("entry_points.txt")][0]
+    text = zipfile.ZipFile(wheel).read(entry).decode()
+    assert "[drat.envs]" in text and "point-robot = drat_cli.envs.point_robot:PointRobot" in text
+    for source in (ROOT / "registry").rglob("*.yaml"):
+        yaml.safe_load(source.read_text())  # every registry file parses
