@@ -11,11 +11,17 @@ from drat_cli.buffers import TaskBuffers, transition_fields
 def path(length: int, start: float = 0.0) -> dict[str, np.ndarray]:
     t = np.arange(length, dtype=np.float64) + start
     return {
-        "obs": np.stack([t, t], -1), "action": np.stack([t, -t], -1),
-        "pre_tanh_action": np.stack([t, -t], -1), "next_obs": np.stack([t + 1, t + 1], -1),
-        "state": np.stack([t, t], -1), "next_state": np.stack([t + 1, t + 1], -1),
-        "reward": t, "dense_reward": -t, "terminal": t == t[-1],
-        "behaviour_logp": -0.5 * t, "step": np.arange(length),
+        "obs": np.stack([t, t], -1),
+        "action": np.stack([t, -t], -1),
+        "pre_tanh_action": np.stack([t, -t], -1),
+        "next_obs": np.stack([t + 1, t + 1], -1),
+        "state": np.stack([t, t], -1),
+        "next_state": np.stack([t + 1, t + 1], -1),
+        "reward": t,
+        "dense_reward": -t,
+        "terminal": t == t[-1],
+        "behaviour_logp": -0.5 * t,
+        "step": np.arange(length),
     }
 
 

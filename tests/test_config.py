@@ -27,8 +27,15 @@ def test_layers_apply_in_documented_order(tmp_path):
     f.write_text("base:\n  net_size: 64\n  meta_batch: 8\n")
     filed = compose("point-robot", "pearl", "none", "td", preset="quick", config_file=f)
     assert filed.base.net_size == 64 and filed.base.meta_batch == 8
-    over = compose("point-robot", "pearl", "none", "td", preset="quick", config_file=f,
-                   overrides=["base.meta_batch=4", "run.seed=9"])
+    over = compose(
+        "point-robot",
+        "pearl",
+        "none",
+        "td",
+        preset="quick",
+        config_file=f,
+        overrides=["base.meta_batch=4", "run.seed=9"],
+    )
     assert over.base.meta_batch == 4 and over.base.net_size == 64 and over.run.seed == 9
 
 
@@ -55,14 +62,31 @@ def test_presets_exist():
 
 def test_wheel_ships_registry_yaml(tmp_path):
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-         "-w", str(tmp_path), str(ROOT)],
-        check=True, capture_output=True, timeout=240,
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+            str(ROOT),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=240,
     )
     wheel = next(tmp_path.glob("drat_cli-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()
-    for rel in ("envs/point-robot.yaml", "bases/pearl.yaml", "presets/quick.yaml",
-                "presets/smoke.yaml", "presets/paper.yaml"):
+    for rel in (
+        "envs/point-robot.yaml",
+        "bases/pearl.yaml",
+        "presets/quick.yaml",
+        "presets/smoke.yaml",
+        "presets/paper.yaml",
+    ):
         assert f"drat_cli/registry_yaml/{rel}" in names, rel
     entry = [n for n in names if n.endswith("entry_points.txt")][0]
     text = zipfile.ZipFile(wheel).read(entry).decode()

@@ -91,8 +91,8 @@ def test_twin_q_equals_two_separate_mlps():
     for k in range(2):
         ref = MLP(7, (16, 12, 8), 1)
         with torch.no_grad():
-            ref.hidden[0].weight.copy_(twin.w0[:, k * 16:(k + 1) * 16].T)
-            ref.hidden[0].bias.copy_(twin.b0[k * 16:(k + 1) * 16])
+            ref.hidden[0].weight.copy_(twin.w0[:, k * 16 : (k + 1) * 16].T)
+            ref.hidden[0].bias.copy_(twin.b0[k * 16 : (k + 1) * 16])
             for layer, w, b in zip(ref.hidden[1:], twin.ws, twin.bs, strict=True):
                 layer.weight.copy_(w[k].T)
                 layer.bias.copy_(b[k, 0])
@@ -110,17 +110,34 @@ def test_rlkit_initialisation():
 
 def small_agent(use_next_obs: bool = False) -> PearlAgent:
     torch.manual_seed(2)
-    return PearlAgent(obs_dim=3, action_dim=2, latent_dim=4, net_size=16, net_depth=2,
-                      encoder_hidden=(8,), use_next_obs_in_context=use_next_obs)
+    return PearlAgent(
+        obs_dim=3,
+        action_dim=2,
+        latent_dim=4,
+        net_size=16,
+        net_depth=2,
+        encoder_hidden=(8,),
+        use_next_obs_in_context=use_next_obs,
+    )
 
 
 def test_sac_losses_on_a_tiny_batch_match_hand_computation():
     agent = small_agent()
     # zero learning rates for the critic and encoder: the policy and V losses, computed
     # after the critic step, then see the same networks as the hand computation
-    learner = PearlLearner(agent, policy_lr=1e-3, qf_lr=0.0, vf_lr=1e-3, context_lr=0.0,
-                           discount=0.9, reward_scale=5.0, kl_lambda=0.1, soft_target_tau=0.5,
-                           policy_mean_reg_weight=1e-3, policy_std_reg_weight=1e-3)
+    learner = PearlLearner(
+        agent,
+        policy_lr=1e-3,
+        qf_lr=0.0,
+        vf_lr=1e-3,
+        context_lr=0.0,
+        discount=0.9,
+        reward_scale=5.0,
+        kl_lambda=0.1,
+        soft_target_tau=0.5,
+        policy_mean_reg_weight=1e-3,
+        policy_std_reg_weight=1e-3,
+    )
     torch.manual_seed(3)
     T, b = 2, 5
     obs, next_obs = torch.randn(T, b, 3), torch.randn(T, b, 3)
@@ -151,8 +168,9 @@ def test_sac_losses_on_a_tiny_batch_match_hand_computation():
         q_new = agent.qf(torch.cat([o, torch.tanh(u), zf], -1)).min(0).values
         v = agent.vf(torch.cat([o, zf], -1)).squeeze(-1)
         vf_loss = ((v - (q_new - log_pi)) ** 2).mean()
-        policy_loss = (log_pi - q_new).mean() + 1e-3 * (pi_mean**2).mean() \
-            + 1e-3 * (pi_log_std**2).mean()
+        policy_loss = (
+            (log_pi - q_new).mean() + 1e-3 * (pi_mean**2).mean() + 1e-3 * (pi_log_std**2).mean()
+        )
         kl = kl_divergence(Normal(mean, var.sqrt()), Normal(0.0, 1.0)).sum()
 
     out = learner.update(obs, action, reward, next_obs, terminal, context, gen)
@@ -161,24 +179,42 @@ def test_sac_losses_on_a_tiny_batch_match_hand_computation():
     assert out["loss/policy"].item() == pytest.approx(policy_loss.item(), rel=1e-5)
     assert out["loss/kl"].item() == pytest.approx(kl.item(), rel=1e-5)
     # soft target update with tau 0.5 towards the *updated* V
-    for t0, v0, t1, v1 in zip(target_before, vf_before, agent.target_vf.parameters(),
-                              agent.vf.parameters(), strict=True):
+    for t0, v0, t1, v1 in zip(
+        target_before, vf_before, agent.target_vf.parameters(), agent.vf.parameters(), strict=True
+    ):
         torch.testing.assert_close(t1, 0.5 * t0 + 0.5 * v1)
         assert not torch.equal(v0, v1)
 
 
 def test_encoder_gets_gradient_only_from_q_and_kl():
     agent = small_agent()
-    learner = PearlLearner(agent, policy_lr=0.0, qf_lr=0.0, vf_lr=0.0, context_lr=1e-2,
-                           discount=0.9, reward_scale=1.0, kl_lambda=0.0, soft_target_tau=0.0,
-                           policy_mean_reg_weight=0.0, policy_std_reg_weight=0.0)
+    learner = PearlLearner(
+        agent,
+        policy_lr=0.0,
+        qf_lr=0.0,
+        vf_lr=0.0,
+        context_lr=1e-2,
+        discount=0.9,
+        reward_scale=1.0,
+        kl_lambda=0.0,
+        soft_target_tau=0.0,
+        policy_mean_reg_weight=0.0,
+        policy_std_reg_weight=0.0,
+    )
     T, b = 2, 4
-    args = (torch.randn(T, b, 3), torch.rand(T, b, 2), torch.randn(T, b), torch.randn(T, b, 3),
-            torch.zeros(T, b, dtype=torch.bool), torch.randn(T, 5, agent.context_dim))
+    args = (
+        torch.randn(T, b, 3),
+        torch.rand(T, b, 2),
+        torch.randn(T, b),
+        torch.randn(T, b, 3),
+        torch.zeros(T, b, dtype=torch.bool),
+        torch.randn(T, 5, agent.context_dim),
+    )
     before = [p.clone() for p in agent.encoder.parameters()]
     learner.update(*args, torch.Generator().manual_seed(0))
-    assert any(not torch.equal(p0, p1) for p0, p1 in zip(before, agent.encoder.parameters(),
-                                                         strict=True))
+    assert any(
+        not torch.equal(p0, p1) for p0, p1 in zip(before, agent.encoder.parameters(), strict=True)
+    )
     # the policy and V see z detached: their optimisers hold no encoder parameter
     enc = {id(p) for p in agent.encoder.parameters()}
     for name in ("policy", "vf", "qf"):

@@ -20,9 +20,13 @@ def install_fake_dist(folder, monkeypatch, name: str, entry_points: str) -> None
 @pytest.fixture
 def broken_dist(tmp_path, monkeypatch):
     folder = tmp_path / "site_broken"
-    install_fake_dist(folder, monkeypatch, "fakeplug",
-                      "[drat.envs]\nbroken-env = fakeplug_broken:Thing\n"
-                      "fine-env = drat_cli.envs.point_robot:PointRobot\n")
+    install_fake_dist(
+        folder,
+        monkeypatch,
+        "fakeplug",
+        "[drat.envs]\nbroken-env = fakeplug_broken:Thing\n"
+        "fine-env = drat_cli.envs.point_robot:PointRobot\n",
+    )
     (folder / "fakeplug_broken.py").write_text("raise ImportError('boom: needs libfoo')\n")
     yield
     registry._entry_points.cache_clear()
@@ -30,15 +34,24 @@ def broken_dist(tmp_path, monkeypatch):
 
 @pytest.fixture
 def rival_dist(tmp_path, monkeypatch):
-    install_fake_dist(tmp_path / "site_rival", monkeypatch, "rivalplug",
-                      "[drat.relabelers]\nnone = drat_cli.relabel.none:NoRelabel\n")
+    install_fake_dist(
+        tmp_path / "site_rival",
+        monkeypatch,
+        "rivalplug",
+        "[drat.relabelers]\nnone = drat_cli.relabel.none:NoRelabel\n",
+    )
     yield
     registry._entry_points.cache_clear()
 
 
 def test_builtins_are_discovered_through_entry_points():
-    for group, name in (("envs", "point-robot"), ("backends", "analytic"), ("bases", "pearl"),
-                        ("relabelers", "none"), ("targets", "td")):
+    for group, name in (
+        ("envs", "point-robot"),
+        ("backends", "analytic"),
+        ("bases", "pearl"),
+        ("relabelers", "none"),
+        ("targets", "td"),
+    ):
         cls = registry.load(group, name)
         assert cls.name == name
         assert registry.entry_point(group, name).dist.name == "drat-cli"
@@ -65,8 +78,9 @@ def test_broken_plugin_is_reported_and_does_not_break_others(broken_dist, cli, t
     assert rows[("drat.envs", "point-robot")].status == "ok"
     out = cli("list", "envs").output
     assert "broken-env" in out and "fakeplug" in out
-    out = cli("train", "--env", "broken-env", "--preset", "smoke", "--run-dir", tmp_path / "r",
-              expect=2).output
+    out = cli(
+        "train", "--env", "broken-env", "--preset", "smoke", "--run-dir", tmp_path / "r", expect=2
+    ).output
     assert "broken-env" in out and "boom" in out and "Traceback" not in out
     cli("train", "--env", "fine-env", "--preset", "smoke", "--quiet", "--run-dir", tmp_path / "ok")
 
@@ -78,8 +92,9 @@ def test_duplicate_name_is_an_error_naming_both(rival_dist, cli, tmp_path):
     assert "registered twice" in msg and "drat-cli" in msg and "rivalplug" in msg
     statuses = [r.status for r in registry.list_plugins("relabelers") if r.name == "none"]
     assert len(statuses) == 2 and all("also registered" in s for s in statuses)
-    out = cli("train", "--env", "point-robot", "--preset", "smoke", "--run-dir", tmp_path / "r",
-              expect=2).output
+    out = cli(
+        "train", "--env", "point-robot", "--preset", "smoke", "--run-dir", tmp_path / "r", expect=2
+    ).output
     assert "registered twice" in out
 
 
@@ -95,8 +110,10 @@ def test_loading_is_lazy():
     import subprocess
     import sys
 
-    code = ("import sys; from drat_cli import registry; registry.load('envs', 'point-robot');"
-            "print(any(m.startswith(('mujoco', 'dm_control', 'drat_cli.bases')) "
-            "for m in sys.modules))")
+    code = (
+        "import sys; from drat_cli import registry; registry.load('envs', 'point-robot');"
+        "print(any(m.startswith(('mujoco', 'dm_control', 'drat_cli.bases')) "
+        "for m in sys.modules))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

@@ -57,8 +57,9 @@ def windows(dtype=torch.float64, **changes) -> TransferWindows:
 
 
 def hand(kind: str, max_log_rho: float = 3.0, reward=REWARD, w_d=W_D):
-    """Plain-Python recursion per window: targets, estimates and the kept clip(ρ_var, 0, 1)."""
+    """Plain-Python recursion per window: targets, the kept clip(ρ_var, 0, 1), estimates."""
     targets = [[0.0] * 4 for _ in range(3)]
+    estimates = [[0.0] * 4 for _ in range(3)]
     kept = []
     for b in range(3):
         n = sum(VALID[b])
@@ -80,16 +81,18 @@ def hand(kind: str, max_log_rho: float = 3.0, reward=REWARD, w_d=W_D):
                 nxt_est = rho * (r + GAMMA * w * nxt)
             else:
                 nxt_est = V[b][t] + rho * (r + GAMMA * w * nxt - Q[b][t])
+            estimates[b][t] = nxt_est
             denom = GAMMA * rho * nxt
             if abs(denom) >= 1e-8:
                 v_next = 0.0 if DONE[b][t] else V_NEXT[b][t]
                 kept.append(min(max((rho * GAMMA * v_next - V[b][t]) / denom, 0.0), 1.0))
-    return torch.tensor(targets, dtype=torch.float64), kept
+    as_t = torch.tensor
+    return as_t(targets, dtype=torch.float64), kept, as_t(estimates, dtype=torch.float64)
 
 
 def test_td_target():
     y, diag = TDTarget().targets(windows(), GAMMA)
-    ref, _ = hand("td")
+    ref = hand("td")[0]
     torch.testing.assert_close(y, ref, rtol=0, atol=1e-12)
     assert torch.isfinite(y).all() and y[1, 2] == 0 and y[1, 3] == 0
     assert TDTarget.needs_dynamics is False and math.isfinite(diag["target_mean"])
@@ -99,7 +102,7 @@ def test_td_target():
 def test_recursive_targets_match_hand(cls, kind):
     target = cls()
     y, diag = target.targets(windows(), GAMMA)
-    ref, kept = hand(kind)
+    ref, kept, est = hand(kind)
     assert y.shape == (3, 4) and y.dtype == torch.float64
     torch.testing.assert_close(y, ref, rtol=0, atol=1e-12)
     assert torch.isfinite(y).all() and (y[~torch.tensor(VALID, dtype=torch.bool)] == 0).all()
@@ -107,11 +110,15 @@ def test_recursive_targets_match_hand(cls, kind):
     assert diag["rho_pi_frac_clipped"] == pytest.approx(1 / 9)  # 9 - (-1) > 3, clamped
     assert diag["rho_var_frac_kept"] == pytest.approx(len(kept) / 9)
     assert len(kept) == 8  # the terminal step has V_DR(s') = 0 and is left out
+    # `values` gives the estimates themselves and leaves the ρ_l accumulator alone
+    before = target.state_dict()
+    torch.testing.assert_close(target.values(windows(), GAMMA), est, rtol=0, atol=1e-12)
+    assert target.state_dict() == before
 
 
 def test_hand_computation_is_sensitive():
     """The reference differs between estimators, clamp settings and weights (no tautology)."""
-    dr, _ = hand("dr")
+    dr = hand("dr")[0]
     assert (dr - hand("is")[0]).abs().max() > 0.1
     assert (dr - hand("dr", max_log_rho=20.0)[0]).abs().max() > 0.1
     y, _ = DRTarget(replace(DRTarget.Config(), max_log_rho_pi=20.0)).targets(windows(), GAMMA)
@@ -131,11 +138,11 @@ def test_float32_windows():
 def test_drae_rho_l_update_and_state_dict():
     target = DRAETarget()
     assert target.rho_l == 0.0
-    _, kept = hand("dr")
+    kept = hand("dr")[1]
     r2 = [
         [x + 0.5 if isinstance(x, float) and math.isfinite(x) else x for x in row] for row in REWARD
     ]
-    _, kept2 = hand("dr", reward=r2)
+    kept2 = hand("dr", reward=r2)[1]
     target.targets(windows(), GAMMA)
     target.targets(windows(reward=torch.tensor(r2, dtype=torch.float64)), GAMMA)
     out = target.end_iteration()
@@ -230,6 +237,13 @@ def test_extreme_dynamics_weights_are_finite(dynamics):
     for target in (DRTarget(), DRAETarget()):
         w = target.dynamics_weights(src, tgt, obs, act, far, ens)
         assert torch.isfinite(w).all()
+    # NaN-padded steps: finite weights, and the valid steps keep their σ and weights
+    obs_pad, act_pad, nxt_pad = obs.clone(), act.clone(), (obs + 0.1 * act).clone()
+    obs_pad[:, -1], act_pad[:, -1], nxt_pad[:, -1] = math.nan, math.nan, math.nan
+    w_pad = DRAETarget().dynamics_weights(src, tgt, obs_pad, act_pad, nxt_pad, ens)
+    w_ref = DRAETarget().dynamics_weights(src, tgt, obs[:, :-1], act[:, :-1], nxt_pad[:, :-1], ens)
+    assert torch.isfinite(w_pad).all()
+    torch.testing.assert_close(w_pad[:, :-1], w_ref)
 
 
 def test_configs_entry_points_and_registry_yaml():

@@ -11,10 +11,9 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-
 from conftest import progress_numbers
 
-SMOKE = ("--env", "point-robot", "--preset", "smoke", "--quiet")
+SMOKE = ("--env", "point-robot", "--method", "pearl", "--preset", "smoke", "--quiet")
 
 
 def drat_subprocess(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -62,8 +61,14 @@ def test_resume_after_kill_matches_uninterrupted_run(cli, tmp_path):
     cli("train", *SMOKE, "--run-dir", straight, "run.iterations=4")
     for point in ("after-checkpoint", "before-checkpoint"):
         killed = tmp_path / point
-        proc = drat_subprocess("train", *SMOKE, "--run-dir", killed, "run.iterations=4",
-                               env={"DRAT_FAULT": f"{point}:1"})
+        proc = drat_subprocess(
+            "train",
+            *SMOKE,
+            "--run-dir",
+            killed,
+            "run.iterations=4",
+            env={"DRAT_FAULT": f"{point}:1"},
+        )
         assert proc.returncode == 137, proc.stderr
         assert len(progress_numbers(killed)) == 2  # rows 0 and 1 were written before the kill
         cli("train", "--resume", killed, "--quiet")
@@ -108,29 +113,42 @@ def test_eval_of_kept_checkpoint_without_buffers(cli, tmp_path):
 @pytest.mark.parametrize(
     "args, needles",
     [
-        (("--env", "point-robto"), ["unknown env 'point-robto'", "did you mean 'point-robot'",
-                                    "sparse-point-robot"]),
+        (
+            ("--env", "point-robto"),
+            ["unknown env 'point-robto'", "did you mean 'point-robot'", "sparse-point-robot"],
+        ),
         (("--env", "point-robot", "--base", "perl"), ["unknown base 'perl'", "'pearl'"]),
         (("--env", "point-robot", "--relabel", "nne"), ["unknown relabeler 'nne'", "'none'"]),
         (("--env", "point-robot", "--target", "tdd"), ["unknown target 'tdd'", "'td'"]),
-        (("--env", "point-robot", "--preset", "quik"), ["unknown preset 'quik'", "'quick'",
-                                                         "smoke"]),
-        (("--env", "point-robot", "base.meta_bach=3"), ["unknown config key 'base.meta_bach'",
-                                                         "'base.meta_batch'"]),
+        (
+            ("--env", "point-robot", "--preset", "quik"),
+            ["unknown preset 'quik'", "'quick'", "smoke"],
+        ),
+        (
+            ("--env", "point-robot", "base.meta_bach=3"),
+            ["unknown config key 'base.meta_bach'", "'base.meta_batch'"],
+        ),
         (("--env", "point-robot", "base.meta_batch=abc"), ["base.meta_batch", "abc"]),
         (("--env", "point-robot", "meta_batch"), ["'meta_batch'", "key=value"]),
-        (("--env", "point-robot", "--config", "/nonexistent.yaml"), ["/nonexistent.yaml",
-                                                                      "does not exist"]),
+        (
+            ("--env", "point-robot", "--config", "/nonexistent.yaml"),
+            ["/nonexistent.yaml", "does not exist"],
+        ),
         (("--env", "point-robot", "--backend", "mujocoo"), ["unknown backend 'mujocoo'"]),
-        (("--env", "point-robot", "base.critic_reward=sparse"), ["critic_reward", "'sparse'",
-                                                                  "family, dense"]),
+        (
+            ("--env", "point-robot", "base.critic_reward=sparse"),
+            ["critic_reward", "'sparse'", "family, dense"],
+        ),
         ((), ["--env is required", "point-robot"]),
     ],
 )
 def test_bad_input_is_one_clear_error(cli, tmp_path, args, needles):
     run = tmp_path / "run"
-    result = cli("train", *args, "--preset", "smoke", "--quiet", "--run-dir", run, expect=2) \
-        if "--preset" not in args else cli("train", *args, "--quiet", "--run-dir", run, expect=2)
+    result = (
+        cli("train", *args, "--preset", "smoke", "--quiet", "--run-dir", run, expect=2)
+        if "--preset" not in args
+        else cli("train", *args, "--quiet", "--run-dir", run, expect=2)
+    )
     text = result.output
     assert "Traceback" not in text
     for needle in needles:
@@ -191,13 +209,16 @@ def test_eval_rejects_bad_checkpoints(cli, tmp_path):
     for path, needle in cases.items():
         out = cli("eval", path, expect=2).output
         assert needle in out and "Traceback" not in out, (path, out)
-    assert "--episodes must be at least 1" in cli("eval", run / "checkpoints" / "latest.pt",
-                                                  "--episodes", 0, expect=2).output
+    assert (
+        "--episodes must be at least 1"
+        in cli("eval", run / "checkpoints" / "latest.pt", "--episodes", 0, expect=2).output
+    )
 
 
 def test_config_show_prints_resolved_yaml(cli):
-    out = cli("config", "show", "--env", "point-robot", "--preset", "smoke",
-              "base.meta_batch=3").output
+    out = cli(
+        "config", "show", "--env", "point-robot", "--preset", "smoke", "base.meta_batch=3"
+    ).output
     cfg = yaml.safe_load(out)
     assert cfg["base"]["meta_batch"] == 3
     assert cfg["base"]["reward_scale"] == 100.0  # from registry/envs/point-robot.yaml
@@ -205,8 +226,9 @@ def test_config_show_prints_resolved_yaml(cli):
 
 
 def test_quiet_off_shows_live_display(cli, tmp_path):
-    out = cli("train", "--env", "point-robot", "--preset", "smoke", "--run-dir",
-              tmp_path / "r").output
+    out = cli(
+        "train", "--env", "point-robot", "--preset", "smoke", "--run-dir", tmp_path / "r"
+    ).output
     assert "iteration" in out and "env steps" in out and "ETA" in out
 
 

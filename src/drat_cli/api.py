@@ -86,7 +86,7 @@ class TaskFamily(Protocol):
         ...
 
     def terminated(self, next_state: np.ndarray) -> np.ndarray:
-        """Termination flags for states `[..., state_dim]` (all False for families that never end)."""
+        """Termination flags for states `[..., state_dim]` (all False where tasks never end)."""
         ...
 
     def describe(self) -> dict[str, Any]:
@@ -173,7 +173,7 @@ class CriticView(Protocol):
         mask: np.ndarray,  # [K, L] bool, valid context entries
         start_obs: np.ndarray,  # [K, S, obs_dim]
     ) -> np.ndarray:
-        """[K]: mean over S start states of min(Q1, Q2)(s0, a ~ π(·|s0, z), z), z ~ q(z | context)."""
+        """[K]: mean over S start states of min Q(s0, a ~ π(·|s0, z), z), z ~ q(z | context)."""
         ...
 
     def start_obs(self, task_ids: np.ndarray, n: int) -> np.ndarray:
@@ -181,7 +181,7 @@ class CriticView(Protocol):
         ...
 
     def own_context(self, task_ids: np.ndarray, n: int) -> dict[str, np.ndarray]:
-        """n transitions per task from its encoder buffer: obs, action, reward, next_obs [K, n, ...]."""
+        """n transitions per task from its encoder buffer: obs, action, reward, next_obs."""
         ...
 
 

@@ -19,8 +19,15 @@ from typing import Any
 
 import torch
 
-PAPER = {"meta_batch": 16, "batch_size": 256, "embedding_batch_size": 64, "net_size": 300,
-         "net_depth": 3, "latent_dim": 5, "encoder_hidden": [200, 200, 200]}
+PAPER = {
+    "meta_batch": 16,
+    "batch_size": 256,
+    "embedding_batch_size": 64,
+    "net_size": 300,
+    "net_depth": 3,
+    "latent_dim": 5,
+    "encoder_hidden": [200, 200, 200],
+}
 
 
 @dataclass(frozen=True)
@@ -35,8 +42,9 @@ class Gemm:
         return 2 * self.m * self.k * self.n * self.batch
 
 
-def mlp_gemms(rows: int, sizes: list[int], batch: int, fwd: bool, wgrad: bool,
-              igrad_first: bool, igrad: bool) -> list[Gemm]:
+def mlp_gemms(
+    rows: int, sizes: list[int], batch: int, fwd: bool, wgrad: bool, igrad_first: bool, igrad: bool
+) -> list[Gemm]:
     """GEMMs of an MLP with layer sizes [in, h1, ..., out] over `rows` inputs."""
     out = []
     for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
@@ -84,8 +92,13 @@ def gemm_rate(gemms: list[Gemm], repeats: int = 3) -> float:
         if gm.batch == 1:
             mats.append((torch.randn(gm.m, gm.k), torch.randn(gm.k, gm.n), torch.empty(gm.m, gm.n)))
         else:
-            mats.append((torch.randn(gm.batch, gm.m, gm.k), torch.randn(gm.batch, gm.k, gm.n),
-                         torch.empty(gm.batch, gm.m, gm.n)))
+            mats.append(
+                (
+                    torch.randn(gm.batch, gm.m, gm.k),
+                    torch.randn(gm.batch, gm.k, gm.n),
+                    torch.empty(gm.batch, gm.m, gm.n),
+                )
+            )
     flops = sum(gm.flops for gm in gemms)
     for a, b, c in mats:  # warm-up
         torch.matmul(a, b, out=c)
@@ -100,8 +113,9 @@ def build_pearl(env: str, overrides: dict[str, Any], seed: int = 0):
     from drat_cli.config import compose
     from drat_cli.train import build
 
-    dotlist = [f"base.{k}={json.dumps(v) if isinstance(v, list) else v}"
-               for k, v in overrides.items()]
+    dotlist = [
+        f"base.{k}={json.dumps(v) if isinstance(v, list) else v}" for k, v in overrides.items()
+    ]
     cfg = compose(env, "pearl", "none", "td", overrides=[*dotlist, f"run.seed={seed}"])
     return cfg, build(cfg)
 
@@ -141,8 +155,9 @@ def bench_updates(threads: int = 2, rounds: int = 5, steps_per_round: int = 10) 
     }
 
 
-def bench_collection(n_tasks: int = 16, steps_per_task: int = 2000, rounds: int = 3,
-                     threads: int = 2) -> dict[str, Any]:
+def bench_collection(
+    n_tasks: int = 16, steps_per_task: int = 2000, rounds: int = 3, threads: int = 2
+) -> dict[str, Any]:
     """Env steps per second of batched collection (one policy forward for all tasks)."""
     from drat_cli.bases.pearl.rollout import PRIOR, Phase
 
@@ -172,11 +187,15 @@ def run_pearl_bench(out_dir: Path, quick: bool = False) -> dict[str, Any]:
     tune_allocator()
     rounds = 2 if quick else 5
     result = {
-        "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                    "torch": torch.__version__},
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "torch": torch.__version__,
+        },
         "updates": bench_updates(rounds=rounds, steps_per_round=3 if quick else 10),
-        "collection": bench_collection(steps_per_task=400 if quick else 2000,
-                                       rounds=2 if quick else 3),
+        "collection": bench_collection(
+            steps_per_task=400 if quick else 2000, rounds=2 if quick else 3
+        ),
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "pearl.json").write_text(json.dumps(result, indent=2) + "\n")

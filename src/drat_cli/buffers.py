@@ -84,8 +84,8 @@ class TaskBuffers:
                 value = torch.from_numpy(np.asarray(value))
             tensor[task, idx_t] = value.to(tensor.dtype).reshape(length, *tensor.shape[2:])
         self.next_traj_id += 1
-        self.ptr[task] = (start + length) % self.max_size if self.capacity == self.max_size else (
-            start + length
+        self.ptr[task] = (
+            (start + length) % self.max_size if self.capacity == self.max_size else (start + length)
         )
         self.size[task] = min(int(self.size[task]) + length, self.max_size)
 

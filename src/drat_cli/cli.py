@@ -17,7 +17,7 @@ from drat_cli import __version__
 console = Console()
 err_console = Console(stderr=True)
 
-DEFAULTS = {"base": "pearl", "relabel": "none", "target": "td"}
+DEFAULTS = {"base": "pearl", "relabel": "air (return for shared-reward envs)", "target": "drae"}
 
 
 class UserError(click.ClickException):
@@ -62,29 +62,44 @@ def plugin_options(fn):
     fn = click.option("--base", default=None, help=f"meta-RL base [{DEFAULTS['base']}]")(fn)
     fn = click.option("--relabel", default=None, help=f"relabeler [{DEFAULTS['relabel']}]")(fn)
     fn = click.option("--target", default=None, help=f"value target [{DEFAULTS['target']}]")(fn)
-    fn = click.option("--preset", default=None, help="registry preset: paper, quick, smoke, ...")(fn)
-    fn = click.option("--config", "config_file", type=click.Path(), default=None,
-                      help="YAML file merged after the preset")(fn)
+    fn = click.option(
+        "--method",
+        default=None,
+        help="a method of the paper (pearl, htr, hfr, air, ist, dr, drat): sets "
+        "--relabel and --target [drat]",
+    )(fn)
+    fn = click.option("--preset", default=None, help="registry preset: paper, quick, smoke, ...")(
+        fn
+    )
+    fn = click.option(
+        "--config",
+        "config_file",
+        type=click.Path(),
+        default=None,
+        help="YAML file merged after the preset",
+    )(fn)
     fn = click.option("--backend", default=None, help="simulator backend (config env.backend)")(fn)
     return fn
 
 
-def compose_from_options(env, base, relabel, target, preset, config_file, backend, overrides,
-                         seed=None):
-    from drat_cli.config import ConfigError, compose
+def compose_from_options(
+    env, base, relabel, target, method, preset, config_file, backend, overrides, seed=None
+):
+    from drat_cli.config import ConfigError, compose, resolve_plugins
 
     if env is None:
         from drat_cli import registry
 
         raise ConfigError(f"--env is required; valid envs: {', '.join(registry.names('envs'))}.")
-    overrides = list(overrides)
+    relabel, target, label = resolve_plugins(env, relabel, target, method)
+    overrides = [f"run.method={label}", *overrides]
     if seed is not None:
         overrides.append(f"run.seed={seed}")
     return compose(
         env,
         base or DEFAULTS["base"],
-        relabel or DEFAULTS["relabel"],
-        target or DEFAULTS["target"],
+        relabel,
+        target,
         preset=preset,
         config_file=config_file,
         overrides=overrides,
@@ -95,25 +110,59 @@ def compose_from_options(env, base, relabel, target, preset, config_file, backen
 @main.command(context_settings={"ignore_unknown_options": False})
 @plugin_options
 @click.option("--seed", type=int, default=None, help="run.seed")
-@click.option("--run-dir", type=click.Path(file_okay=False), default=None,
-              help="where the run is written [runs/ENV-BASE-RELABEL-TARGET-sSEED-TIME]")
-@click.option("--resume", "resume_dir", type=click.Path(file_okay=False), default=None,
-              help="continue the run in this directory from its latest checkpoint")
+@click.option(
+    "--run-dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="where the run is written [runs/ENV-BASE-RELABEL-TARGET-sSEED-TIME]",
+)
+@click.option(
+    "--resume",
+    "resume_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="continue the run in this directory from its latest checkpoint",
+)
 @click.option("--quiet", is_flag=True, help="no live display")
 @click.argument("overrides", nargs=-1)
 @friendly_errors
-def train(env, base, relabel, target, preset, config_file, backend, seed, run_dir, resume_dir,
-          quiet, overrides):
+def train(
+    env,
+    base,
+    relabel,
+    target,
+    method,
+    preset,
+    config_file,
+    backend,
+    seed,
+    run_dir,
+    resume_dir,
+    quiet,
+    overrides,
+):
     """Train an agent. OVERRIDES are key=value pairs, e.g. base.meta_batch=8 run.iterations=50."""
     from drat_cli.config import ConfigError, _merge, parse_overrides, to_yaml
     from drat_cli.train import load_run_config
     from drat_cli.train import train as run_training
 
     if resume_dir:
-        given = [n for n, v in (("--env", env), ("--base", base), ("--relabel", relabel),
-                                ("--target", target), ("--preset", preset),
-                                ("--config", config_file), ("--backend", backend),
-                                ("--seed", seed), ("--run-dir", run_dir)) if v is not None]
+        given = [
+            n
+            for n, v in (
+                ("--env", env),
+                ("--base", base),
+                ("--relabel", relabel),
+                ("--target", target),
+                ("--method", method),
+                ("--preset", preset),
+                ("--config", config_file),
+                ("--backend", backend),
+                ("--seed", seed),
+                ("--run-dir", run_dir),
+            )
+            if v is not None
+        ]
         if given:
             raise ConfigError(
                 f"--resume continues a run with its own config; drop {', '.join(given)} "
@@ -132,12 +181,14 @@ def train(env, base, relabel, target, preset, config_file, backend, seed, run_di
             (path / "config.yaml").write_text(to_yaml(cfg))
         last = run_training(cfg, path, resume=True, quiet=quiet, console=console)
     else:
-        cfg = compose_from_options(env, base, relabel, target, preset, config_file, backend,
-                                   overrides, seed)
+        cfg = compose_from_options(
+            env, base, relabel, target, method, preset, config_file, backend, overrides, seed
+        )
         if run_dir is None:
             stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-            run_dir = (f"runs/{cfg.env.name}-{cfg.base.name}-{cfg.relabel.name}-"
-                       f"{cfg.target.name}-s{cfg.run.seed}-{stamp}")
+            run_dir = (
+                f"runs/{cfg.env.name}-{cfg.base.name}-{cfg.run.method}-s{cfg.run.seed}-{stamp}"
+            )
         path = Path(run_dir)
         console.print(f"run directory: [bold]{path}[/]")
         last = run_training(cfg, path, resume=False, quiet=quiet, console=console)
@@ -152,10 +203,12 @@ def train(env, base, relabel, target, preset, config_file, backend, seed, run_di
 # -- eval ----------------------------------------------------------------------------
 @main.command("eval")
 @click.argument("checkpoint", type=click.Path())
-@click.option("--tasks", "split", type=click.Choice(["test", "train"]), default="test",
-              show_default=True)
-@click.option("--episodes", type=int, default=None,
-              help="evaluation repeats per task [base.num_evals]")
+@click.option(
+    "--tasks", "split", type=click.Choice(["test", "train"]), default="test", show_default=True
+)
+@click.option(
+    "--episodes", type=int, default=None, help="evaluation repeats per task [base.num_evals]"
+)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--backend", default=None, help="evaluate on another simulator backend")
 @friendly_errors
@@ -210,12 +263,13 @@ def config_group():
 @click.option("--seed", type=int, default=None)
 @click.argument("overrides", nargs=-1)
 @friendly_errors
-def config_show(env, base, relabel, target, preset, config_file, backend, seed, overrides):
+def config_show(env, base, relabel, target, method, preset, config_file, backend, seed, overrides):
     """Print the resolved YAML for these choices."""
     from drat_cli.config import to_yaml
 
-    cfg = compose_from_options(env, base, relabel, target, preset, config_file, backend,
-                               overrides, seed)
+    cfg = compose_from_options(
+        env, base, relabel, target, method, preset, config_file, backend, overrides, seed
+    )
     click.echo(to_yaml(cfg), nl=False)
 
 
@@ -242,18 +296,94 @@ def envs_show(name):
 
 # -- plot ----------------------------------------------------------------------------
 @main.command("plot")
-@click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("directory", type=click.Path(exists=True, file_okay=False))
 @friendly_errors
-def plot_cmd(run_dir):
-    """Draw PNGs for a run directory (learning curves, losses) into RUN_DIR/plots."""
-    from drat_cli.plots import plot_run
+def plot_cmd(directory):
+    """Draw PNGs for a run directory or a sweep directory into DIRECTORY/plots.
+
+    A sweep gets one figure per family (test return vs env steps, mean ± std over seeds, a
+    line per method), diagnostics figures, and summary.md with final and AUC returns.
+    """
+    from drat_cli.plots import plot_run, plot_sweep
     from drat_cli.train import RunError
 
-    path = Path(run_dir)
-    if not (path / "progress.csv").is_file():
-        raise RunError(f"{str(path)!r} has no progress.csv to plot.")
-    for p in plot_run(path):
+    path = Path(directory)
+    if (path / "sweep.json").is_file():
+        written = plot_sweep(path)
+    elif (path / "progress.csv").is_file():
+        written = plot_run(path)
+    else:
+        raise RunError(
+            f"{str(path)!r} is neither a run directory (progress.csv) nor a sweep "
+            "directory (sweep.json)."
+        )
+    for p in written:
         console.print(f"wrote {p}")
+
+
+@main.command("sweep")
+@click.option("--env", "envs", multiple=True, required=True, help="task family (repeatable)")
+@click.option(
+    "--method",
+    "methods",
+    multiple=True,
+    required=True,
+    help="method (repeatable): pearl, htr, hfr, air, ist, dr, drat",
+)
+@click.option("--seeds", type=int, default=3, show_default=True, help="seeds 0..N-1")
+@click.option("--preset", default=None)
+@click.option("--jobs", type=int, default=1, show_default=True, help="runs at a time")
+@click.option(
+    "--sweep-dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="[sweeps/TIME]; run again with the same folder to continue a sweep",
+)
+@click.argument("overrides", nargs=-1)
+@friendly_errors
+def sweep_cmd(envs, methods, seeds, preset, jobs, sweep_dir, overrides):
+    """Run every env × method × seed as its own process, resumably."""
+    from drat_cli.sweep import run_sweep
+
+    if sweep_dir is None:
+        sweep_dir = f"sweeps/{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    failed = run_sweep(
+        Path(sweep_dir), list(envs), list(methods), seeds, preset, jobs, list(overrides), console
+    )
+    if failed:
+        raise UserError(
+            f"{failed} run(s) of the sweep failed; their logs are named above. "
+            f"Run the same command again to retry them."
+        )
+
+
+@main.command("bench")
+@click.option("--quick", is_flag=True, help="fewer rounds (noisier numbers)")
+@click.option(
+    "--out", "out_dir", type=click.Path(file_okay=False), default="bench/results", show_default=True
+)
+@friendly_errors
+def bench_cmd(quick, out_dir):
+    """PEARL gradient steps/s vs this machine's GEMM rate, and collection env steps/s."""
+    from drat_cli.bench import run_pearl_bench
+
+    with console.status("benchmarking PEARL updates and collection"):
+        result = run_pearl_bench(Path(out_dir), quick=quick)
+    up, col = result["updates"], result["collection"]
+    table = Table(title="drat bench (results in " + str(Path(out_dir) / "pearl.json") + ")")
+    table.add_column("measure")
+    table.add_column("value", justify="right")
+    table.add_column("target", justify="right")
+    table.add_row("gradient steps / s (paper sizes)", f"{up['gradient_steps_per_s']:.2f}", "")
+    table.add_row("update GFLOP (analytic)", f"{up['update_gflop']:.1f}", "")
+    table.add_row("GEMM rate at the update's shapes", f"{up['gemm_rate_gflops']:.0f} GFLOP/s", "")
+    table.add_row("fraction of GEMM rate", f"{up['fraction_of_gemm_rate']:.0%}", "≥ 70%")
+    table.add_row(
+        f"collection env steps / s ({col['tasks']} tasks)",
+        f"{col['env_steps_per_s']:,.0f}",
+        "≥ 20,000",
+    )
+    console.print(table)
 
 
 def entry() -> None:  # pragma: no cover - console script shim

@@ -39,6 +39,7 @@ class RunConfig:
     """Keys under `run:`: what the trainer does around the algorithm."""
 
     seed: int = 0
+    method: str = ""  # the paper's method name this run is (registry/methods), for plots
     iterations: int = 500
     eval_every: int = 1
     checkpoint_every: int = 10  # keep checkpoints/iter_NNNNNN.pt every K iterations
@@ -72,14 +73,18 @@ def _parse_yaml(text: str, where: str) -> dict[str, Any]:
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise ConfigError(f"{where} must hold a mapping of config sections, not {type(data).__name__}.")
+        raise ConfigError(
+            f"{where} must hold a mapping of config sections, not {type(data).__name__}."
+        )
     return data
 
 
 def _schema_node(cls: type, name: str) -> DictConfig:
     config_cls = getattr(cls, "Config", None)
     if config_cls is None or not is_dataclass(config_cls):
-        raise ConfigError(f"plugin {name!r} ({cls.__module__}.{cls.__qualname__}) has no Config dataclass.")
+        raise ConfigError(
+            f"plugin {name!r} ({cls.__module__}.{cls.__qualname__}) has no Config dataclass."
+        )
     node = OmegaConf.structured(config_cls)
     if "name" in [f.name for f in fields(config_cls)]:
         node.name = name
@@ -199,6 +204,53 @@ def compose(
     return cfg
 
 
+DEFAULT_METHOD = "drat"
+
+
+def method_plugins(method: str, env: str) -> tuple[str, str]:
+    """(relabeler, target) that `--method` names for this family (registry/methods/)."""
+    data = read_registry_yaml("methods", method)
+    if data is None:
+        valid = registry_names("methods")
+        raise ConfigError(
+            f"unknown method {method!r}{registry.closest_hint(method, valid)}; "
+            f"valid methods: {', '.join(valid)}."
+        )
+    spec = data.get("method", {})
+    try:
+        family = registry.load("envs", env)
+    except registry.PluginError as exc:
+        raise ConfigError(str(exc)) from None
+    shared = bool(getattr(family, "shared_reward", False))
+    relabel = spec.get("relabel_shared_reward", spec["relabel"]) if shared else spec["relabel"]
+    return relabel, spec["target"]
+
+
+def method_label(env: str, relabel: str, target: str) -> str:
+    """The registry method name these choices amount to, else `relabel+target`."""
+    for name in registry_names("methods"):
+        if method_plugins(name, env) == (relabel, target):
+            return name
+    return f"{relabel}+{target}"
+
+
+def resolve_plugins(
+    env: str, relabel: str | None, target: str | None, method: str | None
+) -> tuple[str, str, str]:
+    """--method expands to --relabel/--target; what is not given comes from `drat`."""
+    if method and (relabel or target):
+        raise ConfigError(
+            f"--method {method} already chooses the relabeler and target; give --method or "
+            "--relabel/--target, not both."
+        )
+    if method:
+        rel, tgt = method_plugins(method, env)
+        return rel, tgt, method
+    default_rel, default_tgt = method_plugins(DEFAULT_METHOD, env)
+    rel, tgt = relabel or default_rel, target or default_tgt
+    return rel, tgt, method_label(env, rel, tgt)
+
+
 def to_yaml(cfg: DictConfig) -> str:
     return OmegaConf.to_yaml(cfg, resolve=True)
 
@@ -209,6 +261,8 @@ def load_resolved(text: str, where: str) -> DictConfig:
     try:
         names = {s: data[s]["name"] for s in ("env", "base", "relabel", "target")}
     except (KeyError, TypeError):
-        raise ConfigError(f"{where} is not a drat run config (no env/base/relabel/target names).") from None
+        raise ConfigError(
+            f"{where} is not a drat run config (no env/base/relabel/target names)."
+        ) from None
     cfg = compose(names["env"], names["base"], names["relabel"], names["target"])
     return _merge(cfg, data, where)

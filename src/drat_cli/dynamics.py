@@ -274,6 +274,7 @@ class DynamicsEnsemble(nn.Module):
         if obs is None:
             return math.exp(self.min_logstd)
         _, std = self.predict(task_ids, obs, act)
+        std = std[torch.isfinite(std)]  # padded garbage (NaN inputs) must not decide σ
         return float(std.min()) if std.numel() else math.exp(self.min_logstd)
 
     @torch.no_grad()

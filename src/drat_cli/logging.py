@@ -89,8 +89,10 @@ class TensorBoardLog:
         try:
             from torch.utils.tensorboard import SummaryWriter
         except ImportError:
-            console.print("[yellow]run.tensorboard is on but tensorboard is not installed "
-                          "(pip install 'drat-cli[tb]'); writing progress.csv only.[/]")
+            console.print(
+                "[yellow]run.tensorboard is on but tensorboard is not installed "
+                "(pip install 'drat-cli[tb]'); writing progress.csv only.[/]"
+            )
             return
         self.writer = SummaryWriter(str(folder))
 
@@ -110,7 +112,14 @@ class TensorBoardLog:
 class LiveDisplay:
     """Iteration, env steps, latest returns, losses and ETA, refreshed once per iteration."""
 
-    SHOWN = ("eval/return_test", "eval/return_train", "loss/qf", "loss/vf", "loss/policy", "loss/kl")
+    SHOWN = (
+        "eval/return_test",
+        "eval/return_train",
+        "loss/qf",
+        "loss/vf",
+        "loss/policy",
+        "loss/kl",
+    )
 
     def __init__(self, console: Console, total: int, start: int, quiet: bool, title: str) -> None:
         self.console = console
@@ -125,8 +134,9 @@ class LiveDisplay:
 
     def __enter__(self) -> LiveDisplay:
         if not self.quiet:
-            self.live = Live(self._render(), console=self.console, refresh_per_second=4,
-                             transient=False)
+            self.live = Live(
+                self._render(), console=self.console, refresh_per_second=4, transient=False
+            )
             self.live.__enter__()
         return self
 

@@ -32,8 +32,11 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     fig, ax = plt.subplots(figsize=(6, 4))
     for split in ("test", "train"):
         key = f"eval/return_{split}"
-        pts = [(s, r[key]) for s, r in zip(steps, rows, strict=True)
-               if key in r and not math.isnan(r[key])]
+        pts = [
+            (s, r[key])
+            for s, r in zip(steps, rows, strict=True)
+            if key in r and not math.isnan(r[key])
+        ]
         if pts:
             ax.plot(*zip(*pts, strict=True), marker="o", ms=3, label=f"{split} tasks")
     ax.set_xlabel("environment steps")
@@ -61,4 +64,142 @@ def plot_run(run_dir: str | Path) -> list[Path]:
         fig.savefig(path, dpi=100)
         plt.close(fig)
         written.append(path)
+    return written
+
+
+DIAGNOSTICS = (
+    ("target/rho_pi_mean", "mean ρπ of transferred transitions"),
+    ("target/w_d_mean", "mean dynamics weight w_d"),
+    ("target/rho_l", "ρ_l (DRaE's lower clip)"),
+    ("diag/value_error_dr", "|mean V_DR − MC return|"),
+    ("diag/value_error_v", "|mean V − MC return|"),
+    ("target/dr_std", "std of DR estimates"),
+)
+
+
+def sweep_runs(sweep_dir: Path) -> dict[str, dict[str, list[list[dict[str, float]]]]]:
+    """env → method → list (over seeds) of progress rows."""
+    import json
+
+    spec = json.loads((sweep_dir / "sweep.json").read_text())
+    out: dict[str, dict[str, list]] = {}
+    for env in spec["envs"]:
+        for method in spec["methods"]:
+            for seed in range(spec["seeds"]):
+                path = sweep_dir / env / method / f"seed{seed}" / "progress.csv"
+                if path.is_file():
+                    rows = read_progress(path)
+                    if rows:
+                        out.setdefault(env, {}).setdefault(method, []).append(rows)
+    return out
+
+
+def curve(runs: list[list[dict[str, float]]], key: str):
+    """Mean and std over seeds of `key` against mean env steps, at iterations all seeds have."""
+    import numpy as np
+
+    n = min(len(r) for r in runs)
+    steps = np.array([[r[i]["env_steps"] for i in range(n)] for r in runs]).mean(0)
+    vals = np.array([[r[i].get(key, math.nan) for i in range(n)] for r in runs])
+    keep = ~np.isnan(vals).any(0)
+    return steps[keep], vals[:, keep].mean(0), vals[:, keep].std(0)
+
+
+def summarise(data: dict) -> list[dict]:
+    """Final and area-under-curve test returns per env and method (mean ± std over seeds)."""
+    import numpy as np
+
+    rows = []
+    for env, methods in data.items():
+        for method, runs in methods.items():
+            finals, aucs = [], []
+            for r in runs:
+                pts = [
+                    (x["env_steps"], x["eval/return_test"])
+                    for x in r
+                    if not math.isnan(x.get("eval/return_test", math.nan))
+                ]
+                if not pts:
+                    continue
+                s, v = np.array(pts).T
+                finals.append(v[-1])
+                aucs.append(np.trapezoid(v, s) / (s[-1] - s[0]) if len(s) > 1 else v[-1])
+            if finals:
+                rows.append(
+                    {
+                        "env": env,
+                        "method": method,
+                        "seeds": len(finals),
+                        "final_mean": float(np.mean(finals)),
+                        "final_std": float(np.std(finals)),
+                        "auc_mean": float(np.mean(aucs)),
+                        "auc_std": float(np.std(aucs)),
+                    }
+                )
+    return rows
+
+
+def plot_sweep(sweep_dir: str | Path) -> list[Path]:
+    """Per family: test return vs env steps (mean ± std over seeds, a line per method), the
+    diagnostics of the paper's Figs. 4–5, and summary.md / summary.json with final and AUC."""
+    import json
+
+    sweep_dir = Path(sweep_dir)
+    data = sweep_runs(sweep_dir)
+    plt = _pyplot()
+    out_dir = sweep_dir / "plots"
+    out_dir.mkdir(exist_ok=True)
+    written = []
+    for env, methods in data.items():
+        fig, ax = plt.subplots(figsize=(6.5, 4.2))
+        for method, runs in sorted(methods.items()):
+            x, m, s = curve(runs, "eval/return_test")
+            if len(x):
+                ax.plot(x, m, label=f"{method} ({len(runs)})")
+                ax.fill_between(x, m - s, m + s, alpha=0.2)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("test return (last trajectory)")
+        ax.set_title(env)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = out_dir / f"{env}-returns.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+        present = [
+            (k, t) for k, t in DIAGNOSTICS if any(k in runs[0][0] for runs in methods.values())
+        ]
+        if present:
+            fig, axes = plt.subplots(1, len(present), figsize=(3.6 * len(present), 3.2))
+            axes = axes if len(present) > 1 else [axes]
+            for ax, (key, title) in zip(axes, present, strict=True):
+                for method, runs in sorted(methods.items()):
+                    if key in runs[0][0]:
+                        x, m, s = curve(runs, key)
+                        if len(x):
+                            ax.plot(x, m, label=method)
+                            ax.fill_between(x, m - s, m + s, alpha=0.2)
+                ax.set_title(title, fontsize=9)
+                ax.set_xlabel("env steps")
+                ax.grid(alpha=0.3)
+            axes[0].legend(fontsize=7)
+            fig.tight_layout()
+            path = out_dir / f"{env}-diagnostics.png"
+            fig.savefig(path, dpi=100)
+            plt.close(fig)
+            written.append(path)
+    rows = summarise(data)
+    (sweep_dir / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
+    lines = [
+        "| env | method | seeds | final test return | AUC (mean return over steps) |",
+        "|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['env']} | {r['method']} | {r['seeds']} | {r['final_mean']:.3f} ± "
+            f"{r['final_std']:.3f} | {r['auc_mean']:.3f} ± {r['auc_std']:.3f} |"
+        )
+    (sweep_dir / "summary.md").write_text("\n".join(lines) + "\n")
+    written += [sweep_dir / "summary.md", sweep_dir / "summary.json"]
     return written

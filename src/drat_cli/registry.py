@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import difflib
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any
 
@@ -37,8 +37,9 @@ def normalise_group(group: str) -> str:
     if group in SHORT_GROUPS:
         return SHORT_GROUPS[group]
     valid = ", ".join(list(SHORT_GROUPS) + list(PLUGIN_GROUPS))
-    raise PluginError(f"unknown plugin group {group!r}{closest_hint(group, SHORT_GROUPS)}; "
-                      f"valid groups: {valid}.")
+    raise PluginError(
+        f"unknown plugin group {group!r}{closest_hint(group, SHORT_GROUPS)}; valid groups: {valid}."
+    )
 
 
 def closest_hint(name: str, candidates) -> str:
@@ -53,7 +54,7 @@ def _dist_of(ep: EntryPoint) -> tuple[str, str]:
     return dist.metadata["Name"] or dist.name, dist.version
 
 
-@lru_cache(maxsize=None)
+@cache
 def _entry_points(group: str) -> dict[str, tuple[EntryPoint, ...]]:
     found: dict[str, dict[tuple[str, str], EntryPoint]] = {}
     for ep in entry_points(group=group):

@@ -23,7 +23,9 @@ from drat_cli.config import ConfigError, load_resolved, to_yaml
 from drat_cli.logging import LiveDisplay, ProgressCSV, TensorBoardLog
 
 LATEST = "latest.pt"
-FAULT_ENV = "DRAT_FAULT"  # test hook: "before-checkpoint:K" or "after-checkpoint:K" kills the process
+FAULT_ENV = (
+    "DRAT_FAULT"  # test hook: "before-checkpoint:K" or "after-checkpoint:K" kills the process
+)
 
 
 def inject_fault(point: str, iteration: int) -> None:
@@ -84,8 +86,12 @@ def git_commit() -> str | None:
 
 def plugin_versions(cfg: DictConfig) -> dict[str, dict[str, str]]:
     out = {}
-    for section, group in (("env", "envs"), ("base", "bases"), ("relabel", "relabelers"),
-                           ("target", "targets")):
+    for section, group in (
+        ("env", "envs"),
+        ("base", "bases"),
+        ("relabel", "relabelers"),
+        ("target", "targets"),
+    ):
         ep = registry.entry_point(group, cfg[section].name)
         dist = getattr(ep, "dist", None)
         out[section] = {
@@ -179,7 +185,9 @@ def train(
         progress.truncate_after(start - 1)
     tb = TensorBoardLog(run_dir / "tb", bool(cfg.run.tensorboard), console)
     total = int(cfg.run.iterations)
-    title = f"drat train · {cfg.env.name} · {cfg.base.name} · {cfg.relabel.name} · {cfg.target.name}"
+    title = (
+        f"drat train · {cfg.env.name} · {cfg.base.name} · {cfg.relabel.name} · {cfg.target.name}"
+    )
     row: dict[str, Any] = {}
     with LiveDisplay(console, total, start, quiet, title) as live:
         if payload is None:
@@ -213,7 +221,8 @@ def train(
             every = int(cfg.run.checkpoint_every)
             if every > 0 and (it + 1) % every == 0:
                 checkpoint.save(
-                    ckpt_dir / f"iter_{it:06d}.pt", checkpoint_payload(cfg, comps, it, buffers=False)
+                    ckpt_dir / f"iter_{it:06d}.pt",
+                    checkpoint_payload(cfg, comps, it, buffers=False),
                 )
             live.update(row)
     tb.close()
@@ -240,8 +249,12 @@ def evaluate_checkpoint(
     rng = np.random.default_rng(int(seed))
     result = comps.base.evaluate(split, episodes, rng)
     result.update(
-        {"checkpoint": str(path), "iteration": int(payload["iteration"]), "seed": int(seed),
-         "env": cfg.env.name, "episodes": episodes if episodes is not None else
-         int(cfg.base.get("num_evals", 1))}
+        {
+            "checkpoint": str(path),
+            "iteration": int(payload["iteration"]),
+            "seed": int(seed),
+            "env": cfg.env.name,
+            "episodes": episodes if episodes is not None else int(cfg.base.get("num_evals", 1)),
+        }
     )
     return result

@@ -87,12 +87,13 @@ class _ForwardParams(MujocoTaskFamily):
 
     def healthy(self, state: np.ndarray) -> np.ndarray:
         z, angle = state[..., 1], state[..., 2]
-        rest = state[..., 2:]  # Gymnasium's state_vector()[2:]
+        ok = (self.healthy_z[0] < z) & (z < self.healthy_z[1])
+        ok &= (self.healthy_angle[0] < angle) & (angle < self.healthy_angle[1])
         lo, hi = self.healthy_state
-        ok_state = np.all((lo < rest) & (rest < hi), axis=-1)
-        ok_z = (self.healthy_z[0] < z) & (z < self.healthy_z[1])
-        ok_angle = (self.healthy_angle[0] < angle) & (angle < self.healthy_angle[1])
-        return ok_state & ok_z & ok_angle
+        if np.isfinite(lo) or np.isfinite(hi):
+            rest = state[..., 2:]  # Gymnasium's state_vector()[2:]
+            ok &= np.all((lo < rest) & (rest < hi), axis=-1)
+        return ok
 
     def terminated(self, next_state: np.ndarray) -> np.ndarray:
         return ~self.healthy(next_state)

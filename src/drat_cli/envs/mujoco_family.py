@@ -75,7 +75,10 @@ def sparse_goal_reward(distance: np.ndarray, radius: float) -> np.ndarray:
 
 def broadcast_reward(reward: np.ndarray, task_ids: Any, state: np.ndarray) -> np.ndarray:
     """A task-independent reward expanded to `broadcast(task_ids.shape, state.shape[:-1])`."""
-    shape = np.broadcast_shapes(np.shape(task_ids), np.shape(state)[:-1])
+    ids_shape, batch_shape = np.shape(task_ids), np.shape(state)[:-1]
+    if ids_shape == batch_shape == np.shape(reward):  # the stepping case: nothing to expand
+        return np.asarray(reward, dtype=np.float64)
+    shape = np.broadcast_shapes(ids_shape, batch_shape)
     return np.array(np.broadcast_to(reward, shape), dtype=np.float64)
 
 
@@ -148,7 +151,8 @@ class MujocoTaskFamily(TaskFamilyBase):
     # -- simulation hooks -------------------------------------------------------------
     def action_to_ctrl(self, action: np.ndarray) -> np.ndarray:
         """Normalised actions (any leading shape) to controls inside the actuator ranges."""
-        return self.ctrl_center + self.ctrl_half_range * np.clip(action, -1.0, 1.0)
+        clipped = np.minimum(np.maximum(action, -1.0), 1.0)  # np.clip is slow on small arrays
+        return self.ctrl_center + self.ctrl_half_range * clipped
 
     def initial_qpos_qvel(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Gymnasium v5's reset: nominal qpos0 and zero velocity plus U(±scale) noise."""
@@ -173,7 +177,7 @@ class MujocoTaskFamily(TaskFamilyBase):
     def control_cost(self, action: np.ndarray, weight: float) -> np.ndarray:
         """weight · ||ctrl||² on the actuator controls, as Gymnasium's `data.ctrl` cost."""
         ctrl = self.action_to_ctrl(action)
-        return weight * np.sum(ctrl * ctrl, axis=-1)
+        return weight * np.einsum("...i,...i->...", ctrl, ctrl)
 
     # -- docs -------------------------------------------------------------------------
     def describe(self) -> dict[str, Any]:

@@ -41,7 +41,8 @@ TRAJ_FIELDS: dict[str, Any] = {
 }
 
 
-def _numpy(value: Any) -> np.ndarray:
+def as_numpy(value: Any) -> np.ndarray:
+    """Numpy view of an array or a (CPU) torch tensor."""
     if isinstance(value, torch.Tensor):
         return value.detach().cpu().numpy()
     return np.asarray(value)
@@ -149,10 +150,10 @@ class TrajectoryStore:
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.n_slots, self.horizon = int(state["n_slots"]), int(state["horizon"])
-        self.data = {k: _numpy(v).copy() for k, v in state["data"].items()}
-        self.length = _numpy(state["length"]).astype(np.int64)
-        self.source = _numpy(state["source"]).astype(np.int64)
-        self.seq = _numpy(state["seq"]).astype(np.int64)
+        self.data = {k: as_numpy(v).copy() for k, v in state["data"].items()}
+        self.length = as_numpy(state["length"]).astype(np.int64)
+        self.source = as_numpy(state["source"]).astype(np.int64)
+        self.seq = as_numpy(state["seq"]).astype(np.int64)
 
 
 class TrajectoryCache:
@@ -179,7 +180,7 @@ class TrajectoryCache:
         missing = [k for k in TRAJ_FIELDS if k not in path]
         if missing:
             raise ValueError(f"a path given to a relabeler lacks the fields {missing}.")
-        arrays = {k: _numpy(path[k]) for k in TRAJ_FIELDS}
+        arrays = {k: as_numpy(path[k]) for k in TRAJ_FIELDS}
         length = int(arrays["obs"].shape[0])
         if length == 0:
             return -1
@@ -231,7 +232,7 @@ class TrajectoryCache:
                 f"{self.per_task}."
             )
         self.n_added = int(state["n_added"])
-        self.task_count = _numpy(state["task_count"]).astype(np.int64)
+        self.task_count = as_numpy(state["task_count"]).astype(np.int64)
         self.ring.load_state_dict(state["ring"])
         self.recent.load_state_dict(state["recent"])
 

@@ -139,6 +139,15 @@ class RecursiveTarget:
         return dr_values(p.reward, p.v, p.q, p.rho_pi, p.w_d, p.bootstrap, gamma, p.done)
 
     @torch.no_grad()
+    def values(self, windows: Any, gamma: float) -> torch.Tensor:
+        """The estimates V̂(s_t) themselves (V_DR, or V_IS for `is`) `[B, H]`, 0 where padded.
+
+        Pure: no ρ_var is accumulated (for diagnostics such as the value error vs returns).
+        """
+        p = PreparedWindows(windows, float(self.cfg.max_log_rho_pi))
+        return torch.where(p.valid, self._estimate(p, gamma), 0.0)
+
+    @torch.no_grad()
     def targets(self, windows: Any, gamma: float) -> tuple[torch.Tensor, dict[str, float]]:
         """Critic targets `r(t) + γ w_d(t) V̂(s_{t+1})` `[B, H]` (0 where padded), diagnostics."""
         p = PreparedWindows(windows, float(self.cfg.max_log_rho_pi))

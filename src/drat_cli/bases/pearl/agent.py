@@ -7,8 +7,7 @@ import copy
 import torch
 from torch import nn
 
-from drat_cli.bases.pearl.networks import ContextEncoder, TanhGaussianPolicy, TwinQ
-from drat_cli.bases.pearl.networks import MLP
+from drat_cli.bases.pearl.networks import MLP, ContextEncoder, TanhGaussianPolicy, TwinQ
 
 
 class PearlAgent(nn.Module):

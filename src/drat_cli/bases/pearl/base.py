@@ -254,7 +254,8 @@ class Pearl:
             self.hindsight = hindsight_tensors(batch)
             return out
         w_d = self.target.dynamics_weights(
-            torch.as_tensor(batch.source_task), torch.as_tensor(batch.target_task),
+            torch.as_tensor(batch.source_task),
+            torch.as_tensor(batch.target_task),
             torch.as_tensor(batch.obs, dtype=torch.float32),
             torch.as_tensor(batch.action, dtype=torch.float32),
             torch.as_tensor(batch.next_obs, dtype=torch.float32),
@@ -269,9 +270,11 @@ class Pearl:
         ids = self.family.train_ids
         views = [self.replay.task_view(int(k)) for k in ids]
         return self.dynamics.fit(
-            [v["obs"] for v in views], [v["action"] for v in views],
+            [v["obs"] for v in views],
+            [v["action"] for v in views],
             [v["next_obs"] for v in views],
-            steps=int(c.dynamics_train_steps), batch_size=int(c.dynamics_batch_size),
+            steps=int(c.dynamics_train_steps),
+            batch_size=int(c.dynamics_batch_size),
             generator=self.gen,
         )
 
@@ -287,8 +290,16 @@ class Pearl:
         key = self.critic_key
 
         def rows_for(z: torch.Tensor) -> TransferRows:
-            w = evaluate_windows(self.agent, win, z[slots], key, float(self.c.reward_scale),
-                                 self.needs_critic, ts.source_task[rows], ts.target_task[rows])
+            w = evaluate_windows(
+                self.agent,
+                win,
+                z[slots],
+                key,
+                float(self.c.reward_scale),
+                self.needs_critic,
+                ts.source_task[rows],
+                ts.target_task[rows],
+            )
             target, diag = self.target.targets(w, float(self.c.discount))
             for k, v in diag.items():
                 self._diag_sums[f"target/{k}"] = self._diag_sums.get(f"target/{k}", 0.0) + v
@@ -319,8 +330,16 @@ class Pearl:
         targets = ts.target_task[rows].numpy()
         with torch.no_grad():
             z = self.agent.sample_z(self.sample_context(targets), None, self.gen)
-            w = evaluate_windows(self.agent, win, z, self.critic_key, float(self.c.reward_scale),
-                                 True, ts.source_task[rows], ts.target_task[rows])
+            w = evaluate_windows(
+                self.agent,
+                win,
+                z,
+                self.critic_key,
+                float(self.c.reward_scale),
+                True,
+                ts.source_task[rows],
+                ts.target_task[rows],
+            )
         gamma = float(self.c.discount)
         disc = gamma ** torch.arange(T, dtype=torch.float32)
         mc = (w.reward * w.valid * disc).sum(-1)
@@ -370,8 +389,10 @@ class Pearl:
             t = (u * lengths[:, None]).long()
             e = ep[:, None]
             obs, act = pool["obs"][e, t], pool["action"][e, t]
-            rew, nxt = pool[self.critic_key if target == "batch" else "reward"][e, t], \
-                pool["next_obs"][e, t]
+            rew, nxt = (
+                pool[self.critic_key if target == "batch" else "reward"][e, t],
+                pool["next_obs"][e, t],
+            )
             slots = torch.from_numpy(chosen)
             if target == "context":
                 context[slots] = self.agent.context_rows(obs, act, rew, nxt)
@@ -388,8 +409,9 @@ class Pearl:
         if split == "test":
             task_ids = fam.test_ids
         elif split == "train":
-            task_ids = rng.choice(fam.train_ids, size=min(len(fam.test_ids), len(fam.train_ids)),
-                                  replace=False)
+            task_ids = rng.choice(
+                fam.train_ids, size=min(len(fam.test_ids), len(fam.train_ids)), replace=False
+            )
         else:
             raise ValueError(f"unknown task split {split!r}; valid splits: train, test.")
         repeats = int(c.num_evals) if episodes is None else int(episodes)

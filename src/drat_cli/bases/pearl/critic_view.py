@@ -43,7 +43,9 @@ class PearlCriticView:
 
     def own_context(self, task_ids, n: int) -> dict[str, np.ndarray]:
         b = self.base.encoder_buffer.sample(
-            np.asarray(task_ids), int(n), self.base.gen,
+            np.asarray(task_ids),
+            int(n),
+            self.base.gen,
             names=("obs", "action", "reward", "next_obs"),
         )
         return {k: v.numpy() for k, v in b.items()}

@@ -16,7 +16,9 @@ import torch
 
 # z source of a phase
 PRIOR = "prior"  # z ~ N(0, I) for every trajectory
-POSTERIOR = "posterior"  # first trajectory from the prior, then z ~ q(z | context from the enc buffer)
+POSTERIOR = (
+    "posterior"  # first trajectory from the prior, then z ~ q(z | context from the enc buffer)
+)
 ONLINE = "online"  # evaluation: z from the context accumulated in this rollout itself
 
 

@@ -16,8 +16,17 @@ from drat_cli.api import TransferBatch, TransferWindows
 from drat_cli.bases.pearl.agent import PearlAgent
 from drat_cli.bases.pearl.networks import tanh_gaussian_log_prob
 
-FIELDS = ("obs", "action", "pre_tanh_action", "next_obs", "reward", "dense_reward", "terminal",
-          "behaviour_logp", "valid")
+FIELDS = (
+    "obs",
+    "action",
+    "pre_tanh_action",
+    "next_obs",
+    "reward",
+    "dense_reward",
+    "terminal",
+    "behaviour_logp",
+    "valid",
+)
 
 
 @dataclass
@@ -39,8 +48,15 @@ class TransferSet:
         for name in FIELDS:
             arr = np.asarray(getattr(batch, name))[order]
             data[name] = torch.from_numpy(np.ascontiguousarray(arr))
-        for name in ("obs", "action", "pre_tanh_action", "next_obs", "reward", "dense_reward",
-                     "behaviour_logp"):
+        for name in (
+            "obs",
+            "action",
+            "pre_tanh_action",
+            "next_obs",
+            "reward",
+            "dense_reward",
+            "behaviour_logp",
+        ):
             data[name] = data[name].float()
         data["terminal"] = data["terminal"].bool()
         data["valid"] = data["valid"].bool()
@@ -141,10 +157,16 @@ def evaluate_windows(
 
 def hindsight_tensors(batch: TransferBatch) -> dict[str, torch.Tensor]:
     """HTR's episode pool as tensors; each episode is its own task (target_task = -1)."""
-    out = {name: torch.from_numpy(np.ascontiguousarray(getattr(batch, name)))
-           for name in FIELDS}
-    for name in ("obs", "action", "pre_tanh_action", "next_obs", "reward", "dense_reward",
-                 "behaviour_logp"):
+    out = {name: torch.from_numpy(np.ascontiguousarray(getattr(batch, name))) for name in FIELDS}
+    for name in (
+        "obs",
+        "action",
+        "pre_tanh_action",
+        "next_obs",
+        "reward",
+        "dense_reward",
+        "behaviour_logp",
+    ):
         out[name] = out[name].float()
     out["terminal"] = out["terminal"].bool()
     out["length"] = out["valid"].bool().sum(-1).clamp_min(1)

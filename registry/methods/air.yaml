@@ -1,0 +1,5 @@
+# `--method air`: the relabeler and value target this method of the paper uses.
+method:
+  relabel: air                 # for families whose tasks differ in reward
+  relabel_shared_reward: air  # for families that share one reward (differ in dynamics only)
+  target: td

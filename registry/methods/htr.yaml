@@ -1,0 +1,5 @@
+# `--method htr`: the relabeler and value target this method of the paper uses.
+method:
+  relabel: htr                 # for families whose tasks differ in reward
+  relabel_shared_reward: htr  # for families that share one reward (differ in dynamics only)
+  target: td

@@ -1,0 +1,3 @@
+# No sample transfer: plain PEARL (SPEC §4).
+relabel:
+  name: none

@@ -1,0 +1,93 @@
+"""`air`: approximate inverse-RL relabelling (Generalized Hindsight), SPEC §4.
+
+Candidates are the `candidates_per_task` most recent trajectories of every train task (N
+candidates for one per task, as the DRaT paper does). Each is relabelled to the task under
+which it beats the largest share of the recent cache (its percentile rank there), not the
+task under which its raw return is largest: returns of different tasks live on different
+scales, ranks do not. Ties go to the higher raw return, then to the lowest task id.
+
+Generalized Hindsight stores the relabelled copy and keeps the original. The original copy
+is already in its own task's buffer, so D_j only holds candidates of other tasks that were
+relabelled to j; a candidate whose best task is its own is not transferred.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from drat_cli.api import CriticView, TransferBatch
+from drat_cli.relabel.cache import (
+    CachedRelabeler,
+    Rows,
+    dense_rewards,
+    reward_matrix,
+    transfer_batch,
+)
+
+
+@dataclass
+class AIRRelabelConfig:
+    name: str = "air"
+    cache_size: int = 500  # recent trajectories (all train tasks) the candidates are ranked in
+    candidates_per_task: int = 1  # most recent trajectories of each train task relabelled
+
+
+def percentile_scores(candidate_returns: np.ndarray, cache_returns: np.ndarray) -> np.ndarray:
+    """`[N, K]` twice the mid-percentile rank count of each candidate in the cache per task:
+    2·#(cache < R) + #(cache == R), exact integers so that ties compare exactly."""
+    c, r = candidate_returns[:, None, :], cache_returns[None, :, :]
+    return 2 * np.sum(r < c, axis=1) + np.sum(r == c, axis=1)
+
+
+def air_choice(candidate_returns: np.ndarray, cache_returns: np.ndarray) -> np.ndarray:
+    """For each candidate (row of `candidate_returns[N, K]`), the column of the task where
+    its percentile rank in `cache_returns[M, K]` is highest; ties: higher return, then the
+    lowest column."""
+    score = percentile_scores(candidate_returns, cache_returns)
+    best = score == score.max(axis=1, keepdims=True)
+    tied = np.where(best, candidate_returns, -np.inf)
+    best &= tied == tied.max(axis=1, keepdims=True)
+    return np.argmax(best, axis=1)
+
+
+class AIRRelabel(CachedRelabeler):
+    """D_j = recent trajectories of other tasks that rank highest (percentile) under task j."""
+
+    Config = AIRRelabelConfig
+    name = "air"
+    mode = "transfer"
+
+    def __init__(self, cfg: Any = None) -> None:
+        cfg = cfg if cfg is not None else AIRRelabelConfig()
+        super().__init__(cfg, per_task=int(cfg.candidates_per_task))
+
+    def select(
+        self,
+        family: Any,
+        train_ids: np.ndarray,
+        rng: np.random.Generator,
+        critic: CriticView | None = None,
+    ) -> TransferBatch | None:
+        """One reward call for the return matrix over candidates ∪ cache; no randomness."""
+        if len(self.cache) == 0:
+            return None
+        targets = np.sort(np.asarray(train_ids, dtype=np.int64))
+        candidates = self.cache.recent_rows(targets)
+        n = len(candidates)
+        if n == 0:
+            return None
+        both = Rows.concat([candidates, self.cache.ring.rows(self.cache.ring_slots())])
+        per_step = reward_matrix(family, targets, both)  # [K, N + M, T]
+        returns = per_step.sum(-1).T  # [N + M, K]
+        choice = air_choice(returns[:n], returns[n:])
+        moved = np.flatnonzero(targets[choice] != candidates.source)
+        if len(moved) == 0:
+            return None
+        chosen = candidates.take(moved)
+        target = targets[choice[moved]]
+        reward = per_step[choice[moved], moved]
+        dense = dense_rewards(family, target, chosen, reward)
+        return transfer_batch(chosen, target, reward, dense)

@@ -1,0 +1,201 @@
+"""`hfr`: Hindsight Foresight Relabeling, `hfr-q` (SPEC §4, baselines §2).
+
+For every trajectory τ new since the last `select`: with probability `original_prob` it is
+kept for its own task only (not transferred). Otherwise, for every train task k, the
+utility U(τ, k) is the critic's mean min-Q over `utility_batch_size` start states of k with
+z inferred from τ relabelled under k; log Z_k = logsumexp over `log_z_samples` contexts of
+k's own data − log(log_z_samples); τ goes to k ~ softmax_k(U(τ, k) − log Z_k).
+
+A trajectory is decided once, when it is first seen (HFR stores it once); D_j is every
+cached trajectory of another task whose decision is j, so the transfer set is a window of
+recent decisions like the other relabelers' and is rebuilt the same way each iteration.
+All start states of task k in one select are the same draw, for U and log Z alike
+(common random numbers: U − log Z then compares like with like). The coin comes first, so
+kept trajectories cost no critic calls.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from drat_cli.api import CriticView, TransferBatch
+from drat_cli.relabel.cache import (
+    CachedRelabeler,
+    Rows,
+    as_numpy,
+    dense_rewards,
+    reward_matrix,
+    transfer_batch,
+)
+
+UNDECIDED = -2  # seen by observe, not yet by select
+KEPT = -1  # kept for its own task: not transferred
+
+
+@dataclass
+class HFRRelabelConfig:
+    name: str = "hfr"
+    cache_size: int = 500  # recent trajectories whose decisions make up D_j
+    utility_batch_size: int = 64  # start states per utility (HFR's utility_batch_size)
+    log_z_samples: int = 20  # contexts of each task's own data for log Z_k
+    original_prob: float = 0.5  # chance a new trajectory stays with its own task only
+    utility_chunk_size: int = 512  # most rows per critic.utility call (memory bound)
+
+
+def log_softmax(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    m = np.max(x, axis=axis, keepdims=True)
+    return x - m - np.log(np.sum(np.exp(x - m), axis=axis, keepdims=True))
+
+
+def logsumexp(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    m = np.max(x, axis=axis, keepdims=True)
+    return np.squeeze(m, axis) + np.log(np.sum(np.exp(x - m), axis=axis))
+
+
+def _pad(x: np.ndarray, length: int) -> np.ndarray:
+    if x.shape[1] == length:
+        return x
+    out = np.zeros((x.shape[0], length, *x.shape[2:]), dtype=x.dtype)
+    out[:, : x.shape[1]] = x
+    return out
+
+
+class HFRRelabel(CachedRelabeler):
+    """D_j = recent trajectories of other tasks that HFR's task posterior sent to j."""
+
+    Config = HFRRelabelConfig
+    name = "hfr"
+    mode = "transfer"
+
+    def __init__(self, cfg: Any = None) -> None:
+        super().__init__(cfg)
+        c = self.cfg
+        if not 0.0 <= float(c.original_prob) <= 1.0:
+            raise ValueError(f"relabel.original_prob must lie in [0, 1] (got {c.original_prob}).")
+        for key in ("utility_batch_size", "log_z_samples", "utility_chunk_size"):
+            if int(getattr(c, key)) < 1:
+                raise ValueError(f"relabel.{key} must be at least 1 (got {getattr(c, key)}).")
+        self.decision = np.full(self.cache.capacity, UNDECIDED, dtype=np.int64)
+        self.target_reward = np.zeros((self.cache.capacity, 0))  # r under the decided task
+
+    def observe(self, task: int, path: dict[str, np.ndarray]) -> None:
+        slot = self.cache.add(task, path)
+        if slot >= 0:
+            self.decision[slot] = UNDECIDED
+
+    # -- the task posterior -------------------------------------------------------------
+    def task_log_probs(
+        self, family: Any, targets: np.ndarray, rows: Rows, per_step: np.ndarray, critic: Any
+    ) -> np.ndarray:
+        """`[N, K]` log softmax_k(U(τ, k) − log Z_k) for the trajectories `rows`.
+
+        `per_step[k, n, t]` holds the rows' rewards under task `targets[k]`.
+        """
+        c = self.cfg
+        n_tasks, n_rows, samples = len(targets), len(rows), int(c.log_z_samples)
+        start = np.asarray(critic.start_obs(targets, int(c.utility_batch_size)))  # [K, S, o]
+        n_z = n_tasks * samples
+        total = n_z + n_rows * n_tasks
+        context_len = max(int(family.max_path_length), rows.valid.shape[1])
+        chunk = int(c.utility_chunk_size)
+        utility = np.empty(total, dtype=np.float64)
+        for a in range(0, total, chunk):
+            b = min(a + chunk, total)
+            parts = []
+            if a < n_z:  # log Z rows: task k's own data
+                task_of = np.arange(a, min(b, n_z)) // samples
+                own = critic.own_context(targets[task_of], int(family.max_path_length))
+                obs = as_numpy(own["obs"])
+                parts.append({
+                    "obs": obs,
+                    "action": as_numpy(own["action"]),
+                    "reward": as_numpy(own["reward"]).reshape(obs.shape[:2]),
+                    "next_obs": as_numpy(own["next_obs"]),
+                    "mask": np.ones(obs.shape[:2], dtype=bool),
+                    "task": task_of,
+                })
+            if b > n_z:  # (τ, k) rows: τ relabelled under k
+                p = np.arange(max(a, n_z), b) - n_z
+                i, k = p // n_tasks, p % n_tasks
+                d = rows.data
+                parts.append({
+                    "obs": d["obs"][i],
+                    "action": d["action"][i],
+                    "reward": per_step[k, i],
+                    "next_obs": d["next_obs"][i],
+                    "mask": rows.valid[i],
+                    "task": k,
+                })
+            x = {
+                key: np.concatenate([_pad(part[key], context_len) for part in parts])
+                for key in ("obs", "action", "reward", "next_obs", "mask")
+            }
+            task = np.concatenate([part["task"] for part in parts])
+            u = critic.utility(
+                x["obs"].astype(np.float32),
+                x["action"].astype(np.float32),
+                x["reward"].astype(np.float32),
+                x["next_obs"].astype(np.float32),
+                x["mask"].astype(bool),
+                start[task].astype(np.float32),
+            )
+            utility[a:b] = as_numpy(u).reshape(-1)
+        log_z = logsumexp(utility[:n_z].reshape(n_tasks, samples), axis=1) - np.log(samples)
+        logits = utility[n_z:].reshape(n_rows, n_tasks) - log_z[None, :]
+        return log_softmax(logits, axis=1)
+
+    # -- select -------------------------------------------------------------------------
+    def select(
+        self,
+        family: Any,
+        train_ids: np.ndarray,
+        rng: np.random.Generator,
+        critic: CriticView | None = None,
+    ) -> TransferBatch | None:
+        """Decide the new trajectories (one reward call, chunked utility calls), then return
+        every cached trajectory decided for another task."""
+        slots = self.cache.ring_slots()
+        if len(slots) == 0:
+            return None
+        horizon = self.cache.ring.horizon
+        if self.target_reward.shape[1] < horizon:
+            self.target_reward = _pad(self.target_reward, horizon)
+        targets = np.sort(np.asarray(train_ids, dtype=np.int64))
+        new = slots[self.decision[slots] == UNDECIDED]
+        if len(new):
+            keep = rng.random(len(new)) < float(self.cfg.original_prob)
+            self.decision[new[keep]] = KEPT
+            move = new[~keep]
+            if len(move):
+                if critic is None:
+                    raise ValueError("relabeler hfr needs the base's CriticView (got None).")
+                rows = self.cache.ring.rows(move)
+                per_step = reward_matrix(family, targets, rows)  # [K, N, T]
+                probs = np.exp(self.task_log_probs(family, targets, rows, per_step, critic))
+                u = rng.random(len(move))
+                k = np.minimum((np.cumsum(probs, axis=1) < u[:, None]).sum(1), len(targets) - 1)
+                self.decision[move] = targets[k]
+                self.target_reward[move] = per_step[k, np.arange(len(move))]
+        source = self.cache.ring.source[slots]
+        out = slots[(self.decision[slots] >= 0) & (self.decision[slots] != source)]
+        if len(out) == 0:
+            return None
+        chosen = self.cache.ring.rows(out)
+        target = self.decision[out]
+        reward = self.target_reward[out]
+        return transfer_batch(chosen, target, reward, dense_rewards(family, target, chosen, reward))
+
+    def state_dict(self) -> dict[str, Any]:
+        state = super().state_dict()
+        state["decision"] = torch.from_numpy(self.decision.copy())
+        state["target_reward"] = torch.from_numpy(self.target_reward.copy())
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.decision = as_numpy(state["decision"]).astype(np.int64)
+        self.target_reward = as_numpy(state["target_reward"]).astype(np.float64)

@@ -1,0 +1,79 @@
+"""`return`: the highest-return trajectories of other tasks (SPEC §4, DRaT Alg. 1 line 8).
+
+Meant for families whose tasks share one reward (`family.shared_reward`, e.g. the
+`*-params` families that differ only in dynamics), where "informative for task j" simply
+means "high reward". It relabels anyway (rewards recomputed under j with the family's reward),
+so it runs on any family; there it ranks by return under the target task.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from drat_cli.api import CriticView, TransferBatch
+from drat_cli.relabel.cache import (
+    CachedRelabeler,
+    dense_rewards,
+    reward_matrix,
+    transfer_batch,
+)
+
+
+@dataclass
+class ReturnRelabelConfig:
+    name: str = "return"
+    cache_size: int = 500  # recent trajectories (all train tasks) the top-k is taken from
+    top_k: int = 5  # trajectories per target task
+
+
+def top_k_by_return(returns: np.ndarray, source: np.ndarray, targets: np.ndarray, k: int):
+    """For each target task (row of `returns[K, M]`), the columns of the `k` highest returns
+    among trajectories from other tasks; ties go to the later column (columns must be
+    ordered oldest first, so the later one is the more recent).
+
+    Returns `(target_index, column)` pairs as two flat arrays.
+    """
+    masked = np.where(source[None, :] == targets[:, None], -np.inf, returns)
+    reversed_cols = masked[:, ::-1]
+    order = np.argsort(-reversed_cols, axis=1, kind="stable")[:, :k]
+    cols = masked.shape[1] - 1 - order
+    rows = np.repeat(np.arange(len(targets))[:, None], cols.shape[1], axis=1)
+    keep = np.isfinite(masked[rows, cols])
+    return rows[keep], cols[keep]
+
+
+class ReturnRelabel(CachedRelabeler):
+    """D_j = the `top_k` recent trajectories of other tasks with the highest return under j."""
+
+    Config = ReturnRelabelConfig
+    name = "return"
+    mode = "transfer"
+
+    def __init__(self, cfg: Any = None) -> None:
+        super().__init__(cfg)
+        if int(self.cfg.top_k) < 1:
+            raise ValueError(f"relabel.top_k must be at least 1 (got {self.cfg.top_k}).")
+
+    def select(
+        self,
+        family: Any,
+        train_ids: np.ndarray,
+        rng: np.random.Generator,
+        critic: CriticView | None = None,
+    ) -> TransferBatch | None:
+        """Rank the cache under every train task with one reward call; no randomness."""
+        if len(self.cache) == 0:
+            return None
+        targets = np.sort(np.asarray(train_ids, dtype=np.int64))
+        rows = self.cache.ring.rows(self.cache.ring_slots())
+        per_step = reward_matrix(family, targets, rows)  # [K, M, T]
+        ti, col = top_k_by_return(per_step.sum(-1), rows.source, targets, int(self.cfg.top_k))
+        if len(col) == 0:
+            return None
+        chosen = rows.take(col)
+        reward = per_step[ti, col]
+        dense = dense_rewards(family, targets[ti], chosen, reward)
+        return transfer_batch(chosen, targets[ti], reward, dense)
