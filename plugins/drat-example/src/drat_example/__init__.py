@@ -1,0 +1,1 @@
+"""An example drat plugin package (see README.md: it is the plugin tutorial)."""
