@@ -173,3 +173,27 @@ def test_rho_var_hand_computation():
     vals = torch.tensor([3.0, -2.0, 0.5, 100.0])
     assert rho_l_update(vals, torch.tensor([True, True, True, False])) == pytest.approx(0.5)
     assert rho_l_update(vals, torch.zeros(4, dtype=torch.bool)) == 0.0
+
+
+def test_clip_keeps_long_products_finite():
+    """ρπ·w_d = 20·2e4 per step over 40 steps overflows float32; `clip` bounds every step."""
+    b, h = 3, 40
+    ones = torch.ones(b, h)
+    rho, w = 20.0 * ones, 2e4 * ones
+    boot = torch.ones(b)
+    raw = dr_values(ones, ones, ones, rho, w, boot, 0.99)
+    assert not torch.isfinite(raw).all()
+    out = dr_values(ones, ones, ones, rho, w, boot, 0.99, clip=1e6)
+    assert torch.isfinite(out).all() and out.abs().max() <= 1e6
+    # the clamp acts step by step, exactly like a clamped loop
+    ref, nxt = [], 1.0
+    for _ in range(h):
+        nxt = min(max(1.0 + 20.0 * (1.0 + 0.99 * 2e4 * nxt - 1.0), -1e6), 1e6)
+        ref.append(nxt)
+    torch.testing.assert_close(out[0], torch.tensor(ref[::-1]))
+    out_is = is_values(ones, rho, w, boot, 0.99, clip=10.0)
+    assert out_is.abs().max() <= 10.0 and torch.isfinite(out_is).all()
+    small = dr_values(ones, ones, ones, 0.5 * ones, 0.5 * ones, boot, 0.9, clip=1e6)
+    torch.testing.assert_close(
+        small, dr_values(ones, ones, ones, 0.5 * ones, 0.5 * ones, boot, 0.9)
+    )

@@ -206,6 +206,30 @@ def test_relabelled_rewards_equal_stepping_with_the_other_goal(cls):
     assert not np.allclose(dense_own, dense_twin)
 
 
+@pytest.mark.parametrize("cls", GOAL_FAMILIES, ids=lambda c: c.name)
+def test_hindsight_goals_from_reached_states(cls):
+    """HTR's hooks: rewards for any goals, and the goal a reached state achieves."""
+    fam = family(cls)
+    rows = rollout(fam, [0, 1], 12)
+    s = np.stack([r[0] for r in rows], axis=1)  # [M=2, T, dim]
+    a = np.stack([r[1] for r in rows], axis=1)
+    s2 = np.stack([r[2].state for r in rows], axis=1)
+    ids = np.array([[0], [1]])
+    for dense in (False, True):
+        np.testing.assert_array_equal(
+            fam.reward_for_goals(fam.goal_of(ids), s, a, s2, dense),
+            fam.reward(ids, s, a, s2, dense),
+        )
+    final_goal = fam.goal_from_state(s2[:, -1])  # [M, 2]
+    np.testing.assert_array_equal(final_goal, s2[:, -1, :2])
+    hindsight = fam.reward_for_goals(final_goal[:, None, :], s, a, s2)
+    far = fam.reward_for_goals(s2[:, -1:, :2] + 100.0, s, a, s2)
+    if fam.sparse:  # the full goal bonus at the reached state, none far away
+        np.testing.assert_allclose(hindsight[:, -1] - far[:, -1], 1.0)
+    else:
+        np.testing.assert_array_equal(hindsight[:, -1], 0.0)
+
+
 @pytest.mark.parametrize("cls", [HopperParams, WalkerParams, *DMC_FAMILIES], ids=lambda c: c.name)
 def test_shared_reward_families_relabel_to_the_same_reward(cls):
     fam = family(cls)

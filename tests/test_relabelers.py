@@ -20,7 +20,7 @@ from drat_cli.envs.point_robot import (
     SparsePointRobotConfig,
 )
 from drat_cli.relabel.air import AIRRelabel, air_choice
-from drat_cli.relabel.cache import TrajectoryCache
+from drat_cli.relabel.cache import TrajectoryCache, reward_matrix
 from drat_cli.relabel.hfr import KEPT, HFRRelabel, logsumexp
 from drat_cli.relabel.htr import HTRRelabel
 from drat_cli.relabel.none import NoRelabel
@@ -32,21 +32,21 @@ CLASSES = {"return": ReturnRelabel, "air": AIRRelabel, "htr": HTRRelabel, "hfr":
 
 # -- hand-built data --------------------------------------------------------------------
 class LinearFamily:
-    """Task k's reward is `scale[k] · s'[k]`: returns are hand-checkable sums."""
+    """Task k's reward is `scale[k] · s'[k] + offset`: returns are hand-checkable sums."""
 
     name = "linear"
     sparse = False
     shared_reward = False
     action_dim = 1
 
-    def __init__(self, scales, horizon: int = 4, shared: bool = False) -> None:
+    def __init__(self, scales, horizon: int = 4, shared: bool = False, offset: float = 0.0):
         self.scales = np.asarray(scales, dtype=np.float64)
         n = len(self.scales)
         self.obs_dim = self.state_dim = n
         self.max_path_length = horizon
         self.tasks = TaskSet(goals=np.zeros((n, 0)))
         self.train_ids = np.arange(n)
-        self.shared = shared
+        self.shared, self.offset = shared, offset
 
     def reward(self, task_ids, state, action, next_state, dense=False):
         task_ids = np.asarray(task_ids)
@@ -54,7 +54,8 @@ class LinearFamily:
         ti = np.broadcast_to(task_ids, shape)
         ns = np.broadcast_to(next_state, (*shape, next_state.shape[-1]))
         coord = np.zeros_like(ti) if self.shared else ti
-        return self.scales[ti] * np.take_along_axis(ns, coord[..., None], axis=-1)[..., 0]
+        x = np.take_along_axis(ns, coord[..., None], axis=-1)[..., 0]
+        return self.scales[ti] * x + self.offset
 
 
 def make_path(next_state, rng: np.random.Generator, action_dim: int = 2) -> dict:
@@ -125,7 +126,7 @@ class CountingFamily:
 
 
 class StubCritic:
-    """A CriticView whose utility is hand-made: mean valid context reward + 0.1·mean start obs.
+    """A CriticView whose utility is hand-made: mean valid context reward × (1 + mean start / 2).
 
     `own_context` draws rewards from its own seeded generator and records what it gave.
     """
@@ -139,7 +140,7 @@ class StubCritic:
     @staticmethod
     def value(reward, mask, start_obs) -> np.ndarray:
         r = np.where(mask, reward, 0.0).sum(1) / np.maximum(mask.sum(1), 1)
-        return r + 0.1 * start_obs.mean(axis=(1, 2))
+        return r * (1.0 + 0.5 * start_obs.mean(axis=(1, 2)))
 
     def utility(self, obs, action, reward, next_obs, mask, start_obs) -> np.ndarray:
         assert obs.shape[:2] == reward.shape == mask.shape == action.shape[:2]
@@ -204,7 +205,6 @@ def test_cache_ring_keeps_the_most_recent_and_each_task_its_latest():
         cache.add(task, path)
     assert len(cache) == 3 and cache.ring.horizon == 4
     ring = cache.ring.rows(cache.ring_slots())
-    assert ring.next_state[:, 0, 0].tolist() if False else True  # (Rows has no attributes)
     assert ring.data["next_state"][:, 0, 0].tolist() == [3.0, 4.0, 5.0]  # oldest first
     assert ring.valid.all()
     recent = cache.recent_rows(np.array([0, 1, 2]))  # task 2 never seen: no row
@@ -212,7 +212,20 @@ def test_cache_ring_keeps_the_most_recent_and_each_task_its_latest():
     assert recent.length.tolist() == [2, 4]  # task 0's path outlived its ring slot
     assert recent.valid[0].tolist() == [True, True, False, False]
     assert recent.data["next_state"][0, 2:].sum() == 0.0
-    np.testing.assert_array_equal(recent.data["behaviour_logp"][0, :2], paths[0][1]["behaviour_logp"])
+    np.testing.assert_array_equal(
+        recent.data["behaviour_logp"][0, :2], paths[0][1]["behaviour_logp"]
+    )
+
+
+def test_cache_slot_reuse_by_a_shorter_path_leaves_no_stale_steps():
+    rng = np.random.default_rng(0)
+    cache = TrajectoryCache(capacity=2)
+    for task, length in ((0, 4), (1, 4), (0, 1)):
+        cache.add(task, constant_path([1.0, 2.0], length, rng))
+    rows = cache.ring.rows(cache.ring_slots())
+    assert rows.length.tolist() == [4, 1] and rows.source.tolist() == [1, 0]
+    for name, value in rows.data.items():
+        assert not value[1, 1:].any(), name
 
 
 def test_cache_rejects_paths_without_transfer_fields():
@@ -236,7 +249,9 @@ def test_return_picks_top_k_by_return_from_other_tasks():
     assert family.calls == {"reward": 1, "dense": 0, "goals": 0, "goals_dense": 0}
     got = {j: [] for j in range(3)}
     for m in range(len(batch)):
-        got[int(batch.target_task[m])].append((int(batch.source_task[m]), batch.next_state[m, 0, 0]))
+        got[int(batch.target_task[m])].append(
+            (int(batch.source_task[m]), batch.next_state[m, 0, 0])
+        )
     assert got[0] == [(2, 9.0), (1, 4.0)]
     assert got[1] == [(2, 9.0), (0, 5.0)]
     assert got[2] == [(0, 5.0), (1, 4.0)]
@@ -246,6 +261,19 @@ def test_return_picks_top_k_by_return_from_other_tasks():
     for m in tied:
         np.testing.assert_array_equal(batch.behaviour_logp[m], last_logp)
     np.testing.assert_allclose(batch.reward.sum(1), [4 * v for _, v in sum(got.values(), [])])
+
+
+def test_returns_count_valid_steps_only():
+    rng = np.random.default_rng(0)
+    family = LinearFamily([1.0, 1.0], shared=True, offset=-1.0)  # padding would score -1
+    rel = ReturnRelabel(ReturnRelabel.Config(top_k=1))
+    short = constant_path([3.0, 0.0], 2, rng)  # return 2 · (3 − 1) = 4
+    rel.observe(0, short)
+    rel.observe(0, constant_path([1.8, 0.0], 4, rng))  # return 4 · 0.8 = 3.2
+    batch = rel.select(family, family.train_ids, rng, None)
+    assert batch.target_task.tolist() == [1]
+    np.testing.assert_array_equal(batch.behaviour_logp[0, :2], short["behaviour_logp"])
+    assert batch.reward[0].sum() == pytest.approx(4.0)
 
 
 def test_transfer_batch_carries_relabelled_rewards_logps_sources_and_masks():
@@ -372,24 +400,28 @@ def test_htr_refuses_families_without_goals_and_bad_keys():
 
 
 # -- hfr --------------------------------------------------------------------------------
-def hfr_expected_log_probs(critic: StubCritic, family, rows_next_state, rows_valid, rows_args):
-    """softmax_k(U(τ, k) − log Z_k) computed directly from the stub's records."""
+def hfr_expected_log_probs(critic: StubCritic, family, rows) -> np.ndarray:
+    """log softmax_k(U(τ, k) − log Z_k) computed directly from the stub's records."""
     targets = family.train_ids
     log_z = np.zeros(len(targets))
     own_tasks = np.concatenate([t for t, _ in critic.own_given])
     own_rewards = np.concatenate([r for _, r in critic.own_given])
     for k in targets:
         start = critic.start_obs(np.array([k]), 64)
-        u = [critic.value(r[None], np.ones((1, r.size), bool), start)[0]
-             for r in own_rewards[own_tasks == k]]
+        u = [
+            critic.value(r[None], np.ones((1, r.size), bool), start)[0]
+            for r in own_rewards[own_tasks == k]
+        ]
         assert len(u) == 20
         log_z[k] = logsumexp(np.array(u)) - np.log(20)
-    n = len(rows_valid)
-    logits = np.zeros((n, len(targets)))
-    for i in range(n):
-        v = rows_valid[i]
+    d = rows.data
+    logits = np.zeros((len(rows), len(targets)))
+    for i in range(len(rows)):
+        v = rows.valid[i]
         for k in targets:
-            r = family.reward(np.array(k), *(a[i, v] for a in rows_args))
+            r = family.reward(
+                np.array(k), d["state"][i, v], d["action"][i, v], d["next_state"][i, v]
+            )
             start = critic.start_obs(np.array([k]), 64)
             logits[i, k] = critic.value(r[None], np.ones((1, r.size), bool), start)[0] - log_z[k]
     return logits - logsumexp(logits, axis=1)[:, None]
@@ -402,19 +434,14 @@ def test_hfr_distribution_is_softmax_of_utility_minus_log_z():
     fill(rel, family, rng, per_task=2)
     slots = rel.cache.ring_slots()
     rows = rel.cache.ring.rows(slots)
-    from drat_cli.relabel.cache import reward_matrix
-
     per_step = reward_matrix(family.inner, family.train_ids, rows)
     critic = StubCritic()
     got = rel.task_log_probs(family.inner, family.train_ids, rows, per_step, critic)
-    d = rows.data
-    want = hfr_expected_log_probs(
-        critic, family.inner, d["next_state"], rows.valid, (d["state"], d["action"], d["next_state"])
-    )
+    want = hfr_expected_log_probs(critic, family.inner, rows)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
     assert np.exp(got).std() > 0.01  # not a uniform distribution
-    total = 4 * 20 + len(rows) * 4
-    assert critic.utility_calls == [7] * (total // 7) + [total % 7]
+    total = 4 * 20 + len(rows) * 4  # log Z rows and (τ, k) rows share the chunked calls
+    assert critic.utility_calls == [min(7, total - a) for a in range(0, total, 7)]
 
 
 def test_hfr_sampling_frequencies_match_the_distribution():
@@ -430,13 +457,7 @@ def test_hfr_sampling_frequencies_match_the_distribution():
     assert family.calls["reward"] == 1 and family.calls["dense"] == 0
     assert len(critic.utility_calls) == -(-(4 * 20 + n * 4) // 512)
     rows = rel.cache.ring.rows(rel.cache.ring_slots()[:1])
-    d = rows.data
-    p = np.exp(
-        hfr_expected_log_probs(
-            critic, family.inner, d["next_state"], rows.valid,
-            (d["state"], d["action"], d["next_state"]),
-        )[0]
-    )
+    p = np.exp(hfr_expected_log_probs(critic, family.inner, rows)[0])
     counts = np.bincount(rel.decision[rel.cache.ring_slots()], minlength=4)
     chi2 = float(np.sum((counts - n * p) ** 2 / (n * p)))
     assert chi2 < 16.3, (counts, n * p)  # chi-square 3 dof, p = 0.001
@@ -477,7 +498,8 @@ def make_relabeler(name: str, **changes):
 
 
 def selecting(name: str):
-    family = point_robot(sparse=True, n_train=4)
+    # AIR keeps all-zero-return (uninformative) sparse trajectories home: use dense rewards
+    family = point_robot(sparse=name != "air", n_train=4)
     critic = StubCritic(seed=11) if name == "hfr" else None
     return family, critic
 
@@ -511,7 +533,7 @@ def test_one_vectorised_reward_call_per_kind_per_select(name):
     rng = np.random.default_rng(8)
     inner, critic = selecting(name)
     family = CountingFamily(inner)
-    rel = make_relabeler(name)
+    rel = make_relabeler(name, cache_size=9)
     fill(rel, family, rng, per_task=10)
     assert rel.select(family, family.train_ids, rng, critic) is not None
     if name == "htr":
@@ -537,3 +559,14 @@ def test_plugin_shape_config_and_registry_yaml(name):
 def test_none_yaml_and_protocol():
     assert yaml.safe_load((REGISTRY / "none.yaml").read_text()) == {"relabel": {"name": "none"}}
     assert NoRelabel.mode == "none" and isinstance(NoRelabel(), Relabeler)
+
+
+def test_air_keeps_uninformative_trajectories_home():
+    """Sparse family, nothing reached yet: every return is 0 under every task, so every
+    candidate ties everywhere; the tie goes home and nothing is transferred."""
+    rng = np.random.default_rng(3)
+    family = point_robot(sparse=True, n_train=4)
+    rel = make_relabeler("air")
+    for task in family.train_ids:
+        rel.observe(int(task), constant_path([5.0, 5.0], family.max_path_length, rng))
+    assert rel.select(family, family.train_ids, rng, None) is None

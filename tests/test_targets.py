@@ -260,3 +260,28 @@ def test_configs_entry_points_and_registry_yaml():
     assert drae_cfg.sigma is None and drae_cfg.rho_max == 1.0 and drae_cfg.log_ratio == "joint"
     with pytest.raises(ValueError):
         DRAETarget(replace(drae_cfg, log_ratio="bogus"))
+
+
+def test_direct_dr_targets_stay_finite_on_long_windows():
+    b, h = 2, 40
+    ones = torch.ones(b, h)
+    w = TransferWindows(
+        reward=ones,
+        done=torch.zeros(b, h, dtype=torch.bool),
+        valid=torch.ones(b, h, dtype=torch.bool),
+        v=ones,
+        q=ones,
+        v_next=ones,
+        v_target_next=ones,
+        log_pi=3.0 * ones,
+        behaviour_logp=0.0 * ones,
+        w_d=math.exp(10.0) * ones,
+        source_task=torch.tensor([0, 1]),
+        target_task=torch.tensor([1, 0]),
+    )
+    for target in (DRTarget(), ISTarget(), DRAETarget()):
+        y, diag = target.targets(w, 0.99)
+        assert torch.isfinite(y).all() and y.abs().max() <= 1e6
+        assert torch.isfinite(target.values(w, 0.99)).all()
+        assert all(math.isfinite(v) for v in diag.values())
+        assert diag["target_frac_at_bound"] > 0.5

@@ -7,3 +7,4 @@ target:
   rho_max: 1.0                # upper clip of w_d (the ratio is ≤ 1 when σ ≤ every predicted std)
   log_ratio: joint            # joint (the paper) | per_dim (geometric mean over state dims, ours)
   max_log_rho_pi: 3.0         # ρπ = exp(min(log π − log μ, 3)) ≤ 20, keeps products finite
+  max_abs_value: 1.0e+6        # numerical guard: estimates and targets clamped to ±1e6

@@ -9,3 +9,4 @@ target:
   log_ratio: joint            # joint | per_dim (geometric mean over state dims)
   max_log_rho_pi: 3.0         # ρπ = exp(min(log π − log μ, 3)) ≤ 20, keeps products finite
   max_log_w_d: 10.0           # direct weights: numerical guard |log w_d| ≤ 10
+  max_abs_value: 1.0e+6        # numerical guard: estimates and targets clamped to ±1e6

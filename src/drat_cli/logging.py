@@ -143,6 +143,8 @@ class LiveDisplay:
     def __exit__(self, *exc) -> None:
         if self.live is not None:
             self.live.__exit__(*exc)
+            if not self.console.is_terminal:
+                self.console.print()
 
     def status(self, phase: str) -> None:
         self.phase = phase

@@ -22,10 +22,9 @@ def check_pairing(backend: str, family: Any) -> None:
     valid = ", ".join(getattr(family, "backends", ())) or "none"
     raise ValueError(
         f"env {family.name!r} does not run on the {backend!r} backend (the family does not "
-        f"list it among its simulators). Backends that run {family.name!r}: {valid}. Choose "
-        f"one with "
-        f"`env.backend=<name>` (or `--backend <name>`), or leave it empty for the family's "
-        f"default ({valid.split(', ')[0]})."
+        f"list it among its simulators). Backends that run {family.name!r}: {valid}. "
+        f"Choose one with `env.backend=<name>` (or `--backend <name>`), or leave it empty "
+        f"for the family's default ({valid.split(', ')[0]})."
     )
 
 

@@ -101,7 +101,7 @@ class DmcSuiteFamily(MujocoTaskFamily):
     def observe(self, state: np.ndarray, extra: np.ndarray) -> np.ndarray:
         return np.array(extra, dtype=np.float64)
 
-    def initial_qpos_qvel(self, rng, n):
+    def initial_qpos_qvel(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError(
             f"env {self.name}: episodes start through the suite task's initialize_episode."
         )
@@ -143,7 +143,14 @@ class DmcWalkerWalkParams(DmcSuiteFamily):
     def features(self, physics: Any) -> list[float]:
         return [physics.torso_height(), physics.torso_upright(), physics.horizontal_velocity()]
 
-    def reward(self, task_ids, state, action, next_state, dense: bool = False) -> np.ndarray:
+    def reward(
+        self,
+        task_ids: np.ndarray,
+        state: np.ndarray,
+        action: np.ndarray,
+        next_state: np.ndarray,
+        dense: bool = False,
+    ) -> np.ndarray:
         """`PlanarWalker.get_reward` on the features of `next_state`."""
         from dm_control.utils import rewards
 
@@ -192,7 +199,14 @@ class DmcCheetahRunParams(DmcSuiteFamily):
     def features(self, physics: Any) -> list[float]:
         return [physics.speed()]
 
-    def reward(self, task_ids, state, action, next_state, dense: bool = False) -> np.ndarray:
+    def reward(
+        self,
+        task_ids: np.ndarray,
+        state: np.ndarray,
+        action: np.ndarray,
+        next_state: np.ndarray,
+        dense: bool = False,
+    ) -> np.ndarray:
         """`Cheetah.get_reward` on the speed in `next_state`."""
         from dm_control.utils import rewards
 

@@ -20,6 +20,7 @@ import numpy as np
 from drat_cli.envs.mujoco_family import (
     MujocoFamilyConfig,
     MujocoTaskFamily,
+    XYGoalRewards,
     broadcast_reward,
     gymnasium_asset,
     half_circle_goals,
@@ -98,7 +99,14 @@ class _ForwardParams(MujocoTaskFamily):
     def terminated(self, next_state: np.ndarray) -> np.ndarray:
         return ~self.healthy(next_state)
 
-    def reward(self, task_ids, state, action, next_state, dense: bool = False) -> np.ndarray:
+    def reward(
+        self,
+        task_ids: np.ndarray,
+        state: np.ndarray,
+        action: np.ndarray,
+        next_state: np.ndarray,
+        dense: bool = False,
+    ) -> np.ndarray:
         forward = (next_state[..., 0] - state[..., 0]) / self.dt
         alive = self.healthy_reward * self.healthy(next_state)
         r = forward + alive - self.control_cost(action, self.ctrl_cost_weight)
@@ -146,7 +154,7 @@ class WalkerParams(_ForwardParams):
     termination_note = "unhealthy: not (0.8 < z < 2, -1 < angle < 1)"
 
 
-class _GoalParams(MujocoTaskFamily):
+class _GoalParams(XYGoalRewards, MujocoTaskFamily):
     """Goal reaching with a sparse goal term on the body's xy = qpos[0:2] after the step."""
 
     sparse = True
@@ -157,8 +165,8 @@ class _GoalParams(MujocoTaskFamily):
     def sample_goals(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return half_circle_goals(n, float(self.cfg.goal_distance), rng)
 
-    def goal_terms(self, task_ids, next_state, dense: bool) -> np.ndarray:
-        diff = next_state[..., :2] - self.goal_of(task_ids)
+    def goal_terms(self, goals: np.ndarray, next_state: np.ndarray, dense: bool) -> np.ndarray:
+        diff = next_state[..., :2] - goals
         d = np.sqrt(np.sum(diff * diff, axis=-1))
         if dense:
             return self.dense_goal_term(diff, d)
@@ -197,9 +205,16 @@ class AntGoalParamsSparse(_GoalParams):
     def dense_goal_term(self, diff: np.ndarray, distance: np.ndarray) -> np.ndarray:
         return -np.sum(np.abs(diff), axis=-1)
 
-    def reward(self, task_ids, state, action, next_state, dense: bool = False) -> np.ndarray:
+    def reward_for_goals(
+        self,
+        goals: np.ndarray,
+        state: np.ndarray,
+        action: np.ndarray,
+        next_state: np.ndarray,
+        dense: bool = False,
+    ) -> np.ndarray:
         shared = self.survive_reward - self.control_cost(action, self.ctrl_cost_weight)
-        return self.goal_terms(task_ids, next_state, dense) + shared
+        return self.goal_terms(goals, next_state, dense) + shared
 
     def describe(self) -> dict[str, Any]:
         info = super().describe()
@@ -261,10 +276,17 @@ class HumanoidGoalParamsSparse(_GoalParams):
     def terminated(self, next_state: np.ndarray) -> np.ndarray:
         return ~self.healthy(next_state)
 
-    def reward(self, task_ids, state, action, next_state, dense: bool = False) -> np.ndarray:
+    def reward_for_goals(
+        self,
+        goals: np.ndarray,
+        state: np.ndarray,
+        action: np.ndarray,
+        next_state: np.ndarray,
+        dense: bool = False,
+    ) -> np.ndarray:
         alive = self.healthy_reward * self.healthy(next_state)
         shared = alive - self.control_cost(action, self.ctrl_cost_weight)
-        return self.goal_terms(task_ids, next_state, dense) + shared
+        return self.goal_terms(goals, next_state, dense) + shared
 
     def describe(self) -> dict[str, Any]:
         info = super().describe()

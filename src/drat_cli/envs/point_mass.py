@@ -24,6 +24,7 @@ import numpy as np
 from drat_cli.envs.mujoco_family import (
     MujocoFamilyConfig,
     MujocoTaskFamily,
+    XYGoalRewards,
     half_circle_goals,
     sparse_goal_reward,
 )
@@ -70,7 +71,7 @@ def _xy_distance(goals: np.ndarray, next_state: np.ndarray) -> np.ndarray:
     return np.sqrt(np.sum(diff * diff, axis=-1))
 
 
-class PointRobotParams(MujocoTaskFamily):
+class PointRobotParams(XYGoalRewards, MujocoTaskFamily):
     """Dense point mass: goals uniform in [-1, 1]^2, start near the origin, horizon 50."""
 
     Config = PointRobotParamsConfig
@@ -99,8 +100,15 @@ class PointRobotParams(MujocoTaskFamily):
         qvel[:, :2] += rng.uniform(-s, s, size=(n, 2))
         return qpos, qvel
 
-    def reward(self, task_ids, state, action, next_state, dense: bool = False) -> np.ndarray:
-        return -_xy_distance(self.goal_of(task_ids), next_state)
+    def reward_for_goals(
+        self,
+        goals: np.ndarray,
+        state: np.ndarray,
+        action: np.ndarray,
+        next_state: np.ndarray,
+        dense: bool = False,
+    ) -> np.ndarray:
+        return -_xy_distance(goals, next_state)
 
     def describe(self) -> dict[str, Any]:
         info = super().describe()
@@ -125,8 +133,15 @@ class PointRobotGoalParamsSparse(PointRobotParams):
     def sample_goals(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return half_circle_goals(n, 1.0, rng)
 
-    def reward(self, task_ids, state, action, next_state, dense: bool = False) -> np.ndarray:
-        d = _xy_distance(self.goal_of(task_ids), next_state)
+    def reward_for_goals(
+        self,
+        goals: np.ndarray,
+        state: np.ndarray,
+        action: np.ndarray,
+        next_state: np.ndarray,
+        dense: bool = False,
+    ) -> np.ndarray:
+        d = _xy_distance(goals, next_state)
         if dense:
             return -d
         return sparse_goal_reward(d, float(self.cfg.goal_radius))

@@ -4,7 +4,10 @@ Candidates are the `candidates_per_task` most recent trajectories of every train
 candidates for one per task, as the DRaT paper does). Each is relabelled to the task under
 which it beats the largest share of the recent cache (its percentile rank there), not the
 task under which its raw return is largest: returns of different tasks live on different
-scales, ranks do not. Ties go to the higher raw return, then to the lowest task id.
+scales, ranks do not. Ties go to the higher raw return; a tie that remains goes to the
+trajectory's own task when that is among the tied (so it is not transferred: early in a
+sparse family every return is 0 and nothing is learned by moving it), else to the lowest
+task id.
 
 Generalized Hindsight stores the relabelled copy and keeps the original. The original copy
 is already in its own task's buffer, so D_j only holds candidates of other tasks that were
@@ -42,15 +45,24 @@ def percentile_scores(candidate_returns: np.ndarray, cache_returns: np.ndarray) 
     return 2 * np.sum(r < c, axis=1) + np.sum(r == c, axis=1)
 
 
-def air_choice(candidate_returns: np.ndarray, cache_returns: np.ndarray) -> np.ndarray:
+def air_choice(
+    candidate_returns: np.ndarray,
+    cache_returns: np.ndarray,
+    own_column: np.ndarray | None = None,
+) -> np.ndarray:
     """For each candidate (row of `candidate_returns[N, K]`), the column of the task where
     its percentile rank in `cache_returns[M, K]` is highest; ties: higher return, then the
-    lowest column."""
+    candidate's own column (`own_column[N]`, -1 for none) if tied, then the lowest column."""
     score = percentile_scores(candidate_returns, cache_returns)
     best = score == score.max(axis=1, keepdims=True)
     tied = np.where(best, candidate_returns, -np.inf)
     best &= tied == tied.max(axis=1, keepdims=True)
-    return np.argmax(best, axis=1)
+    choice = np.argmax(best, axis=1)
+    if own_column is not None:
+        rows = np.arange(len(choice))
+        own_ok = (own_column >= 0) & best[rows, np.clip(own_column, 0, None)]
+        choice = np.where(own_ok, own_column, choice)
+    return choice
 
 
 class AIRRelabel(CachedRelabeler):
@@ -72,6 +84,7 @@ class AIRRelabel(CachedRelabeler):
         critic: CriticView | None = None,
     ) -> TransferBatch | None:
         """One reward call for the return matrix over candidates ∪ cache; no randomness."""
+        self.prepare(family)
         if len(self.cache) == 0:
             return None
         targets = np.sort(np.asarray(train_ids, dtype=np.int64))
@@ -82,7 +95,10 @@ class AIRRelabel(CachedRelabeler):
         both = Rows.concat([candidates, self.cache.ring.rows(self.cache.ring_slots())])
         per_step = reward_matrix(family, targets, both)  # [K, N + M, T]
         returns = per_step.sum(-1).T  # [N + M, K]
-        choice = air_choice(returns[:n], returns[n:])
+        own = np.searchsorted(targets, candidates.source)
+        own = np.where((own < len(targets)) & (targets[np.clip(own, 0, len(targets) - 1)]
+                                               == candidates.source), own, -1)
+        choice = air_choice(returns[:n], returns[n:], own)
         moved = np.flatnonzero(targets[choice] != candidates.source)
         if len(moved) == 0:
             return None

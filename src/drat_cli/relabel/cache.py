@@ -1,18 +1,19 @@
 """The trajectory cache every relabeler keeps, and the vectorised relabelling helpers.
 
 Relabelers see trajectories one at a time through `observe` but select over many at once,
-so trajectories are stored padded in preallocated arrays `[slots, T, ...]` (T grows to the
-longest path seen, which is `max_path_length` once a full-length path arrived): a ring of
-the most recent `capacity` trajectories over all tasks, and a per-task store of each task's
+so trajectories are stored padded in preallocated arrays `[slots, T, ...]`: a ring of the
+most recent `capacity` trajectories over all tasks, and a per-task store of each task's
 `per_task` most recent ones (so a task not collected on for a while still has candidates
-after the ring has forgotten it). Rewards under other tasks are recomputed with one
-broadcast call of the family's reward over all (trajectory, step) pairs, never per step.
+after the ring has forgotten it). T is the longest path seen, padded up to the family's
+`max_path_length` at the first `select` (the relabeler meets the family only there).
+Rewards under other tasks are recomputed with one broadcast call of the family's reward
+over all (trajectory, step) pairs, never per step.
 
 Return convention: the undiscounted sum of the family's reward over a trajectory's valid
-steps. Every trajectory of a family has the same horizon unless it terminates, so the sum
-ranks like the discounted return does for the sparse goal rewards this project is about,
-and it does not depend on a discount the relabeler would otherwise have to share with the
-base.
+steps: the DRaT paper ranks by "the total reward" (Sec. 5.1), and it keeps the relabeler
+free of a discount it would otherwise have to share with the base. (Generalized
+Hindsight's code ranks by discounted return; with γ = 0.99 and horizons of 20–200 the two
+order trajectories almost alike.)
 """
 
 from __future__ import annotations
@@ -201,6 +202,13 @@ class TrajectoryCache:
         self.n_added += 1
         return slot
 
+    def reserve_horizon(self, horizon: int) -> None:
+        """Pad storage to `horizon` steps (the family's max_path_length, known at select)."""
+        if self.ring.data and horizon > self.ring.horizon:
+            dims = {k: v.shape[2:] for k, v in self.ring.data.items()}
+            self.ring.resize(self.capacity, horizon, dims)
+            self.recent.resize(self.recent.n_slots, horizon, dims)
+
     def ring_slots(self) -> np.ndarray:
         """Occupied ring slots, oldest first."""
         return self.ring.occupied()
@@ -238,9 +246,7 @@ class TrajectoryCache:
 
 
 # -- vectorised relabelling ---------------------------------------------------------------
-def step_rewards(
-    family: Any, task_ids: np.ndarray, rows: Rows, dense: bool = False
-) -> np.ndarray:
+def step_rewards(family: Any, task_ids: np.ndarray, rows: Rows, dense: bool = False) -> np.ndarray:
     """`[M, T]` rewards of each row's steps under `task_ids[M]`, 0 on padded steps.
 
     One call of `family.reward` (task ids `[M, 1]` against states `[M, T, dim]`).
@@ -264,9 +270,7 @@ def reward_matrix(family: Any, task_ids: np.ndarray, rows: Rows) -> np.ndarray:
     return np.where(rows.valid[None], r, 0.0)
 
 
-def dense_rewards(
-    family: Any, task_ids: np.ndarray, rows: Rows, reward: np.ndarray
-) -> np.ndarray:
+def dense_rewards(family: Any, task_ids: np.ndarray, rows: Rows, reward: np.ndarray) -> np.ndarray:
     """The dense version of `reward` (already the family reward under `task_ids`).
 
     Dense families' dense reward is their reward (api.StepOut), so only sparse families
@@ -324,6 +328,11 @@ class CachedRelabeler:
     def observe(self, task: int, path: dict[str, np.ndarray]) -> None:
         """Cache every trajectory collected on a train task."""
         self.cache.add(task, path)
+
+    def prepare(self, family: Any) -> None:
+        """Called first in every select: pad to the family's horizon so batches are `[M, T]`
+        with T = max_path_length."""
+        self.cache.reserve_horizon(int(family.max_path_length))
 
     def state_dict(self) -> dict[str, Any]:
         return {"cache": self.cache.state_dict()}

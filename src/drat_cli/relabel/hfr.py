@@ -110,26 +110,30 @@ class HFRRelabel(CachedRelabeler):
                 task_of = np.arange(a, min(b, n_z)) // samples
                 own = critic.own_context(targets[task_of], int(family.max_path_length))
                 obs = as_numpy(own["obs"])
-                parts.append({
-                    "obs": obs,
-                    "action": as_numpy(own["action"]),
-                    "reward": as_numpy(own["reward"]).reshape(obs.shape[:2]),
-                    "next_obs": as_numpy(own["next_obs"]),
-                    "mask": np.ones(obs.shape[:2], dtype=bool),
-                    "task": task_of,
-                })
+                parts.append(
+                    {
+                        "obs": obs,
+                        "action": as_numpy(own["action"]),
+                        "reward": as_numpy(own["reward"]).reshape(obs.shape[:2]),
+                        "next_obs": as_numpy(own["next_obs"]),
+                        "mask": np.ones(obs.shape[:2], dtype=bool),
+                        "task": task_of,
+                    }
+                )
             if b > n_z:  # (τ, k) rows: τ relabelled under k
                 p = np.arange(max(a, n_z), b) - n_z
                 i, k = p // n_tasks, p % n_tasks
                 d = rows.data
-                parts.append({
-                    "obs": d["obs"][i],
-                    "action": d["action"][i],
-                    "reward": per_step[k, i],
-                    "next_obs": d["next_obs"][i],
-                    "mask": rows.valid[i],
-                    "task": k,
-                })
+                parts.append(
+                    {
+                        "obs": d["obs"][i],
+                        "action": d["action"][i],
+                        "reward": per_step[k, i],
+                        "next_obs": d["next_obs"][i],
+                        "mask": rows.valid[i],
+                        "task": k,
+                    }
+                )
             x = {
                 key: np.concatenate([_pad(part[key], context_len) for part in parts])
                 for key in ("obs", "action", "reward", "next_obs", "mask")
@@ -158,6 +162,7 @@ class HFRRelabel(CachedRelabeler):
     ) -> TransferBatch | None:
         """Decide the new trajectories (one reward call, chunked utility calls), then return
         every cached trajectory decided for another task."""
+        self.prepare(family)
         slots = self.cache.ring_slots()
         if len(slots) == 0:
             return None

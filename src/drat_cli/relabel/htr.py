@@ -76,6 +76,7 @@ class HTRRelabel(CachedRelabeler):
         critic: CriticView | None = None,
     ) -> TransferBatch | None:
         """The pool: one `reward_for_goals` call per reward kind for all its episodes."""
+        self.prepare(family)
         check_goal_family(family)
         slots = self.cache.ring_slots()
         if len(slots) == 0:
@@ -94,9 +95,7 @@ class HTRRelabel(CachedRelabeler):
         reward = family.reward_for_goals(g, d["state"], d["action"], d["next_state"])
         reward = np.broadcast_to(np.asarray(reward, dtype=np.float64), rows.valid.shape)
         if getattr(family, "sparse", False):
-            dense = family.reward_for_goals(
-                g, d["state"], d["action"], d["next_state"], dense=True
-            )
+            dense = family.reward_for_goals(g, d["state"], d["action"], d["next_state"], dense=True)
             dense = np.broadcast_to(np.asarray(dense, dtype=np.float64), rows.valid.shape)
         else:
             dense = reward

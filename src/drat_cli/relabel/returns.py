@@ -65,6 +65,7 @@ class ReturnRelabel(CachedRelabeler):
         critic: CriticView | None = None,
     ) -> TransferBatch | None:
         """Rank the cache under every train task with one reward call; no randomness."""
+        self.prepare(family)
         if len(self.cache) == 0:
             return None
         targets = np.sort(np.asarray(train_ids, dtype=np.int64))

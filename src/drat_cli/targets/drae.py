@@ -49,6 +49,7 @@ class DRConfig:
     log_ratio: str = "joint"  # joint | per_dim (log ratio divided by the state dim)
     max_log_rho_pi: float = 3.0  # ρπ = exp(min(log π − log μ, this)) keeps ρπ ≤ e^3 ≈ 20
     max_log_w_d: float = 10.0  # numerical guard only: |log w_d| ≤ this (w_d ≤ 2.2e4)
+    max_abs_value: float = 1e6  # numerical guard: estimates and targets clamped to ±this
 
 
 @dataclass
@@ -61,6 +62,7 @@ class DRAEConfig:
     rho_max: float = 1.0  # upper clip of w_d
     log_ratio: str = "joint"  # joint | per_dim (geometric mean over state dims)
     max_log_rho_pi: float = 3.0  # ρπ = exp(min(log π − log μ, this)) keeps ρπ ≤ e^3 ≈ 20
+    max_abs_value: float = 1e6  # numerical guard: estimates and targets clamped to ±this
 
 
 class RecursiveTarget:
@@ -136,7 +138,8 @@ class RecursiveTarget:
 
     # ------------------------------------------------------------ targets
     def _estimate(self, p: PreparedWindows, gamma: float) -> torch.Tensor:
-        return dr_values(p.reward, p.v, p.q, p.rho_pi, p.w_d, p.bootstrap, gamma, p.done)
+        clip = float(self.cfg.max_abs_value)
+        return dr_values(p.reward, p.v, p.q, p.rho_pi, p.w_d, p.bootstrap, gamma, p.done, clip=clip)
 
     @torch.no_grad()
     def values(self, windows: Any, gamma: float) -> torch.Tensor:
@@ -153,7 +156,8 @@ class RecursiveTarget:
         p = PreparedWindows(windows, float(self.cfg.max_log_rho_pi))
         est = self._estimate(p, gamma)
         nxt = next_values(est, p.bootstrap, p.done)
-        y = torch.where(p.valid, p.reward + gamma * p.w_d * nxt, 0.0)
+        bound = float(self.cfg.max_abs_value)
+        y = torch.where(p.valid, (p.reward + gamma * p.w_d * nxt).clamp(-bound, bound), 0.0)
         rv, keep = rho_var(p.rho_pi, p.v, p.v_next, nxt, gamma, RHO_VAR_EPS)
         keep = keep & p.valid
         n_keep = int(keep.sum())
@@ -183,6 +187,7 @@ class RecursiveTarget:
             "v_mean": p.masked_stats(p.v)[0],
             "target_mean": y_mean,
             "target_std": y_std,
+            "target_frac_at_bound": p.frac((y.abs() >= bound) | (est.abs() >= bound)),
             **self._weight_diag,
         }
         return y, diag
@@ -209,6 +214,7 @@ class DRTarget(RecursiveTarget):
     """Direct DR (Sec. 3.2): unbiased with the true ratios, high variance with large ones."""
 
     Config: ClassVar[type] = DRConfig
+    name = "dr"
     weight_kind = "direct"
 
 
@@ -216,4 +222,5 @@ class DRAETarget(RecursiveTarget):
     """DRaE (Alg. 1): DR with w_d = clip(p^j / N(σ), ρ_l, ρ_max) and ρ_l from Eq. 10."""
 
     Config: ClassVar[type] = DRAEConfig
+    name = "drae"
     weight_kind = "drae"

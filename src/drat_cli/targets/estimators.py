@@ -35,20 +35,25 @@ def dr_values(
     bootstrap: torch.Tensor,
     gamma: float,
     dones: torch.Tensor | None = None,
+    *,
+    clip: float | None = None,
 ) -> torch.Tensor:
     """Per-decision DR estimates V_DR(s_t) for every step of `[B, H]` windows (Eq. 5).
 
     `out[:, t] = V(s_t) + ρπ(t) (r(t) + γ w_d(t) V_DR(s_{t+1}) − Q(s_t, a_t))`, recursing
     backwards from `bootstrap` and cutting at terminal steps. A loop over H, batched over B.
+    `clip` (optional) clamps every step's estimate to [−clip, clip] before it feeds the
+    previous step: products of large weights over long windows overflow float32 otherwise.
     """
     horizon = rewards.shape[1]
     out = torch.empty_like(rewards)
     nxt = bootstrap
     for t in range(horizon - 1, -1, -1):
         nxt_t = _next_value(nxt, dones, t)
-        out[:, t] = values[:, t] + rho_pi[:, t] * (
+        step = values[:, t] + rho_pi[:, t] * (
             rewards[:, t] + gamma * w_d[:, t] * nxt_t - q_values[:, t]
         )
+        out[:, t] = step if clip is None else step.clamp(-clip, clip)
         nxt = out[:, t]
     return out
 
@@ -60,14 +65,20 @@ def is_values(
     bootstrap: torch.Tensor,
     gamma: float,
     dones: torch.Tensor | None = None,
+    *,
+    clip: float | None = None,
 ) -> torch.Tensor:
-    """Per-decision IS estimates `ρπ(t) (r(t) + γ w_d(t) V_IS(s_{t+1}))`: DR, no control variate."""
+    """Per-decision IS estimates `ρπ(t) (r(t) + γ w_d(t) V_IS(s_{t+1}))`: DR, no control variate.
+
+    `clip` as in `dr_values`.
+    """
     horizon = rewards.shape[1]
     out = torch.empty_like(rewards)
     nxt = bootstrap
     for t in range(horizon - 1, -1, -1):
         nxt_t = _next_value(nxt, dones, t)
-        out[:, t] = rho_pi[:, t] * (rewards[:, t] + gamma * w_d[:, t] * nxt_t)
+        step = rho_pi[:, t] * (rewards[:, t] + gamma * w_d[:, t] * nxt_t)
+        out[:, t] = step if clip is None else step.clamp(-clip, clip)
         nxt = out[:, t]
     return out
 

@@ -33,12 +33,14 @@ class ISConfig:
     log_ratio: str = "joint"  # joint | per_dim (log ratio divided by the state dim)
     max_log_rho_pi: float = 3.0  # ρπ = exp(min(log π − log μ, this)) keeps ρπ ≤ e^3 ≈ 20
     max_log_w_d: float = 10.0  # direct weights: numerical guard |log w_d| ≤ this
+    max_abs_value: float = 1e6  # numerical guard: estimates and targets clamped to ±this
 
 
 class ISTarget(RecursiveTarget):
     """Importance-sampling transfer target (the paper's IST baseline)."""
 
     Config: ClassVar[type] = ISConfig
+    name = "is"
 
     def __init__(self, cfg: Any = None) -> None:
         cfg = cfg if cfg is not None else ISConfig()
@@ -49,4 +51,5 @@ class ISTarget(RecursiveTarget):
         super().__init__(cfg)
 
     def _estimate(self, p: PreparedWindows, gamma: float) -> torch.Tensor:
-        return is_values(p.reward, p.rho_pi, p.w_d, p.bootstrap, gamma, p.done)
+        clip = float(self.cfg.max_abs_value)
+        return is_values(p.reward, p.rho_pi, p.w_d, p.bootstrap, gamma, p.done, clip=clip)

@@ -26,7 +26,9 @@ class TDTarget:
     """One-step relabelled TD target; stateless."""
 
     Config: ClassVar[type] = TDConfig
+    name = "td"
     needs_dynamics: bool = False
+    needs_critic: bool = False  # the base need not evaluate V, Q or π on transferred windows
 
     def __init__(self, cfg: Any = None) -> None:
         self.cfg = cfg if cfg is not None else self.Config()
