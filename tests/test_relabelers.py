@@ -539,7 +539,8 @@ def test_one_vectorised_reward_call_per_kind_per_select(name):
     if name == "htr":
         assert family.calls == {"reward": 0, "dense": 0, "goals": 1, "goals_dense": 1}
     else:
-        assert family.calls == {"reward": 1, "dense": 1, "goals": 0, "goals_dense": 0}
+        dense_calls = 1 if inner.sparse else 0  # a dense family's dense reward is its reward
+        assert family.calls == {"reward": 1, "dense": dense_calls, "goals": 0, "goals_dense": 0}
 
 
 @pytest.mark.parametrize("name", sorted(CLASSES))
