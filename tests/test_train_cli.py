@@ -92,14 +92,14 @@ def test_eval_is_reproducible_with_seed_and_writes_json(cli, tmp_path):
     cli("eval", ckpt, "--seed", 7, "--episodes", 2)
     second = json.loads((run / "checkpoints" / "eval.json").read_text())
     assert first["per_task"] == second["per_task"] and first["mean"] == second["mean"]
-    assert len(first["per_task"]) == 20 and "mean ± std" in out1
+    assert len(first["per_task"]) == 4 and "mean ± std" in out1
     cli("eval", ckpt, "--seed", 8, "--episodes", 2)
     third = json.loads((run / "checkpoints" / "eval.json").read_text())
     assert third["per_task"] != first["per_task"]  # start states differ with the seed
     cli("eval", ckpt, "--tasks", "train", "--seed", 7)
     train_eval = json.loads((run / "checkpoints" / "eval.json").read_text())
     assert train_eval["split"] == "train"
-    assert all(t < 80 for t in train_eval["task_ids"])
+    assert all(t < 8 for t in train_eval["task_ids"])
 
 
 def test_eval_of_kept_checkpoint_without_buffers(cli, tmp_path):

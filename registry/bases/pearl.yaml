@@ -32,3 +32,7 @@ base:
   replay_buffer_size: 1000000       # per task
   critic_reward: family             # family: sparse in sparse families; dense: oyster's choice
   transfer_batch_size: 64           # transferred transitions per task batch (sample transfer)
+  dynamics_hidden: [128, 128]       # per-task dynamics ensemble p_ψ (dr and drae targets)
+  dynamics_train_steps: 100         # its Adam steps per iteration, on each task's own buffer
+  dynamics_batch_size: 128          # transitions per task per step
+  dynamics_shared: false            # one network conditioned on the task (paper Sec. 6)

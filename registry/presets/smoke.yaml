@@ -3,6 +3,9 @@ run:
   iterations: 2
   checkpoint_every: 1
   threads: 1
+env:
+  n_train_tasks: 8
+  n_test_tasks: 4
 base:
   net_size: 32
   net_depth: 2
@@ -20,3 +23,6 @@ base:
   num_steps_per_eval: 1
   num_exp_traj_eval: 1
   transfer_batch_size: 8
+  dynamics_hidden: [32, 32]
+  dynamics_train_steps: 5
+  dynamics_batch_size: 32

@@ -223,6 +223,9 @@ class Relabeler(Protocol):
 
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
+    # optional: check_family(family) raises ValueError when the family cannot be relabelled
+    # this way (HTR needs goals); called when a run is built, before anything is written.
+
 
 @runtime_checkable
 class ValueTarget(Protocol):

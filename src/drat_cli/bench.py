@@ -200,3 +200,61 @@ def run_pearl_bench(out_dir: Path, quick: bool = False) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "pearl.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def bench_overhead(
+    envs: tuple[str, ...] = ("point-robot-goal-params-sparse", "hopper-params"),
+    rounds: int = 4,
+    train_steps: int = 100,
+    threads: int = 2,
+) -> dict[str, Any]:
+    """Seconds per training iteration of `drat` vs `pearl` at the same settings.
+
+    Both agents are built in this process, warmed up (initial collection and one iteration),
+    then timed iteration by iteration, alternating, so drift and noise hit both alike. An
+    iteration is everything the method does: collection, relabelling, the dynamics model,
+    ρ_l, and `train_steps` gradient steps.
+    """
+    from drat_cli.config import compose, method_plugins
+    from drat_cli.train import build
+
+    torch.set_num_threads(threads)
+    out: dict[str, Any] = {"train_steps_per_iteration": train_steps, "envs": {}}
+    for env in envs:
+        agents = {}
+        for method in ("pearl", "drat"):
+            rel, tgt = method_plugins(method, env)
+            cfg = compose(env, "pearl", rel, tgt,
+                          overrides=[f"base.num_train_steps_per_itr={train_steps}",
+                                     "base.num_initial_steps=400", "run.seed=0"])
+            comps = build(cfg)
+            comps.base.initial_collection()
+            comps.base.train_iteration(0)
+            agents[method] = comps.base
+        times: dict[str, list[float]] = {"pearl": [], "drat": []}
+        for r in range(rounds):
+            order = ("pearl", "drat") if r % 2 == 0 else ("drat", "pearl")
+            for method in order:
+                t0 = time.perf_counter()
+                agents[method].train_iteration(r + 1)
+                times[method].append(time.perf_counter() - t0)
+        p, d = statistics.median(times["pearl"]), statistics.median(times["drat"])
+        out["envs"][env] = {
+            "pearl_s_per_iteration": p,
+            "drat_s_per_iteration": d,
+            "ratio": d / p,
+            "per_round": times,
+            "drat_plugins": method_plugins("drat", env),
+        }
+    out["target_ratio"] = 1.3
+    return out
+
+
+def run_overhead_bench(out_dir: Path, quick: bool = False) -> dict[str, Any]:
+    from drat_cli.perf import tune_allocator
+
+    tune_allocator()
+    result = bench_overhead(rounds=2 if quick else 3, train_steps=30 if quick else 150)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "overhead.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result

@@ -95,9 +95,14 @@ class DynamicsEnsemble(nn.Module):
             idx = torch.zeros(1, dtype=torch.long, device=x.device)
         else:
             h, idx = x, members
+        # every member in order (the usual case in `fit`): use the stacks as they are, so
+        # the backward pass is a plain bmm instead of a scatter into the full stacks
+        whole = idx.numel() == self.weights[0].shape[0] and bool(
+            torch.equal(idx, torch.arange(idx.numel(), device=idx.device))
+        )
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = torch.baddbmm(b[idx], h, w[idx])
+            h = torch.baddbmm(b, h, w) if whole else torch.baddbmm(b[idx], h, w[idx])
             if i < last:
                 h = F.silu(h)
         h = h.reshape(x.shape[0], x.shape[1], -1)

@@ -60,6 +60,9 @@ def build(cfg: DictConfig) -> Components:
             )
         backend = registry.load("backends", backend_name)()
         relabeler = registry.load("relabelers", cfg.relabel.name)(cfg.relabel)
+        check = getattr(relabeler, "check_family", None)  # optional protocol method
+        if check is not None:
+            check(family)
         target = registry.load("targets", cfg.target.name)(cfg.target)
         base = registry.load("bases", cfg.base.name)(cfg, family, backend, relabeler, target)
     except registry.PluginError as exc:

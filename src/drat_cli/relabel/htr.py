@@ -68,6 +68,10 @@ class HTRRelabel(CachedRelabeler):
         if not 0.0 <= float(c.relabel_prob) <= 1.0:
             raise ValueError(f"relabel.relabel_prob must lie in [0, 1] (got {c.relabel_prob}).")
 
+    def check_family(self, family: Any) -> None:
+        """Fail at build time, with the family's name, when it has no goals to relabel."""
+        check_goal_family(family)
+
     def select(
         self,
         family: Any,

@@ -66,9 +66,9 @@ class PearlConfig:
     # transferred transitions mixed into each task's critic batch (SPEC §3)
     transfer_batch_size: int = 64
     # per-task dynamics ensemble p_ψ (used by the dr and drae value targets)
-    dynamics_hidden: list[int] = field(default_factory=lambda: [200, 200])
+    dynamics_hidden: list[int] = field(default_factory=lambda: [128, 128])
     dynamics_train_steps: int = 100  # Adam steps per iteration on each task's own buffer
-    dynamics_batch_size: int = 256
+    dynamics_batch_size: int = 128
     dynamics_shared: bool = False  # one network conditioned on the task (paper Sec. 6)
 
 

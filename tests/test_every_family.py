@@ -1,0 +1,66 @@
+"""Every registered family trains with PEARL on every backend it supports, and every method
+runs on a sparse-goal family and a shared-reward family (the rest of the grid is `slow`)."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import pytest
+
+from drat_cli import registry
+from drat_cli.config import registry_names
+
+FAMILIES = [n for n in registry.names("envs")]
+PAIRS = [(f, b) for f in FAMILIES for b in registry.load("envs", f).backends]
+METHODS = registry_names("methods")
+
+
+def last_row(run_dir) -> dict[str, str]:
+    with (run_dir / "progress.csv").open(newline="") as fh:
+        return list(csv.DictReader(fh))[-1]
+
+
+def assert_finite_diagnostics(row: dict[str, str]) -> None:
+    for key, value in row.items():
+        if key.startswith(("loss/", "target/", "diag/", "eval/")) and value != "":
+            assert math.isfinite(float(value)), (key, value)
+
+
+@pytest.mark.parametrize("family, backend", PAIRS)
+def test_pearl_smoke_on_every_family_and_backend(cli, tmp_path, family, backend):
+    run = tmp_path / "run"
+    cli("train", "--env", family, "--backend", backend, "--method", "pearl", "--preset",
+        "smoke", "--quiet", "--run-dir", run)
+    row = last_row(run)
+    assert int(row["iteration"]) == 1 and int(row["env_steps"]) > 0
+    assert_finite_diagnostics(row)
+
+
+def methods_on(families):
+    return [(f, m) for f in families for m in METHODS]
+
+
+def run_method(cli, tmp_path, family, method):
+    if method == "htr" and not hasattr(registry.load("envs", family), "goal_from_state"):
+        out = cli("train", "--env", family, "--method", method, "--preset", "smoke", "--quiet",
+                  "--run-dir", tmp_path / "r", expect=2).output
+        assert "goal" in out  # HTR needs goals; a clear error, not a traceback
+        return
+    run = tmp_path / "run"
+    cli("train", "--env", family, "--method", method, "--preset", "smoke", "--quiet",
+        "--run-dir", run, "run.iterations=3")
+    assert_finite_diagnostics(last_row(run))
+
+
+@pytest.mark.parametrize("family, method",
+                         methods_on(["point-robot-goal-params-sparse", "hopper-params"]))
+def test_every_method_smoke(cli, tmp_path, family, method):
+    run_method(cli, tmp_path, family, method)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family, method", methods_on(
+    [f for f in FAMILIES if f not in ("point-robot-goal-params-sparse", "hopper-params")]))
+def test_every_method_smoke_on_the_other_families(cli, tmp_path, family, method):
+    run_method(cli, tmp_path, family, method)
