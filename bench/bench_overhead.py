@@ -1,6 +1,6 @@
 """DRaT's cost over PEARL: seconds per training iteration, alternating, same settings.
 
-    .venv/bin/python bench/bench_overhead.py [--quick]   →  bench/results/overhead.json
+.venv/bin/python bench/bench_overhead.py [--quick]   →  bench/results/overhead.json
 """
 
 import json
@@ -11,5 +11,12 @@ from drat_cli.bench import run_overhead_bench
 
 if __name__ == "__main__":
     result = run_overhead_bench(Path(__file__).parent / "results", quick="--quick" in sys.argv)
-    print(json.dumps({env: {k: v for k, v in r.items() if k != "per_round"}
-                      for env, r in result["envs"].items()}, indent=2))
+    print(
+        json.dumps(
+            {
+                env: {k: v for k, v in r.items() if k != "per_round"}
+                for env, r in result["envs"].items()
+            },
+            indent=2,
+        )
+    )

@@ -30,8 +30,20 @@ def assert_finite_diagnostics(row: dict[str, str]) -> None:
 @pytest.mark.parametrize("family, backend", PAIRS)
 def test_pearl_smoke_on_every_family_and_backend(cli, tmp_path, family, backend):
     run = tmp_path / "run"
-    cli("train", "--env", family, "--backend", backend, "--method", "pearl", "--preset",
-        "smoke", "--quiet", "--run-dir", run)
+    cli(
+        "train",
+        "--env",
+        family,
+        "--backend",
+        backend,
+        "--method",
+        "pearl",
+        "--preset",
+        "smoke",
+        "--quiet",
+        "--run-dir",
+        run,
+    )
     row = last_row(run)
     assert int(row["iteration"]) == 1 and int(row["env_steps"]) > 0
     assert_finite_diagnostics(row)
@@ -43,24 +55,51 @@ def methods_on(families):
 
 def run_method(cli, tmp_path, family, method):
     if method == "htr" and not hasattr(registry.load("envs", family), "goal_from_state"):
-        out = cli("train", "--env", family, "--method", method, "--preset", "smoke", "--quiet",
-                  "--run-dir", tmp_path / "r", expect=2).output
+        out = cli(
+            "train",
+            "--env",
+            family,
+            "--method",
+            method,
+            "--preset",
+            "smoke",
+            "--quiet",
+            "--run-dir",
+            tmp_path / "r",
+            expect=2,
+        ).output
         assert "goal" in out  # HTR needs goals; a clear error, not a traceback
         return
     run = tmp_path / "run"
-    cli("train", "--env", family, "--method", method, "--preset", "smoke", "--quiet",
-        "--run-dir", run, "run.iterations=3")
+    cli(
+        "train",
+        "--env",
+        family,
+        "--method",
+        method,
+        "--preset",
+        "smoke",
+        "--quiet",
+        "--run-dir",
+        run,
+        "run.iterations=3",
+    )
     assert_finite_diagnostics(last_row(run))
 
 
-@pytest.mark.parametrize("family, method",
-                         methods_on(["point-robot-goal-params-sparse", "hopper-params"]))
+@pytest.mark.parametrize(
+    "family, method", methods_on(["point-robot-goal-params-sparse", "hopper-params"])
+)
 def test_every_method_smoke(cli, tmp_path, family, method):
     run_method(cli, tmp_path, family, method)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("family, method", methods_on(
-    [f for f in FAMILIES if f not in ("point-robot-goal-params-sparse", "hopper-params")]))
+@pytest.mark.parametrize(
+    "family, method",
+    methods_on(
+        [f for f in FAMILIES if f not in ("point-robot-goal-params-sparse", "hopper-params")]
+    ),
+)
 def test_every_method_smoke_on_the_other_families(cli, tmp_path, family, method):
     run_method(cli, tmp_path, family, method)

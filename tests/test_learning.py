@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from drat_cli.config import compose
-from drat_cli.train import build, evaluate_checkpoint, eval_rng
+from drat_cli.train import build, eval_rng, evaluate_checkpoint
 
 
 def straight_line_return(family, episodes: int = 200, seed: int = 0) -> float:
@@ -34,10 +34,22 @@ def test_quick_preset_learns_point_robot(cli, tmp_path):
     oracle = straight_line_return(comps.family)
     assert oracle > untrained + 5  # the references are far apart
     run = tmp_path / "run"
-    cli("train", "--env", "point-robot", "--method", "pearl", "--preset", "quick", "--quiet",
-        "--run-dir", run)
+    cli(
+        "train",
+        "--env",
+        "point-robot",
+        "--method",
+        "pearl",
+        "--preset",
+        "quick",
+        "--quiet",
+        "--run-dir",
+        run,
+    )
     final = evaluate_checkpoint(run / "checkpoints" / "latest.pt", "test", 4, seed=1)["mean"]
     gained = (final - untrained) / (oracle - untrained)
-    print(f"untrained {untrained:.2f}, straight line {oracle:.2f}, trained {final:.2f}, "
-          f"fraction of the way {gained:.2f}")
+    print(
+        f"untrained {untrained:.2f}, straight line {oracle:.2f}, trained {final:.2f}, "
+        f"fraction of the way {gained:.2f}"
+    )
     assert gained >= 0.5

@@ -16,17 +16,34 @@ ROOT = Path(__file__).resolve().parents[1]
 def plugin_site(tmp_path_factory):
     site = tmp_path_factory.mktemp("site")
     subprocess.run(
-        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-         "--target", str(site), str(ROOT / "plugins" / "drat-example")],
-        check=True, capture_output=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "--target",
+            str(site),
+            str(ROOT / "plugins" / "drat-example"),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=300,
     )
     return site
 
 
 def drat(site: Path, *args: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(site), "COLUMNS": "200"}
-    return subprocess.run([sys.executable, "-m", "drat_cli", *args], capture_output=True,
-                          text=True, env=env, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "drat_cli", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
 
 
 def test_list_sees_the_plugins(plugin_site):
@@ -42,8 +59,21 @@ def test_list_sees_the_plugins(plugin_site):
 
 def test_train_uses_the_plugin_family_and_relabeler(plugin_site, tmp_path):
     run = tmp_path / "run"
-    out = drat(plugin_site, "train", "--env", "example-line", "--relabel", "random",
-               "--target", "td", "--preset", "smoke", "--quiet", "--run-dir", str(run))
+    out = drat(
+        plugin_site,
+        "train",
+        "--env",
+        "example-line",
+        "--relabel",
+        "random",
+        "--target",
+        "td",
+        "--preset",
+        "smoke",
+        "--quiet",
+        "--run-dir",
+        str(run),
+    )
     assert out.returncode == 0, out.stderr + out.stdout
     text = (run / "progress.csv").read_text()
     header = text.splitlines()[0].split(",")

@@ -93,8 +93,16 @@ def test_duplicate_name_is_an_error_naming_both(rival_dist, cli, tmp_path):
     statuses = [r.status for r in registry.list_plugins("relabelers") if r.name == "none"]
     assert len(statuses) == 2 and all("also registered" in s for s in statuses)
     out = cli(
-        "train", "--env", "point-robot", "--method", "pearl", "--preset", "smoke",
-        "--run-dir", tmp_path / "r", expect=2,
+        "train",
+        "--env",
+        "point-robot",
+        "--method",
+        "pearl",
+        "--preset",
+        "smoke",
+        "--run-dir",
+        tmp_path / "r",
+        expect=2,
     ).output
     assert "registered twice" in out
 

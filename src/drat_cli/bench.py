@@ -224,9 +224,17 @@ def bench_overhead(
         agents = {}
         for method in ("pearl", "drat"):
             rel, tgt = method_plugins(method, env)
-            cfg = compose(env, "pearl", rel, tgt,
-                          overrides=[f"base.num_train_steps_per_itr={train_steps}",
-                                     "base.num_initial_steps=400", "run.seed=0"])
+            cfg = compose(
+                env,
+                "pearl",
+                rel,
+                tgt,
+                overrides=[
+                    f"base.num_train_steps_per_itr={train_steps}",
+                    "base.num_initial_steps=400",
+                    "run.seed=0",
+                ],
+            )
             comps = build(cfg)
             comps.base.initial_collection()
             comps.base.train_iteration(0)

@@ -96,8 +96,12 @@ class AIRRelabel(CachedRelabeler):
         per_step = reward_matrix(family, targets, both)  # [K, N + M, T]
         returns = per_step.sum(-1).T  # [N + M, K]
         own = np.searchsorted(targets, candidates.source)
-        own = np.where((own < len(targets)) & (targets[np.clip(own, 0, len(targets) - 1)]
-                                               == candidates.source), own, -1)
+        own = np.where(
+            (own < len(targets))
+            & (targets[np.clip(own, 0, len(targets) - 1)] == candidates.source),
+            own,
+            -1,
+        )
         choice = air_choice(returns[:n], returns[n:], own)
         moved = np.flatnonzero(targets[choice] != candidates.source)
         if len(moved) == 0:

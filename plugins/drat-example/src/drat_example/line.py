@@ -51,6 +51,11 @@ class LineWorld(TaskFamilyBase):
 
     def describe(self) -> dict:
         info = super().describe()
-        info.update({"dynamics": "s' = s + step_size * clip(a, -1, 1)",
-                     "goals": "uniform in [-1, 1]", "reward": "-|s' - g|"})
+        info.update(
+            {
+                "dynamics": "s' = s + step_size * clip(a, -1, 1)",
+                "goals": "uniform in [-1, 1]",
+                "reward": "-|s' - g|",
+            }
+        )
         return info

@@ -15,8 +15,18 @@ import torch
 
 from drat_cli.api import TransferBatch
 
-FIELDS = ("obs", "action", "pre_tanh_action", "next_obs", "state", "next_state", "reward",
-          "dense_reward", "terminal", "behaviour_logp")
+FIELDS = (
+    "obs",
+    "action",
+    "pre_tanh_action",
+    "next_obs",
+    "state",
+    "next_state",
+    "reward",
+    "dense_reward",
+    "terminal",
+    "behaviour_logp",
+)
 
 
 @dataclass
@@ -57,14 +67,17 @@ class RandomRelabel:
             valid[i, : len(self.latest[int(s)]["obs"])] = True
         tid = targets[:, None]
         batch["reward"] = family.reward(tid, batch["state"], batch["action"], batch["next_state"])
-        batch["dense_reward"] = family.reward(tid, batch["state"], batch["action"],
-                                              batch["next_state"], dense=True)
-        return TransferBatch(**batch, valid=valid, source_task=np.asarray(sources),
-                             target_task=targets)
+        batch["dense_reward"] = family.reward(
+            tid, batch["state"], batch["action"], batch["next_state"], dense=True
+        )
+        return TransferBatch(
+            **batch, valid=valid, source_task=np.asarray(sources), target_task=targets
+        )
 
     def state_dict(self) -> dict:
-        return {str(t): {k: torch.from_numpy(v) for k, v in p.items()}
-                for t, p in self.latest.items()}
+        return {
+            str(t): {k: torch.from_numpy(v) for k, v in p.items()} for t, p in self.latest.items()
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.latest = {int(t): {k: v.numpy() for k, v in p.items()} for t, p in state.items()}

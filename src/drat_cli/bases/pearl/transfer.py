@@ -44,22 +44,7 @@ class TransferSet:
     @classmethod
     def from_batch(cls, batch: TransferBatch, n_tasks: int, w_d: torch.Tensor | None):
         order = np.argsort(batch.target_task, kind="stable")
-        data = {}
-        for name in FIELDS:
-            arr = np.asarray(getattr(batch, name))[order]
-            data[name] = torch.from_numpy(np.ascontiguousarray(arr))
-        for name in (
-            "obs",
-            "action",
-            "pre_tanh_action",
-            "next_obs",
-            "reward",
-            "dense_reward",
-            "behaviour_logp",
-        ):
-            data[name] = data[name].float()
-        data["terminal"] = data["terminal"].bool()
-        data["valid"] = data["valid"].bool()
+        data = batch_tensors(batch, order)
         target = np.asarray(batch.target_task)[order]
         count = np.bincount(target, minlength=n_tasks)[:n_tasks]
         offset = np.concatenate([[0], np.cumsum(count)[:-1]])
@@ -155,19 +140,20 @@ def evaluate_windows(
     )
 
 
+def batch_tensors(batch: TransferBatch, order: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+    """The fields a base reads from a TransferBatch as float32 / bool tensors (rows in `order`)."""
+    out = {}
+    for name in FIELDS:
+        arr = np.asarray(getattr(batch, name))
+        if order is not None:
+            arr = arr[order]
+        t = torch.from_numpy(np.ascontiguousarray(arr))
+        out[name] = t.bool() if name in ("terminal", "valid") else t.float()
+    return out
+
+
 def hindsight_tensors(batch: TransferBatch) -> dict[str, torch.Tensor]:
     """HTR's episode pool as tensors; each episode is its own task (target_task = -1)."""
-    out = {name: torch.from_numpy(np.ascontiguousarray(getattr(batch, name))) for name in FIELDS}
-    for name in (
-        "obs",
-        "action",
-        "pre_tanh_action",
-        "next_obs",
-        "reward",
-        "dense_reward",
-        "behaviour_logp",
-    ):
-        out[name] = out[name].float()
-    out["terminal"] = out["terminal"].bool()
-    out["length"] = out["valid"].bool().sum(-1).clamp_min(1)
+    out = batch_tensors(batch)
+    out["length"] = out["valid"].sum(-1).clamp_min(1)
     return out
