@@ -22,7 +22,7 @@ def test_layers_apply_in_documented_order(tmp_path):
     assert base.env.n_train_tasks == 80
     preset = compose("point-robot", "pearl", "none", "td", preset="quick")
     assert preset.base.net_size == 128  # preset generic part
-    assert preset.base.num_train_steps_per_itr == 200  # preset envs.point-robot part
+    assert preset.base.num_train_steps_per_itr == 400  # preset envs.point-robot part
     f = tmp_path / "mine.yaml"
     f.write_text("base:\n  net_size: 64\n  meta_batch: 8\n")
     filed = compose("point-robot", "pearl", "none", "td", preset="quick", config_file=f)
