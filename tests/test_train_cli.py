@@ -236,3 +236,18 @@ def test_module_entry_point(tmp_path):
     proc = drat_subprocess("--version")
     assert proc.returncode == 0 and "drat" in proc.stdout
     assert Path(tmp_path).exists()
+
+
+@pytest.mark.parametrize("method", ["drat", "hfr", "htr"])
+def test_resume_restores_transfer_state(cli, tmp_path, method):
+    """Relabeler caches, ρ_l, the dynamics model and its optimiser survive a kill."""
+    args = ("--env", "point-robot", "--method", method, "--preset", "smoke", "--quiet")
+    cli("train", *args, "--run-dir", tmp_path / "straight", "run.iterations=4")
+    killed = tmp_path / "killed"
+    proc = drat_subprocess("train", *args, "--run-dir", killed, "run.iterations=4",
+                           env={"DRAT_FAULT": "after-checkpoint:1"})
+    assert proc.returncode == 137, proc.stderr
+    cli("train", "--resume", killed, "--quiet")
+    straight = progress_numbers(tmp_path / "straight")
+    assert progress_numbers(killed) == straight
+    assert float(straight[-1]["transfer/trajectories"]) > 0

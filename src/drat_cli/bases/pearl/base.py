@@ -265,18 +265,40 @@ class Pearl:
         return out
 
     def fit_dynamics(self) -> dict[str, float]:
-        """Train p_ψ^k on task k's own replay data for every train task (one batched model)."""
+        """Train p_ψ^k on task k's own replay data for every train task (one batched model).
+
+        The newest 10 % of each task's data is held out, and the held-out NLL per task
+        (normalised space, nats per transition) is reported as its mean and worst task.
+        """
         c = self.c
-        ids = self.family.train_ids
-        views = [self.replay.task_view(int(k)) for k in ids]
-        return self.dynamics.fit(
-            [v["obs"] for v in views],
-            [v["action"] for v in views],
-            [v["next_obs"] for v in views],
+        views = [self.replay.task_view(int(k)) for k in self.family.train_ids]
+        cut = [len(v["obs"]) - max(1, len(v["obs"]) // 10) for v in views]
+        part = {
+            split: {
+                key: [
+                    v[key][:n] if split == "fit" else v[key][n:]
+                    for v, n in zip(views, cut, strict=True)
+                ]
+                for key in ("obs", "action", "next_obs")
+            }
+            for split in ("fit", "heldout")
+        }
+        fit, held = part["fit"], part["heldout"]
+        out = self.dynamics.fit(
+            fit["obs"],
+            fit["action"],
+            fit["next_obs"],
             steps=int(c.dynamics_train_steps),
             batch_size=int(c.dynamics_batch_size),
             generator=self.gen,
         )
+        with torch.no_grad():
+            nll = self.dynamics.heldout_nll(held["obs"], held["action"], held["next_obs"])
+        nll = nll[torch.isfinite(nll)]
+        if nll.numel():
+            out["dynamics/heldout_nll_mean"] = float(nll.mean())
+            out["dynamics/heldout_nll_worst"] = float(nll.max())
+        return out
 
     def transfer_rows(self, indices: np.ndarray):
         """A callback for the learner: transferred critic rows for the meta-batch slots."""
