@@ -1,0 +1,78 @@
+"""drat sweep: the grid as processes, resumable; drat plot on a sweep directory."""
+
+from __future__ import annotations
+
+import json
+import os
+
+from conftest import progress_numbers
+
+GRID = (
+    "--env",
+    "point-robot",
+    "--method",
+    "pearl",
+    "--method",
+    "air",
+    "--seeds",
+    "1",
+    "--preset",
+    "smoke",
+    "--jobs",
+    "2",
+)
+
+
+def test_sweep_runs_resumes_and_plots(cli, tmp_path, monkeypatch):
+    sweep = tmp_path / "sweep"
+    # every run is killed right after its first checkpoint: the sweep reports the failures
+    monkeypatch.setenv("DRAT_FAULT", "after-checkpoint:0")
+    out = cli("sweep", *GRID, "--sweep-dir", sweep, expect=2).output
+    assert "2 run(s) of the sweep failed" in out
+    assert len(progress_numbers(sweep / "point-robot" / "pearl" / "seed0")) == 1
+    monkeypatch.delenv("DRAT_FAULT")
+    cli("sweep", *GRID, "--sweep-dir", sweep)  # resumes both from their checkpoints
+    cli(
+        "train",
+        "--env",
+        "point-robot",
+        "--method",
+        "pearl",
+        "--seed",
+        "0",
+        "--preset",
+        "smoke",
+        "--quiet",
+        "--run-dir",
+        tmp_path / "alone",
+        "run.threads=1",
+    )
+    resumed = progress_numbers(sweep / "point-robot" / "pearl" / "seed0")
+    assert resumed == progress_numbers(tmp_path / "alone")
+    before = os.stat(sweep / "point-robot" / "air" / "seed0" / "progress.csv").st_mtime_ns
+    out = cli("sweep", *GRID, "--sweep-dir", sweep).output  # everything finished: skipped
+    assert "2/2 runs finished" in " ".join(out.split())
+    assert os.stat(sweep / "point-robot" / "air" / "seed0" / "progress.csv").st_mtime_ns == before
+    cli("plot", sweep)
+    assert (sweep / "plots" / "point-robot-returns.png").is_file()
+    rows = json.loads((sweep / "summary.json").read_text())
+    assert {r["method"] for r in rows} == {"pearl", "air"}
+    assert "| point-robot | pearl | 1 |" in (sweep / "summary.md").read_text()
+
+
+def test_sweep_refuses_a_different_grid_in_the_same_folder(cli, tmp_path):
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    (sweep / "sweep.json").write_text(
+        json.dumps({"envs": ["x"], "methods": ["y"], "seeds": 1, "preset": None, "overrides": []})
+    )
+    out = cli("sweep", *GRID, "--sweep-dir", sweep, expect=2).output
+    assert "holds a different sweep" in out
+
+
+def test_sweep_rejects_bad_names_before_starting(cli, tmp_path):
+    out = cli(
+        "sweep", "--env", "point-robot", "--method", "drta", "--sweep-dir", tmp_path / "s", expect=2
+    ).output
+    assert "unknown method 'drta'" in out and "'drat'" in out
+    assert not (tmp_path / "s").exists()
