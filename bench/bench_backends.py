@@ -10,6 +10,9 @@ mode, in rotating order so slow drifts hit every mode alike:
   models and datas, nothing else;
 - `mujoco`, `dm-control`: `VecEnv.step(actions)` (state read-out, batched reward,
   termination and observation included);
+- `pearl-collect+BACKEND`: PEARL's real collection loop (`Pearl.collect`, one trajectory on
+  each of the 10 tasks: batched 300×3 policy forward with torch's threads, sampling, buffer
+  writes, per-slot bookkeeping), reported against `bare+policy`;
 - `+policy` variants: the same plus one batched forward of a PEARL-sized policy (MLP 300×3
   on obs + a 5-d latent, tanh) per step, as PEARL's collection does. The policy output is
   computed but the random actions are stepped, so every mode simulates the same physics.
@@ -86,8 +89,37 @@ def time_vecenv(env: Any, actions: np.ndarray, obs: np.ndarray, policy_args: tup
     return time.perf_counter() - start
 
 
+def pearl_collector(family: str, backend: str):
+    """A PEARL base (paper-size policy) collecting on N_SLOTS tasks with `backend`."""
+    from drat_cli.config import compose
+    from drat_cli.train import build
+
+    cfg = compose(
+        family,
+        "pearl",
+        "none",
+        "td",
+        backend=backend,
+        overrides=[f"base.num_tasks_sample={N_SLOTS}", f"env.n_test_tasks={N_SLOTS}", "run.seed=0"],
+    )
+    return build(cfg).base
+
+
+def time_pearl_collect(base: Any, horizon: int) -> float:
+    """PEARL's own batched collection (`run_phases`): one trajectory on each of N_SLOTS tasks,
+    policy forward, buffer writes and all."""
+    from drat_cli.bases.pearl.rollout import PRIOR, Phase
+
+    t0 = time.perf_counter()
+    steps = base.collect(np.arange(N_SLOTS), [Phase(horizon, PRIOR)])
+    elapsed = time.perf_counter() - t0
+    assert steps == N_SLOTS * horizon or steps > 0
+    return elapsed * N_SLOTS * horizon / steps
+
+
 def bench_family(cls: type, rounds: int) -> dict[str, Any]:
     fam = cls()
+    collectors = {b: pearl_collector(fam.name, b) for b in ("mujoco", "dm-control")}
     envs = {
         "mujoco": MujocoBackend().make(fam, N_SLOTS),
         "dm-control": DmControlBackend().make(fam, N_SLOTS),
@@ -97,13 +129,27 @@ def bench_family(cls: type, rounds: int) -> dict[str, Any]:
     horizon = fam.max_path_length
     policy = make_policy(fam.obs_dim, fam.action_dim)
     z = torch.zeros(N_SLOTS, LATENT)
-    modes = ["bare", "mujoco", "dm-control", "bare+policy", "mujoco+policy", "dm-control+policy"]
+    modes = [
+        "bare",
+        "mujoco",
+        "dm-control",
+        "bare+policy",
+        "mujoco+policy",
+        "dm-control+policy",
+        "pearl-collect+mujoco",
+        "pearl-collect+dm-control",
+    ]
     times: dict[str, list[float]] = {m: [] for m in modes}
     for r in range(rounds + 1):  # round 0 warms up and is discarded
         actions = np.random.default_rng(r).uniform(-1, 1, size=(horizon, N_SLOTS, fam.action_dim))
         ctrl = fam.action_to_ctrl(actions)
         for k in range(len(modes)):
             mode = modes[(k + r) % len(modes)]
+            if mode.startswith("pearl-collect"):
+                elapsed = time_pearl_collect(collectors[mode.split("+")[1]], horizon)
+                if r > 0:
+                    times[mode].append(elapsed)
+                continue
             backend, _, with_policy = mode.partition("+")
             args = (policy, z) if with_policy else None
             env = envs["mujoco" if backend == "bare" else backend]
@@ -118,7 +164,7 @@ def bench_family(cls: type, rounds: int) -> dict[str, Any]:
     median = {m: statistics.median(v) for m, v in times.items()}
     out: dict[str, Any] = {"horizon": horizon, "frame_skip": fam.frame_skip, "modes": {}}
     for mode in modes:
-        ref = "bare+policy" if mode.endswith("+policy") else "bare"
+        ref = "bare+policy" if mode.endswith("+policy") or mode.startswith("pearl") else "bare"
         out["modes"][mode] = {
             "env_steps_per_s": round(N_SLOTS * horizon / best[mode], 1),
             "us_per_batched_step": round(1e6 * best[mode] / horizon, 1),

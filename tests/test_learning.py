@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from drat_cli.config import compose
-from drat_cli.train import build, eval_rng, evaluate_checkpoint
+from drat_cli.train import build, evaluate_checkpoint
 
 
 def straight_line_return(family, episodes: int = 200, seed: int = 0) -> float:
@@ -30,7 +30,7 @@ def straight_line_return(family, episodes: int = 200, seed: int = 0) -> float:
 def test_quick_preset_learns_point_robot(cli, tmp_path):
     cfg = compose("point-robot", "pearl", "none", "td", preset="quick")
     comps = build(cfg)
-    untrained = comps.base.evaluate("test", None, eval_rng(cfg.run.seed, -1, "test"))["mean"]
+    untrained = comps.base.evaluate("test", 4, np.random.default_rng(1))["mean"]
     oracle = straight_line_return(comps.family)
     assert oracle > untrained + 5  # the references are far apart
     run = tmp_path / "run"
