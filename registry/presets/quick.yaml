@@ -2,7 +2,7 @@
 # `make demo`); the other families get settings that fit a few minutes too (their own
 # per-family step counts scaled down), which is enough to see a run through, not to learn.
 run:
-  iterations: 24
+  iterations: 20
   eval_every: 4
   checkpoint_every: 10
   threads: 2
