@@ -194,10 +194,12 @@ class RecursiveTarget:
 
     def end_iteration(self) -> dict[str, float]:
         """Close the iteration: `drae` sets ρ_l = mean clip(ρ_var, 0, 1); all report it."""
-        mean = self._acc_sum / self._acc_count if self._acc_count else float("nan")
-        if self.weight_kind == "drae" and self._acc_count:
-            self.rho_l = mean
-        out = {"rho_var_mean": mean, "rho_var_count": float(self._acc_count), "rho_l": self.rho_l}
+        out = {"rho_var_count": float(self._acc_count), "rho_l": self.rho_l}
+        if self._acc_count:  # no transferred transition this iteration: nothing to report
+            mean = self._acc_sum / self._acc_count
+            out["rho_var_mean"] = mean
+            if self.weight_kind == "drae":
+                self.rho_l = out["rho_l"] = mean
         self._acc_sum, self._acc_count = 0.0, 0
         return out
 
