@@ -21,7 +21,7 @@ def test_layers_apply_in_documented_order(tmp_path):
     assert base.base.meta_batch == 16  # base YAML / plugin default
     assert base.env.n_train_tasks == 80
     preset = compose("point-robot", "pearl", "none", "td", preset="quick")
-    assert preset.base.net_size == 128  # preset generic part
+    assert preset.base.net_size == 64  # preset generic part
     assert preset.base.num_train_steps_per_itr == 400  # preset envs.point-robot part
     f = tmp_path / "mine.yaml"
     f.write_text("base:\n  net_size: 64\n  meta_batch: 8\n")

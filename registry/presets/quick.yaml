@@ -7,8 +7,8 @@ run:
   checkpoint_every: 10
   threads: 2
 base:
-  net_size: 128
-  meta_batch: 8
+  net_size: 64       # small networks, many tasks per step: the most learning per second here
+  meta_batch: 16
 envs:
   point-robot:
     base:
