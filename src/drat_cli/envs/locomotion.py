@@ -17,10 +17,10 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from drat_cli.envs.common import XYGoalRewards
 from drat_cli.envs.mujoco_family import (
     MujocoFamilyConfig,
     MujocoTaskFamily,
-    XYGoalRewards,
     broadcast_reward,
     gymnasium_asset,
     half_circle_goals,

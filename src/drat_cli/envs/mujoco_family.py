@@ -82,41 +82,6 @@ def broadcast_reward(reward: np.ndarray, task_ids: Any, state: np.ndarray) -> np
     return np.array(np.broadcast_to(reward, shape), dtype=np.float64)
 
 
-class XYGoalRewards:
-    """Mixin for goal families whose goal is a position in the plane: `state[..., :2]`.
-
-    Rewards are defined for arbitrary goals (`reward_for_goals`), and `reward` looks the
-    tasks' goals up; `goal_from_state` reads the goal a state achieves, so hindsight
-    relabelers (HTR) can make any reached position a goal.
-    """
-
-    def reward(
-        self,
-        task_ids: np.ndarray,
-        state: np.ndarray,
-        action: np.ndarray,
-        next_state: np.ndarray,
-        dense: bool = False,
-    ) -> np.ndarray:
-        goals = self.goal_of(task_ids)
-        return self.reward_for_goals(goals, state, action, next_state, dense)
-
-    def reward_for_goals(
-        self,
-        goals: np.ndarray,
-        state: np.ndarray,
-        action: np.ndarray,
-        next_state: np.ndarray,
-        dense: bool = False,
-    ) -> np.ndarray:
-        """Reward for goals `[..., 2]` broadcast against the transitions' leading shape."""
-        raise NotImplementedError
-
-    def goal_from_state(self, state: np.ndarray) -> np.ndarray:
-        """The goal a state achieves: its xy."""
-        return np.array(np.asarray(state)[..., :2], dtype=np.float64)
-
-
 class MujocoTaskFamily(TaskFamilyBase):
     """Base for families simulated by MuJoCo with rand_param_envs dynamics randomisation.
 

@@ -21,10 +21,10 @@ from typing import Any
 
 import numpy as np
 
+from drat_cli.envs.common import XYGoalRewards
 from drat_cli.envs.mujoco_family import (
     MujocoFamilyConfig,
     MujocoTaskFamily,
-    XYGoalRewards,
     half_circle_goals,
     sparse_goal_reward,
 )

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drat_cli.api import TaskSet
-from drat_cli.envs.common import FamilyConfig, TaskFamilyBase
+from drat_cli.envs.common import FamilyConfig, TaskFamilyBase, XYGoalRewards
 
 MAX_STEP = 0.1
 
@@ -32,7 +32,7 @@ def goal_distance(goals: np.ndarray, state: np.ndarray) -> np.ndarray:
     return np.sqrt(np.sum(diff * diff, axis=-1))
 
 
-class PointRobot(TaskFamilyBase):
+class PointRobot(XYGoalRewards, TaskFamilyBase):
     """Dense point robot: goals and starts uniform in [-1, 1]^2, horizon 20."""
 
     Config = PointRobotConfig
@@ -59,14 +59,8 @@ class PointRobot(TaskFamilyBase):
         return state.copy()
 
     # -- rewards ----------------------------------------------------------------------
-    def reward(self, task_ids, state, action, next_state, dense: bool = False) -> np.ndarray:
-        return self.reward_for_goals(self.goal_of(task_ids), state, action, next_state, dense)
-
     def reward_for_goals(self, goals, state, action, next_state, dense: bool = False):
         return -goal_distance(goals, next_state)
-
-    def goal_from_state(self, state: np.ndarray) -> np.ndarray:
-        return np.asarray(state)[..., :2].copy()
 
     def describe(self) -> dict:
         info = super().describe()

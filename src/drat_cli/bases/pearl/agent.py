@@ -7,7 +7,13 @@ import copy
 import torch
 from torch import nn
 
-from drat_cli.bases.pearl.networks import MLP, ContextEncoder, TanhGaussianPolicy, TwinQ
+from drat_cli.bases.pearl.networks import (
+    MLP,
+    ContextEncoder,
+    TanhGaussianPolicy,
+    TwinQ,
+    tanh_gaussian_log_prob,
+)
 
 
 class PearlAgent(nn.Module):
@@ -71,8 +77,6 @@ class PearlAgent(nn.Module):
         x = torch.cat([obs, z], dim=-1)
         if deterministic:
             mean, log_std = self.policy.distribution(x)
-            from drat_cli.bases.pearl.networks import tanh_gaussian_log_prob
-
             return torch.tanh(mean), mean, tanh_gaussian_log_prob(mean, mean, log_std)
         action, pre_tanh, log_prob, _, _ = self.policy(x, generator)
         return action, pre_tanh, log_prob
