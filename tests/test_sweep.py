@@ -76,3 +76,20 @@ def test_sweep_rejects_bad_names_before_starting(cli, tmp_path):
     ).output
     assert "unknown method 'drta'" in out and "'drat'" in out
     assert not (tmp_path / "s").exists()
+
+
+def test_run_scores_by_hand():
+    """first / final / mean of the last 3 / AUC over env steps, NaN rows (no eval) skipped."""
+    from drat_cli.plots import run_scores, summarise
+
+    nan = float("nan")
+    returns = [(100, -10.0), (150, nan), (200, -6.0), (300, -4.0), (400, -2.0)]
+    rows = [{"env_steps": s, "eval/return_test": v} for s, v in returns]
+    scores = run_scores(rows)
+    # trapezoid over (100,-10) (200,-6) (300,-4) (400,-2): (-800 - 500 - 300) / 300
+    assert scores == {"first": -10.0, "final": -2.0, "last": -4.0, "auc": -1600.0 / 300.0}
+    assert run_scores([{"env_steps": 1, "eval/return_test": nan}]) is None
+    other = [{"env_steps": s, "eval/return_test": v + 2.0} for s, v in returns]
+    (row,) = summarise({"e": {"m": [rows, other]}})
+    assert row["seeds"] == 2 and row["final_mean"] == -1.0 and row["final_std"] == 1.0
+    assert row["last_mean"] == -3.0 and row["first_std"] == 1.0

@@ -105,37 +105,48 @@ def curve(runs: list[list[dict[str, float]]], key: str):
     return steps[keep], vals[:, keep].mean(0), vals[:, keep].std(0)
 
 
+LAST_K = 3  # evaluations averaged into the "last" score: one evaluation is noisy
+
+
+def run_scores(rows: list[dict[str, float]]) -> dict[str, float] | None:
+    """One run's test-return scores: first and final evaluation, the mean of the last
+    LAST_K evaluations, and the area under the curve over env steps divided by its span
+    (the mean return over steps). None for a run that has not evaluated yet."""
+    import numpy as np
+
+    pts = [
+        (x["env_steps"], x["eval/return_test"])
+        for x in rows
+        if not math.isnan(x.get("eval/return_test", math.nan))
+    ]
+    if not pts:
+        return None
+    s, v = np.array(pts).T
+    auc = np.trapezoid(v, s) / (s[-1] - s[0]) if len(s) > 1 else v[-1]
+    return {
+        "first": float(v[0]),
+        "final": float(v[-1]),
+        "last": float(v[-LAST_K:].mean()),
+        "auc": float(auc),
+    }
+
+
 def summarise(data: dict) -> list[dict]:
-    """Final and area-under-curve test returns per env and method (mean ± std over seeds)."""
+    """run_scores per env and method, as mean and std over seeds."""
     import numpy as np
 
     rows = []
     for env, methods in data.items():
         for method, runs in methods.items():
-            finals, aucs = [], []
-            for r in runs:
-                pts = [
-                    (x["env_steps"], x["eval/return_test"])
-                    for x in r
-                    if not math.isnan(x.get("eval/return_test", math.nan))
-                ]
-                if not pts:
-                    continue
-                s, v = np.array(pts).T
-                finals.append(v[-1])
-                aucs.append(np.trapezoid(v, s) / (s[-1] - s[0]) if len(s) > 1 else v[-1])
-            if finals:
-                rows.append(
-                    {
-                        "env": env,
-                        "method": method,
-                        "seeds": len(finals),
-                        "final_mean": float(np.mean(finals)),
-                        "final_std": float(np.std(finals)),
-                        "auc_mean": float(np.mean(aucs)),
-                        "auc_std": float(np.std(aucs)),
-                    }
-                )
+            scores = [x for x in (run_scores(r) for r in runs) if x is not None]
+            if not scores:
+                continue
+            row: dict = {"env": env, "method": method, "seeds": len(scores)}
+            for key in ("first", "final", "last", "auc"):
+                vals = [x[key] for x in scores]
+                row[f"{key}_mean"] = float(np.mean(vals))
+                row[f"{key}_std"] = float(np.std(vals))
+            rows.append(row)
     return rows
 
 
@@ -192,14 +203,15 @@ def plot_sweep(sweep_dir: str | Path) -> list[Path]:
     rows = summarise(data)
     (sweep_dir / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
     lines = [
-        "| env | method | seeds | final test return | AUC (mean return over steps) |",
-        "|---|---|---|---|---|",
+        "| env | method | seeds | first evaluation | final evaluation "
+        f"| mean of the last {LAST_K} | AUC (mean return over steps) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        lines.append(
-            f"| {r['env']} | {r['method']} | {r['seeds']} | {r['final_mean']:.3f} ± "
-            f"{r['final_std']:.3f} | {r['auc_mean']:.3f} ± {r['auc_std']:.3f} |"
+        cells = " | ".join(
+            f"{r[k + '_mean']:.3f} ± {r[k + '_std']:.3f}" for k in ("first", "final", "last", "auc")
         )
+        lines.append(f"| {r['env']} | {r['method']} | {r['seeds']} | {cells} |")
     (sweep_dir / "summary.md").write_text("\n".join(lines) + "\n")
     written += [sweep_dir / "summary.md", sweep_dir / "summary.json"]
     return written

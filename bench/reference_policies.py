@@ -1,0 +1,71 @@
+"""Two hand-written policies that bracket the learning curves of docs/results.md.
+
+    .venv/bin/python bench/reference_policies.py     # writes bench/results/reference_policies.json
+
+On the test tasks of the point-robot families under a preset (default `cpu`): standing
+still (all-zero actions) and a goal-aware P-controller on position and velocity,
+a = clip(3 (g - xy) - v, -1, 1). Neither adapts, so one trajectory per task is the
+whole evaluation; the P-controller is told the goal, which no agent is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from drat_cli import registry
+from drat_cli.config import compose
+
+ENVS = ("point-robot-params", "point-robot-goal-params-sparse")
+RESULTS = Path(__file__).parent / "results" / "reference_policies.json"
+
+
+def rollout_returns(family, backend, policy, seed: int) -> np.ndarray:
+    """One trajectory of `policy(goals, state)` on every test task; returns per task."""
+    ids = np.asarray(family.test_ids)
+    env = backend.make(family, len(ids))
+    env.set_tasks(ids)
+    _, state = env.reset(np.random.default_rng(seed))
+    goals = family.tasks.goals[ids]
+    total = np.zeros(len(ids))
+    for _ in range(family.max_path_length):
+        out = env.step(policy(goals, state))
+        total += out.reward
+        state = out.state
+    return total
+
+
+def zero_policy(goals: np.ndarray, state: np.ndarray) -> np.ndarray:
+    return np.zeros((len(goals), 2))
+
+
+def p_controller(goals: np.ndarray, state: np.ndarray) -> np.ndarray:
+    return np.clip(3.0 * (goals - state[:, :2]) - state[:, 3:5], -1.0, 1.0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="cpu")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    results = {}
+    for name in ENVS:
+        cfg = compose(name, "pearl", "none", "td", preset=args.preset)
+        family = registry.load("envs", name)(cfg.env)
+        backend = registry.load("backends", family.backends[0])()
+        row = {}
+        for label, policy in (("zero_actions", zero_policy), ("p_controller", p_controller)):
+            r = rollout_returns(family, backend, policy, args.seed)
+            row[label] = {"mean": float(r.mean()), "std": float(r.std())}
+        results[name] = {"preset": args.preset, "n_test_tasks": len(family.test_ids), **row}
+        print(name, {k: round(v["mean"], 2) for k, v in row.items()})
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
