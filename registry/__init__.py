@@ -1,1 +1,4 @@
-"""The config registry: YAML files shipped as package data (envs/, bases/, relabelers/, targets/, presets/, methods/)."""
+"""The config registry: YAML files shipped as package data.
+
+Folders: envs/, bases/, relabelers/, targets/, presets/, methods/.
+"""

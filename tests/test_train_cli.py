@@ -244,8 +244,14 @@ def test_resume_restores_transfer_state(cli, tmp_path, method):
     args = ("--env", "point-robot", "--method", method, "--preset", "smoke", "--quiet")
     cli("train", *args, "--run-dir", tmp_path / "straight", "run.iterations=4")
     killed = tmp_path / "killed"
-    proc = drat_subprocess("train", *args, "--run-dir", killed, "run.iterations=4",
-                           env={"DRAT_FAULT": "after-checkpoint:1"})
+    proc = drat_subprocess(
+        "train",
+        *args,
+        "--run-dir",
+        killed,
+        "run.iterations=4",
+        env={"DRAT_FAULT": "after-checkpoint:1"},
+    )
     assert proc.returncode == 137, proc.stderr
     cli("train", "--resume", killed, "--quiet")
     straight = progress_numbers(tmp_path / "straight")
