@@ -30,7 +30,8 @@ test-slow: install
 	$(PY) -m pytest -q -m slow
 
 lint: install
-	$(VENV)/bin/ruff check src tests bench plugins
+	$(VENV)/bin/ruff check src tests bench plugins registry
+	$(VENV)/bin/ruff format --check src tests bench plugins registry
 
 bench: install
 	$(PY) bench/bench_pearl.py
