@@ -93,3 +93,28 @@ def test_run_scores_by_hand():
     (row,) = summarise({"e": {"m": [rows, other]}})
     assert row["seeds"] == 2 and row["final_mean"] == -1.0 and row["final_std"] == 1.0
     assert row["last_mean"] == -3.0 and row["first_std"] == 1.0
+
+
+def test_off_scale_picks_the_diverging_method_only():
+    from drat_cli.plots import off_scale
+
+    means = {"a": [-30, -28], "b": [-31, -27], "c": [-29, -26], "dr": [-300, -280]}
+    assert off_scale(means) == ["dr"]
+    assert off_scale({k: v for k, v in means.items() if k != "dr"}) == []
+    assert off_scale({"a": [1.0], "dr": [-300.0]}) == []  # two methods: no majority to keep
+    # methods that all sit at 0 (nothing learnt) are not off-scale from one another
+    sitting = {"a": [0.0, 0.1, 0.0], "b": [0.0, 0.0, 0.05], "c": [0.01, 0.2, 0.0]}
+    assert off_scale(sitting) == []
+
+
+def test_references_file_is_read_or_rejected_clearly(tmp_path):
+    import pytest
+
+    from drat_cli.plots import read_references
+
+    assert read_references(tmp_path) == {}
+    (tmp_path / "references.json").write_text('{"e": {"standing still": -35.9}}')
+    assert read_references(tmp_path) == {"e": {"standing still": -35.9}}
+    (tmp_path / "references.json").write_text('{"e": ["x"]}')
+    with pytest.raises(ValueError, match="references.json: expected"):
+        read_references(tmp_path)

@@ -302,7 +302,9 @@ def plot_cmd(directory):
     """Draw PNGs for a run directory or a sweep directory into DIRECTORY/plots.
 
     A sweep gets one figure per family (test return vs env steps, mean ± std over seeds, a
-    line per method), diagnostics figures, and summary.md with final and AUC returns.
+    line per method; a second panel without any method that is off the others' scale),
+    diagnostics figures, and summary.md with first, final, last-3 and AUC returns. An
+    optional SWEEP/references.json ({env: {label: return}}) adds horizontal lines.
     """
     from drat_cli.plots import plot_run, plot_sweep
     from drat_cli.train import RunError

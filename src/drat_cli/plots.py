@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
 from drat_cli.logging import read_progress
@@ -150,6 +151,40 @@ def summarise(data: dict) -> list[dict]:
     return rows
 
 
+def off_scale(means: dict[str, Sequence[float]], factor: float = 10.0) -> list[str]:
+    """Methods whose median curve value is more than `factor` spreads from the others'
+    median. Spread: the median absolute deviation of the methods' medians, but at least
+    the typical spread within one curve, so methods that all sit still are never split.
+    One diverging method would otherwise flatten every other curve."""
+    import numpy as np
+
+    if len(means) < 3:
+        return []
+    med = {m: float(np.median(v)) for m, v in means.items()}
+    centre = float(np.median(list(med.values())))
+    spread = float(np.median([abs(v - centre) for v in med.values()]))
+    within = float(np.median([np.std(v) for v in means.values()]))
+    spread = max(spread, within, 0.01 * abs(centre), 1e-12)
+    return sorted(m for m, v in med.items() if abs(v - centre) > factor * spread)
+
+
+def read_references(sweep_dir: Path) -> dict[str, dict[str, float]]:
+    """Optional horizontal lines per family from SWEEP/references.json:
+    {"env": {"label": return, ...}}, e.g. bench/reference_policies.py's policies."""
+    import json
+
+    path = sweep_dir / "references.json"
+    if not path.is_file():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+        return {e: {str(k): float(v) for k, v in d.items()} for e, d in data.items()}
+    except (ValueError, AttributeError, TypeError) as exc:
+        raise ValueError(
+            f"{path}: expected {{env: {{label: number}}}} ({exc}); fix or delete the file."
+        ) from None
+
+
 def plot_sweep(sweep_dir: str | Path) -> list[Path]:
     """Per family: test return vs env steps (mean ± std over seeds, a line per method), the
     diagnostics of the paper's Figs. 4–5, and summary.md / summary.json with final and AUC."""
@@ -161,18 +196,31 @@ def plot_sweep(sweep_dir: str | Path) -> list[Path]:
     out_dir = sweep_dir / "plots"
     out_dir.mkdir(exist_ok=True)
     written = []
+    references = read_references(sweep_dir)
     for env, methods in data.items():
-        fig, ax = plt.subplots(figsize=(6.5, 4.2))
-        for method, runs in sorted(methods.items()):
-            x, m, s = curve(runs, "eval/return_test")
-            if len(x):
-                ax.plot(x, m, label=f"{method} ({len(runs)})")
-                ax.fill_between(x, m - s, m + s, alpha=0.2)
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel("test return (last trajectory)")
-        ax.set_title(env)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        curves = {m: curve(runs, "eval/return_test") for m, runs in sorted(methods.items())}
+        curves = {m: c for m, c in curves.items() if len(c[0])}
+        far = off_scale({m: c[1] for m, c in curves.items()})
+        colour = {m: f"C{i % 10}" for i, m in enumerate(sorted(curves))}  # same in each panel
+        panels = [(sorted(curves), "all methods")]
+        if far:
+            panels.append(
+                ([m for m in sorted(curves) if m not in far], "without " + ", ".join(far))
+            )
+        fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 4.2))
+        axes = axes if len(panels) > 1 else [axes]
+        for ax, (shown, title) in zip(axes, panels, strict=True):
+            for method in shown:
+                x, m, s = curves[method]
+                ax.plot(x, m, color=colour[method], label=f"{method} ({len(methods[method])})")
+                ax.fill_between(x, m - s, m + s, color=colour[method], alpha=0.2)
+            for k, (label, value) in enumerate(sorted(references.get(env, {}).items())):
+                ax.axhline(value, color="0.3", ls=("--", ":", "-.")[k % 3], lw=1, label=label)
+            ax.set_xlabel("environment steps")
+            ax.set_ylabel("test return (last trajectory)")
+            ax.set_title(f"{env}: {title}" if far else env, fontsize=10)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
         fig.tight_layout()
         path = out_dir / f"{env}-returns.png"
         fig.savefig(path, dpi=110)
