@@ -237,12 +237,16 @@ def plot_sweep(sweep_dir: str | Path) -> list[Path]:
                     if key in runs[0][0]:
                         x, m, s = curve(runs, key)
                         if len(x):
-                            ax.plot(x, m, label=method)
-                            ax.fill_between(x, m - s, m + s, alpha=0.2)
+                            c = colour.get(method)
+                            ax.plot(x, m, color=c, label=method)
+                            ax.fill_between(x, m - s, m + s, color=c, alpha=0.2)
+                if key.startswith("diag/value_error"):  # dr's errors dwarf the rest
+                    ax.set_yscale("symlog", linthresh=1.0)
+                    ax.set_ylim(bottom=0.0)  # errors are magnitudes; mean − std can dip below
                 ax.set_title(title, fontsize=9)
                 ax.set_xlabel("env steps")
                 ax.grid(alpha=0.3)
-            axes[0].legend(fontsize=7)
+                ax.legend(fontsize=7)
             fig.tight_layout()
             path = out_dir / f"{env}-diagnostics.png"
             fig.savefig(path, dpi=100)
