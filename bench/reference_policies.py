@@ -1,6 +1,8 @@
 """Two hand-written policies that bracket the learning curves of docs/results.md.
 
     .venv/bin/python bench/reference_policies.py     # writes bench/results/reference_policies.json
+    .venv/bin/python bench/reference_policies.py --sweep-dir SWEEP   # + SWEEP/references.json,
+                                                     # which `drat plot SWEEP` draws as lines
 
 On the test tasks of the point-robot families under a preset (default `cpu`): standing
 still (all-zero actions) and a goal-aware P-controller on position and velocity,
@@ -50,6 +52,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sweep-dir", type=Path, action="append", default=[])
     args = parser.parse_args()
     results = {}
     for name in ENVS:
@@ -65,6 +68,17 @@ def main() -> None:
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {RESULTS}")
+    lines = {
+        name: {
+            "standing still": row["zero_actions"]["mean"],
+            "P-controller (told the goal)": row["p_controller"]["mean"],
+        }
+        for name, row in results.items()
+    }
+    for sweep in args.sweep_dir:
+        path = sweep / "references.json"
+        path.write_text(json.dumps(lines, indent=2) + "\n")
+        print(f"wrote {path}")
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 # The CPU-scale comparison of docs/results.md: one run takes at most ~8 minutes on 2 cores
-# (3-5 minutes with --jobs 2 on a 2-core machine). Smaller networks, fewer tasks and
+# (3-6 minutes with --jobs 2 on a 2-core machine). Smaller networks, fewer tasks and
 # iterations than the paper, and learning rates of 1e-3 instead of 3e-4 so that something
 # is learnt within the budget; the method-specific settings are the methods' own.
 run:
