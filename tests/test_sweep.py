@@ -58,6 +58,9 @@ def test_sweep_runs_resumes_and_plots(cli, tmp_path, monkeypatch):
     rows = json.loads((sweep / "summary.json").read_text())
     assert {r["method"] for r in rows} == {"pearl", "air"}
     assert "| point-robot | pearl | 1 |" in (sweep / "summary.md").read_text()
+    (sweep / "references.json").write_text('{"point-robot": [1]}')
+    out = cli("plot", sweep, expect=2).output
+    assert "references.json: expected" in " ".join(out.split())
 
 
 def test_sweep_refuses_a_different_grid_in_the_same_folder(cli, tmp_path):

@@ -311,7 +311,10 @@ def plot_cmd(directory):
 
     path = Path(directory)
     if (path / "sweep.json").is_file():
-        written = plot_sweep(path)
+        try:
+            written = plot_sweep(path)
+        except ValueError as exc:  # a malformed references.json: name the file, no traceback
+            raise RunError(str(exc)) from None
     elif (path / "progress.csv").is_file():
         written = plot_run(path)
     else:
