@@ -54,36 +54,13 @@ def methods_on(families):
 
 
 def run_method(cli, tmp_path, family, method):
+    run = tmp_path / "run"
+    args = ("train", "--env", family, "--method", method, "--preset", "smoke", "--quiet")
     if method == "htr" and not hasattr(registry.load("envs", family), "goal_from_state"):
-        out = cli(
-            "train",
-            "--env",
-            family,
-            "--method",
-            method,
-            "--preset",
-            "smoke",
-            "--quiet",
-            "--run-dir",
-            tmp_path / "r",
-            expect=2,
-        ).output
+        out = cli(*args, "--run-dir", run, expect=2).output
         assert "goal" in out  # HTR needs goals; a clear error, not a traceback
         return
-    run = tmp_path / "run"
-    cli(
-        "train",
-        "--env",
-        family,
-        "--method",
-        method,
-        "--preset",
-        "smoke",
-        "--quiet",
-        "--run-dir",
-        run,
-        "run.iterations=3",
-    )
+    cli(*args, "--run-dir", run, "run.iterations=3")
     assert_finite_diagnostics(last_row(run))
 
 
