@@ -1,0 +1,51 @@
+"""No number changes under refactoring: smoke runs reproduce the progress.csv recorded on main.
+
+The fixtures in tests/fixtures/golden/ were written by
+`drat train --env ENV --method M --preset smoke --seed 3 run.iterations=3` before the transfer
+component was pulled out of the PEARL base; every column but the timings must be identical.
+Three representative methods run in `make test`; the whole set is `slow`.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+from conftest import progress_numbers
+
+GOLDEN = Path(__file__).parent / "fixtures" / "golden"
+ALL = sorted(p.stem for p in GOLDEN.glob("*.csv"))
+FAST = {
+    "point-robot-goal-params-sparse-drat",
+    "point-robot-goal-params-sparse-htr",
+    "hopper-params-drat",
+}
+
+
+def _case(name: str):
+    return pytest.param(name, marks=() if name in FAST else pytest.mark.slow, id=name)
+
+
+@pytest.mark.parametrize("name", [_case(n) for n in ALL])
+def test_smoke_run_reproduces_recorded_progress(cli, tmp_path, name):
+    env, method = name.rsplit("-", 1)
+    run = tmp_path / "run"
+    cli(
+        "train",
+        "--env",
+        env,
+        "--method",
+        method,
+        "--preset",
+        "smoke",
+        "--seed",
+        "3",
+        "--run-dir",
+        run,
+        "--quiet",
+        "run.iterations=3",
+    )
+    with (GOLDEN / f"{name}.csv").open(newline="") as fh:
+        expected = list(csv.DictReader(fh))
+    assert progress_numbers(run) == expected
