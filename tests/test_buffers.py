@@ -21,7 +21,6 @@ def path(length: int, start: float = 0.0) -> dict[str, np.ndarray]:
         "dense_reward": -t,
         "terminal": t == t[-1],
         "behaviour_logp": -0.5 * t,
-        "step": np.arange(length),
     }
 
 
@@ -36,7 +35,7 @@ def test_add_grow_and_view():
     assert buf.size.tolist() == [0, 1400, 0] and buf.capacity >= 1400
     view = buf.task_view(1)
     assert view["reward"][0].item() == 0 and view["reward"][700].item() == 1000
-    assert view["traj_id"][0].item() == 0 and view["traj_id"][-1].item() == 1
+    assert buf.recent_episodes(5).tolist() == [0, 1] and buf.n_episodes == 2
     assert view["terminal"].sum().item() == 2
 
 
@@ -83,4 +82,56 @@ def test_clear_and_state_dict_round_trip():
     assert other.size.tolist() == [1500, 0, 0]
     for name in buf.data:
         assert torch.equal(other.task_view(0)[name], buf.task_view(0)[name])
-    assert other.next_traj_id == buf.next_traj_id
+    assert other.n_episodes == buf.n_episodes == 2
+    assert other.recent_episodes(10).tolist() == buf.recent_episodes(10).tolist() == [0]
+
+
+def episode_of(buf: TaskBuffers, task: int, steps: list[int]) -> dict[str, np.ndarray]:
+    """Fields of the given ring positions of one task, straight from the storage."""
+    idx = torch.tensor(steps)
+    return {name: t[task, idx].numpy() for name, t in buf.data.items()}
+
+
+def test_episode_index_returns_what_the_buffer_holds():
+    buf = make(max_size=2048)
+    lengths = {0: [7, 3, 5], 1: [4], 2: [6, 2]}
+    order = [(0, 7), (2, 6), (1, 4), (0, 3), (2, 2), (0, 5)]
+    written = {0: 0, 1: 0, 2: 0}
+    where = []
+    for i, (task, n) in enumerate(order):
+        assert buf.add_path(task, path(n, 100.0 * i)) == i
+        where.append((task, list(range(written[task], written[task] + n))))
+        written[task] += n
+    assert sorted(n for ns in lengths.values() for n in ns) == sorted(n for _, n in order)
+    ids = buf.recent_episodes(6)
+    assert ids.tolist() == list(range(6))  # oldest first
+    ep = buf.episodes(ids, horizon=8)
+    assert ep.length.tolist() == [n for _, n in order]
+    assert ep.source.tolist() == [t for t, _ in order]
+    for i, (task, steps) in enumerate(where):
+        n = len(steps)
+        held = episode_of(buf, task, steps)
+        for name in buf.data:
+            np.testing.assert_array_equal(ep.data[name][i, :n], held[name], err_msg=name)
+            assert not ep.data[name][i, n:].any(), name  # zero padding
+        assert ep.valid[i].tolist() == [True] * n + [False] * (8 - n)
+        np.testing.assert_array_equal(ep.data["reward"][i, :n], 100.0 * i + np.arange(n))
+    assert buf.recent_episodes(2).tolist() == [4, 5]
+    assert buf.latest_episodes(np.array([2, 0, 1]), 2).tolist() == [5, 3, 2, 4, 1]
+    starts = buf.episode_start_obs(0)[:, 0].tolist()
+    assert starts == [0.0, 300.0, 500.0]
+
+
+def test_episodes_overwritten_by_the_ring_leave_the_index():
+    buf = make(max_size=16)
+    buf.add_path(0, path(6))  # episode 0: ring positions 0..5
+    buf.add_path(0, path(6, 10))  # episode 1: 6..11
+    buf.add_path(0, path(6, 20))  # episode 2: 12..15, 0..1 (wraps; overwrites episode 0)
+    assert buf.recent_episodes(10).tolist() == [1, 2]
+    ep = buf.episodes(np.array([2]), horizon=6)
+    np.testing.assert_array_equal(ep.data["reward"][0], 20.0 + np.arange(6))
+    buf.add_path(0, path(6, 30))  # overwrites episode 1
+    assert buf.recent_episodes(10).tolist() == [2, 3]
+    assert buf.episode_start_obs(0)[:, 0].tolist() == [20.0, 30.0]
+    buf.clear(0)
+    assert buf.recent_episodes(10).tolist() == []

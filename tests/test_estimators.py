@@ -14,6 +14,7 @@ from drat_cli.targets import (
     is_values,
     log_ratio_to_weight,
     next_values,
+    off_policy_values,
     policy_ratio,
     rho_l_update,
     rho_var,
@@ -168,11 +169,27 @@ def test_rho_var_hand_computation():
     # (0.5·0.5·2 − 0.5)/(0.5·0.5·1) = 0/0.25 = 0; the last two denominators are < 1e-8.
     assert keep.tolist() == [True, True, True, False, False]
     torch.testing.assert_close(values, torch.tensor([1.0, 0.75, 0.0, 0.0, 0.0]))
-    assert rho_l_update(values, keep) == pytest.approx((1.0 + 0.75 + 0.0) / 3)
+    assert rho_l_update([values], [keep]) == pytest.approx((1.0 + 0.75 + 0.0) / 3)
     # clipping to [0, 1] happens in the mean
     vals = torch.tensor([3.0, -2.0, 0.5, 100.0])
-    assert rho_l_update(vals, torch.tensor([True, True, True, False])) == pytest.approx(0.5)
-    assert rho_l_update(vals, torch.zeros(4, dtype=torch.bool)) == 0.0
+    assert rho_l_update([vals], [torch.tensor([True, True, True, False])]) == pytest.approx(0.5)
+    assert rho_l_update([vals], [torch.zeros(4, dtype=torch.bool)]) is None
+    # several batches: one mean over all their kept transitions
+    both = rho_l_update([values, vals], [keep, torch.tensor([True, True, True, False])])
+    assert both == pytest.approx((1.0 + 0.75 + 0.0 + 1.0 + 0.0 + 0.5) / 6)
+
+
+def test_is_is_the_dr_recursion_with_zero_control_variate():
+    g = torch.Generator().manual_seed(5)
+    r, rho, w = torch.randn(6, 7, generator=g), torch.rand(6, 7, generator=g), torch.rand(6, 7)
+    boot = torch.randn(6, generator=g)
+    dones = torch.rand(6, 7, generator=g) < 0.2
+    zeros = torch.zeros(6, 7)
+    ref = off_policy_values(r, rho, w, boot, 0.9, dones, zeros, zeros, clip=50.0)
+    torch.testing.assert_close(is_values(r, rho, w, boot, 0.9, dones, clip=50.0), ref)
+    torch.testing.assert_close(dr_values(r, zeros, zeros, rho, w, boot, 0.9, dones, clip=50.0), ref)
+    with pytest.raises(ValueError, match="both"):
+        off_policy_values(r, rho, w, boot, 0.9, dones, zeros, None)
 
 
 def test_clip_keeps_long_products_finite():

@@ -2,7 +2,8 @@
 
 The fixtures in tests/fixtures/golden/ were written by
 `drat train --env ENV --method M --preset smoke --seed 3 run.iterations=3` before the transfer
-component was pulled out of the PEARL base; every column but the timings must be identical.
+component was pulled out of the PEARL base; every column they hold but the timings must be
+identical. Columns added since (the learner's gradient norms `grad/*`) are not compared.
 Three representative methods run in `make test`; the whole set is `slow`.
 """
 
@@ -48,4 +49,8 @@ def test_smoke_run_reproduces_recorded_progress(cli, tmp_path, name):
     )
     with (GOLDEN / f"{name}.csv").open(newline="") as fh:
         expected = list(csv.DictReader(fh))
-    assert progress_numbers(run) == expected
+    got = progress_numbers(run)
+    assert len(got) == len(expected)
+    for row, want in zip(got, expected, strict=True):
+        assert set(want) <= set(row), sorted(set(want) - set(row))
+        assert {k: row[k] for k in want} == want

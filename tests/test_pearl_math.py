@@ -9,6 +9,7 @@ import pytest
 import torch
 from torch.distributions import Normal, TanhTransform, TransformedDistribution, kl_divergence
 
+from drat_cli.bases.pearl import learner as learner_module
 from drat_cli.bases.pearl.agent import PearlAgent
 from drat_cli.bases.pearl.learner import PearlLearner
 from drat_cli.bases.pearl.networks import (
@@ -173,11 +174,13 @@ def test_sac_losses_on_a_tiny_batch_match_hand_computation():
         )
         kl = kl_divergence(Normal(mean, var.sqrt()), Normal(0.0, 1.0)).sum()
 
-    out = learner.update(obs, action, reward, next_obs, terminal, context, gen)
+    latents = learner.infer_latents(context, gen)
+    out = learner.update(obs, action, reward, next_obs, terminal, latents, gen)
     assert out["loss/qf"].item() == pytest.approx(qf_loss.item(), rel=1e-5)
     assert out["loss/vf"].item() == pytest.approx(vf_loss.item(), rel=1e-5)
     assert out["loss/policy"].item() == pytest.approx(policy_loss.item(), rel=1e-5)
     assert out["loss/kl"].item() == pytest.approx(kl.item(), rel=1e-5)
+    assert all(out[f"grad/{k}_norm"] >= 0 for k in ("qf", "context", "vf", "policy"))
     # soft target update with tau 0.5 towards the *updated* V
     for t0, v0, t1, v1 in zip(
         target_before, vf_before, agent.target_vf.parameters(), agent.vf.parameters(), strict=True
@@ -208,10 +211,11 @@ def test_encoder_gets_gradient_only_from_q_and_kl():
         torch.randn(T, b),
         torch.randn(T, b, 3),
         torch.zeros(T, b, dtype=torch.bool),
-        torch.randn(T, 5, agent.context_dim),
     )
+    context = torch.randn(T, 5, agent.context_dim)
     before = [p.clone() for p in agent.encoder.parameters()]
-    learner.update(*args, torch.Generator().manual_seed(0))
+    gen = torch.Generator().manual_seed(0)
+    learner.update(*args, learner.infer_latents(context, gen), gen)
     assert any(
         not torch.equal(p0, p1) for p0, p1 in zip(before, agent.encoder.parameters(), strict=True)
     )
@@ -241,3 +245,51 @@ def test_deterministic_action_is_tanh_of_mean():
     sampled, pre_s, logp = agent.act(obs, z, False, torch.Generator().manual_seed(0))
     torch.testing.assert_close(sampled, torch.tanh(pre_s))
     assert np.isfinite(logp.detach().numpy()).all()
+
+
+def test_gradient_norms_are_read_after_backward_and_change_nothing():
+    """grad/* metrics equal the norms of the gradients the optimisers then apply, and a run
+    with them is the same as one without (they are read, never clipped)."""
+    T, b = 2, 4
+    torch.manual_seed(1)
+    data = (
+        torch.randn(T, b, 3),
+        torch.rand(T, b, 2),
+        torch.randn(T, b),
+        torch.randn(T, b, 3),
+        torch.zeros(T, b, dtype=torch.bool),
+    )
+    context = torch.randn(T, 5, 6)
+
+    def run(measure: bool):
+        torch.manual_seed(0)
+        agent = small_agent()
+        learner = PearlLearner(
+            agent,
+            policy_lr=1e-3,
+            qf_lr=1e-3,
+            vf_lr=1e-3,
+            context_lr=1e-3,
+            discount=0.9,
+            reward_scale=1.0,
+            kl_lambda=0.1,
+            soft_target_tau=0.01,
+            policy_mean_reg_weight=1e-3,
+            policy_std_reg_weight=1e-3,
+        )
+        if not measure:
+            learner_module.grad_norm = lambda params: torch.zeros(())
+        gen = torch.Generator().manual_seed(2)
+        try:
+            out = learner.update(*data, learner.infer_latents(context, gen), gen)
+        finally:
+            learner_module.grad_norm = real
+        return out, [p.detach().clone() for p in agent.parameters()]
+
+    real = learner_module.grad_norm
+    with_norms, params_a = run(True)
+    without, params_b = run(False)
+    for a, b_ in zip(params_a, params_b, strict=True):
+        assert torch.equal(a, b_)
+    assert with_norms["loss/qf"] == without["loss/qf"]
+    assert with_norms["grad/qf_norm"] > 0 and with_norms["grad/policy_norm"] > 0

@@ -12,7 +12,8 @@ import torch
 import yaml
 from omegaconf import OmegaConf
 
-from drat_cli.api import Relabeler, TaskSet, TransferBatch
+from drat_cli.api import Relabeler, TaskSet, TransferBatch, TransferMode
+from drat_cli.buffers import TaskBuffers, transition_fields
 from drat_cli.envs.point_robot import (
     PointRobot,
     PointRobotConfig,
@@ -20,7 +21,7 @@ from drat_cli.envs.point_robot import (
     SparsePointRobotConfig,
 )
 from drat_cli.relabel.air import AIRRelabel, air_choice
-from drat_cli.relabel.cache import TrajectoryCache, reward_matrix
+from drat_cli.relabel.episodes import reward_matrix
 from drat_cli.relabel.hfr import KEPT, HFRRelabel, logsumexp
 from drat_cli.relabel.htr import HTRRelabel
 from drat_cli.relabel.none import NoRelabel
@@ -28,6 +29,35 @@ from drat_cli.relabel.returns import ReturnRelabel
 
 REGISTRY = Path(__file__).resolve().parents[1] / "registry" / "relabelers"
 CLASSES = {"return": ReturnRelabel, "air": AIRRelabel, "htr": HTRRelabel, "hfr": HFRRelabel}
+
+
+class Stored:
+    """A relabeler with a store of its own: tests `observe` paths into the store (as a base
+    adds them to its replay buffers) and `select` from it."""
+
+    def __init__(self, rel, store: TaskBuffers | None = None, n_tasks: int = 8) -> None:
+        self.rel, self.store, self.n_tasks = rel, store, n_tasks
+
+    def observe(self, task: int, path: dict) -> None:
+        if self.store is None:
+            obs_dim, act_dim = path["obs"].shape[-1], path["action"].shape[-1]
+            fields = transition_fields(obs_dim, path["state"].shape[-1], act_dim)
+            self.store = TaskBuffers(self.n_tasks, fields, 100_000)
+        self.store.add_path(task, path)
+
+    def select(self, family, train_ids, rng, critic):
+        return self.rel.select(family, self.store, train_ids, rng, critic)
+
+    def window(self, family):
+        """The trajectories the relabeler selects from, oldest first."""
+        return self.rel.recent(self.store, family)
+
+    def window_slots(self) -> np.ndarray:
+        """Where HFR keeps its decisions about the window's trajectories."""
+        return self.store.recent_episodes(self.rel.window) % self.rel.window
+
+    def __getattr__(self, name):
+        return getattr(self.rel, name)
 
 
 # -- hand-built data --------------------------------------------------------------------
@@ -195,51 +225,11 @@ def assert_same_batch(a: TransferBatch | None, b: TransferBatch | None) -> None:
             np.testing.assert_array_equal(x, y, err_msg=f.name)
 
 
-# -- the cache --------------------------------------------------------------------------
-def test_cache_ring_keeps_the_most_recent_and_each_task_its_latest():
-    rng = np.random.default_rng(0)
-    cache = TrajectoryCache(capacity=3, per_task=1)
-    paths = [(0, constant_path([1.0, 0.0], 2, rng))]  # short first: the horizon grows later
-    paths += [(1, constant_path([float(i), 0.0], 4, rng)) for i in range(2, 6)]
-    for task, path in paths:
-        cache.add(task, path)
-    assert len(cache) == 3 and cache.ring.horizon == 4
-    ring = cache.ring.rows(cache.ring_slots())
-    assert ring.data["next_state"][:, 0, 0].tolist() == [3.0, 4.0, 5.0]  # oldest first
-    assert ring.valid.all()
-    recent = cache.recent_rows(np.array([0, 1, 2]))  # task 2 never seen: no row
-    assert recent.source.tolist() == [0, 1]
-    assert recent.length.tolist() == [2, 4]  # task 0's path outlived its ring slot
-    assert recent.valid[0].tolist() == [True, True, False, False]
-    assert recent.data["next_state"][0, 2:].sum() == 0.0
-    np.testing.assert_array_equal(
-        recent.data["behaviour_logp"][0, :2], paths[0][1]["behaviour_logp"]
-    )
-
-
-def test_cache_slot_reuse_by_a_shorter_path_leaves_no_stale_steps():
-    rng = np.random.default_rng(0)
-    cache = TrajectoryCache(capacity=2)
-    for task, length in ((0, 4), (1, 4), (0, 1)):
-        cache.add(task, constant_path([1.0, 2.0], length, rng))
-    rows = cache.ring.rows(cache.ring_slots())
-    assert rows.length.tolist() == [4, 1] and rows.source.tolist() == [1, 0]
-    for name, value in rows.data.items():
-        assert not value[1, 1:].any(), name
-
-
-def test_cache_rejects_paths_without_transfer_fields():
-    path = constant_path([1.0], 3, np.random.default_rng(0))
-    del path["behaviour_logp"]
-    with pytest.raises(ValueError, match="behaviour_logp"):
-        TrajectoryCache(5).add(0, path)
-
-
 # -- return -----------------------------------------------------------------------------
 def test_return_picks_top_k_by_return_from_other_tasks():
     rng = np.random.default_rng(0)
     family = CountingFamily(LinearFamily([1.0, 1.0, 1.0], shared=True))
-    rel = ReturnRelabel(ReturnRelabel.Config(top_k=2))
+    rel = Stored(ReturnRelabel(ReturnRelabel.Config(top_k=2)))
     values = {0: [5.0, 1.0], 1: [4.0, 2.0, 3.0], 2: [9.0, 0.5]}  # s'[0] per trajectory
     for task, vs in values.items():
         for v in vs:
@@ -256,7 +246,7 @@ def test_return_picks_top_k_by_return_from_other_tasks():
     assert got[1] == [(2, 9.0), (0, 5.0)]
     assert got[2] == [(0, 5.0), (1, 4.0)]
     # the tie between the two 4.0s of task 1 goes to the more recent one (the last observed)
-    last_logp = rel.cache.ring.rows(rel.cache.ring_slots()).data["behaviour_logp"][-1]
+    last_logp = rel.window(family).data["behaviour_logp"][-1]
     tied = [m for m in range(len(batch)) if batch.next_state[m, 0, 0] == 4.0]
     for m in tied:
         np.testing.assert_array_equal(batch.behaviour_logp[m], last_logp)
@@ -266,7 +256,7 @@ def test_return_picks_top_k_by_return_from_other_tasks():
 def test_returns_count_valid_steps_only():
     rng = np.random.default_rng(0)
     family = LinearFamily([1.0, 1.0], shared=True, offset=-1.0)  # padding would score -1
-    rel = ReturnRelabel(ReturnRelabel.Config(top_k=1))
+    rel = Stored(ReturnRelabel(ReturnRelabel.Config(top_k=1)))
     short = constant_path([3.0, 0.0], 2, rng)  # return 2 · (3 − 1) = 4
     rel.observe(0, short)
     rel.observe(0, constant_path([1.8, 0.0], 4, rng))  # return 4 · 0.8 = 3.2
@@ -286,7 +276,7 @@ def test_transfer_batch_carries_relabelled_rewards_logps_sources_and_masks():
             length = int(rng.integers(5, family.max_path_length + 1))
             ns = np.linspace(np.zeros(2), goal, length)
             paths.append((int(task), make_path(ns, rng)))
-    rel = ReturnRelabel(ReturnRelabel.Config(top_k=4))
+    rel = Stored(ReturnRelabel(ReturnRelabel.Config(top_k=4)))
     for task, path in paths:
         rel.observe(task, path)
     batch = rel.select(family, family.train_ids, rng, None)
@@ -310,7 +300,7 @@ def test_transfer_batch_carries_relabelled_rewards_logps_sources_and_masks():
 def test_air_relabels_to_the_highest_percentile_not_the_highest_return():
     rng = np.random.default_rng(0)
     family = CountingFamily(LinearFamily([10.0, 1.0, 1.0]))
-    rel = AIRRelabel()
+    rel = Stored(AIRRelabel())
     for _ in range(5):
         rel.observe(0, constant_path([0.9, 0.1, 0.0], 4, rng))
     rel.observe(1, constant_path([0.9, 0.1, 0.0], 4, rng))
@@ -348,7 +338,7 @@ def test_air_ties_go_to_the_higher_return_then_the_lowest_task():
 def test_air_candidates_are_each_tasks_most_recent_trajectories():
     rng = np.random.default_rng(0)
     family = LinearFamily([1.0, 1.0])
-    rel = AIRRelabel(AIRRelabel.Config(cache_size=2, candidates_per_task=1))
+    rel = Stored(AIRRelabel(AIRRelabel.Config(cache_size=2, candidates_per_task=1)))
     good_for_1 = constant_path([0.0, 5.0], 4, rng)
     rel.observe(0, good_for_1)
     rel.observe(1, constant_path([0.0, 1.0], 4, rng))
@@ -363,10 +353,10 @@ def test_air_candidates_are_each_tasks_most_recent_trajectories():
 def test_htr_goal_is_a_reached_state_and_rewards_are_recomputed(goal_from):
     rng = np.random.default_rng(2)
     family = CountingFamily(point_robot(sparse=True))
-    rel = HTRRelabel(HTRRelabel.Config(pool_size=16, goal_from=goal_from))
+    rel = Stored(HTRRelabel(HTRRelabel.Config(pool_size=16, goal_from=goal_from)))
     fill(rel, family, rng)
     batch = rel.select(family, family.train_ids, rng, None)
-    assert rel.mode == "hindsight" and len(batch) == 16
+    assert rel.mode is TransferMode.HINDSIGHT and len(batch) == 16
     assert family.calls == {"reward": 0, "dense": 0, "goals": 1, "goals_dense": 1}
     assert (batch.target_task == -1).all() and batch.goal.shape == (16, 2)
     assert (batch.valid.sum(1) < family.max_path_length).any()  # short paths are in the pool
@@ -391,7 +381,7 @@ def test_htr_goal_is_a_reached_state_and_rewards_are_recomputed(goal_from):
 
 
 def test_htr_refuses_families_without_goals_and_bad_keys():
-    rel = HTRRelabel()
+    rel = Stored(HTRRelabel())
     rel.observe(0, constant_path([1.0, 0.0], 4, np.random.default_rng(0)))
     with pytest.raises(ValueError, match="'linear' has no goals"):
         rel.select(LinearFamily([1.0, 1.0]), np.arange(2), np.random.default_rng(0), None)
@@ -430,10 +420,9 @@ def hfr_expected_log_probs(critic: StubCritic, family, rows) -> np.ndarray:
 def test_hfr_distribution_is_softmax_of_utility_minus_log_z():
     rng = np.random.default_rng(3)
     family = CountingFamily(point_robot(n_train=4))
-    rel = HFRRelabel(HFRRelabel.Config(utility_chunk_size=7))
+    rel = Stored(HFRRelabel(HFRRelabel.Config(utility_chunk_size=7)))
     fill(rel, family, rng, per_task=2)
-    slots = rel.cache.ring_slots()
-    rows = rel.cache.ring.rows(slots)
+    rows = rel.window(family)
     per_step = reward_matrix(family.inner, family.train_ids, rows)
     critic = StubCritic()
     got = rel.task_log_probs(family.inner, family.train_ids, rows, per_step, critic)
@@ -447,7 +436,7 @@ def test_hfr_distribution_is_softmax_of_utility_minus_log_z():
 def test_hfr_sampling_frequencies_match_the_distribution():
     rng = np.random.default_rng(4)
     family = CountingFamily(point_robot(n_train=4))
-    rel = HFRRelabel(HFRRelabel.Config(cache_size=1000, original_prob=0.0))
+    rel = Stored(HFRRelabel(HFRRelabel.Config(cache_size=1000, original_prob=0.0)))
     path = walk_path(family, rng)
     n = 800
     for _ in range(n):
@@ -456,9 +445,9 @@ def test_hfr_sampling_frequencies_match_the_distribution():
     batch = rel.select(family, family.train_ids, rng, critic)
     assert family.calls["reward"] == 1 and family.calls["dense"] == 0
     assert len(critic.utility_calls) == -(-(4 * 20 + n * 4) // 512)
-    rows = rel.cache.ring.rows(rel.cache.ring_slots()[:1])
+    rows = rel.window(family).take(np.arange(1))
     p = np.exp(hfr_expected_log_probs(critic, family.inner, rows)[0])
-    counts = np.bincount(rel.decision[rel.cache.ring_slots()], minlength=4)
+    counts = np.bincount(rel.decision[rel.window_slots()], minlength=4)
     chi2 = float(np.sum((counts - n * p) ** 2 / (n * p)))
     assert chi2 < 16.3, (counts, n * p)  # chi-square 3 dof, p = 0.001
     assert len(batch) == n - counts[0]  # decisions for the own task are not transferred
@@ -469,11 +458,11 @@ def test_hfr_sampling_frequencies_match_the_distribution():
 def test_hfr_keeps_originals_and_decides_each_trajectory_once():
     rng = np.random.default_rng(5)
     family = CountingFamily(point_robot(n_train=4))
-    rel = HFRRelabel(HFRRelabel.Config(original_prob=0.5))
+    rel = Stored(HFRRelabel(HFRRelabel.Config(original_prob=0.5)))
     fill(rel, family, rng, per_task=50)
     critic = StubCritic()
     first = rel.select(family, family.train_ids, rng, critic)
-    kept = np.mean(rel.decision[rel.cache.ring_slots()] == KEPT)
+    kept = np.mean(rel.decision[rel.window_slots()] == KEPT)
     assert abs(kept - 0.5) < 0.1
     assert_batch_rewards(first, family.inner)
     decisions = rel.decision.copy()
@@ -486,15 +475,15 @@ def test_hfr_keeps_originals_and_decides_each_trajectory_once():
     rel.select(family, family.train_ids, rng, critic)
     assert family.calls["reward"] <= calls["reward"] + 1
     with pytest.raises(ValueError, match="CriticView"):
-        fresh = HFRRelabel(HFRRelabel.Config(original_prob=0.0))
+        fresh = Stored(HFRRelabel(HFRRelabel.Config(original_prob=0.0)))
         fresh.observe(0, walk_path(family, rng))
         fresh.select(family, family.train_ids, rng, None)
 
 
 # -- common contract --------------------------------------------------------------------
-def make_relabeler(name: str, **changes):
+def make_relabeler(name: str, store: TaskBuffers | None = None, **changes):
     cls = CLASSES[name]
-    return cls(cls.Config(**changes))
+    return Stored(cls(cls.Config(**changes)), store)
 
 
 def selecting(name: str):
@@ -513,7 +502,7 @@ def test_state_dict_round_trip_through_torch_load_weights_only(name):
     buf = io.BytesIO()
     torch.save(a.state_dict(), buf)
     buf.seek(0)
-    b = make_relabeler(name, cache_size=9)
+    b = make_relabeler(name, a.store, cache_size=9)  # the store is the base's, checkpointed there
     b.load_state_dict(torch.load(buf, weights_only=True))
     for step in range(2):
         ca, cb = (StubCritic(seed=11), StubCritic(seed=11)) if critic else (None, None)
@@ -521,11 +510,10 @@ def test_state_dict_round_trip_through_torch_load_weights_only(name):
         out_b = b.select(family, family.train_ids, np.random.default_rng(step), cb)
         assert out_a is not None
         assert_same_batch(out_a, out_b)
-        path = walk_path(family, rng)
-        a.observe(2, path)
-        b.observe(2, path)
-    with pytest.raises(ValueError, match="cache_size"):
-        make_relabeler(name, cache_size=10).load_state_dict(a.state_dict())
+        a.observe(2, walk_path(family, rng))  # one store: b sees it too
+    if name == "hfr":  # the only relabeler with state: decisions about its window
+        with pytest.raises(ValueError, match="cache_size"):
+            make_relabeler(name, cache_size=10).load_state_dict(a.state_dict())
 
 
 @pytest.mark.parametrize("name", sorted(CLASSES))
@@ -547,11 +535,12 @@ def test_one_vectorised_reward_call_per_kind_per_select(name):
 def test_plugin_shape_config_and_registry_yaml(name):
     cls = CLASSES[name]
     assert cls.name == name and cls.Config().name == name
-    assert cls.mode == ("hindsight" if name == "htr" else "transfer")
+    assert cls.mode is (TransferMode.HINDSIGHT if name == "htr" else TransferMode.TRANSFER)
     rel = cls(OmegaConf.structured(cls.Config))  # the config layer's DictConfig works too
     assert isinstance(rel, Relabeler) and isinstance(cls(), Relabeler)
     family, critic = selecting(name)
-    assert rel.select(family, family.train_ids, np.random.default_rng(0), critic) is None
+    empty = TaskBuffers(4, transition_fields(2, 2, 2), 100)
+    assert rel.select(family, empty, family.train_ids, np.random.default_rng(0), critic) is None
     data = yaml.safe_load((REGISTRY / f"{name}.yaml").read_text())
     assert list(data) == ["relabel"]
     assert data["relabel"] == {f.name: f.default for f in fields(cls.Config)}
@@ -559,7 +548,7 @@ def test_plugin_shape_config_and_registry_yaml(name):
 
 def test_none_yaml_and_protocol():
     assert yaml.safe_load((REGISTRY / "none.yaml").read_text()) == {"relabel": {"name": "none"}}
-    assert NoRelabel.mode == "none" and isinstance(NoRelabel(), Relabeler)
+    assert NoRelabel.mode is TransferMode.NONE and isinstance(NoRelabel(), Relabeler)
 
 
 def test_air_keeps_uninformative_trajectories_home():

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 import math
 from dataclasses import asdict, replace
 from importlib import metadata
@@ -12,10 +11,10 @@ import pytest
 import torch
 import yaml
 
-from drat_cli.api import TransferWindows
+from drat_cli.api import TransferWindows, ValueTarget
 from drat_cli.dynamics import DynamicsEnsemble
 from drat_cli.targets.drae import DRAETarget, DRTarget
-from drat_cli.targets.estimators import drae_log_ratio, drae_weights
+from drat_cli.targets.estimators import drae_log_ratio, drae_weights, rho_l_update
 from drat_cli.targets.importance import ISTarget
 from drat_cli.targets.td import TDTarget
 
@@ -56,6 +55,13 @@ def windows(dtype=torch.float64, **changes) -> TransferWindows:
     return TransferWindows(**fields)
 
 
+def weights(target, *args, rho_l: float = 0.0) -> torch.Tensor:
+    """The weights alone (dynamics_weights also returns their diagnostics)."""
+    w, diag = target.dynamics_weights(*args, rho_l=rho_l)
+    assert all(math.isfinite(v) for v in diag.values())
+    return w
+
+
 def hand(kind: str, max_log_rho: float = 3.0, reward=REWARD, w_d=W_D):
     """Plain-Python recursion per window: targets, the kept clip(ρ_var, 0, 1), estimates."""
     targets = [[0.0] * 4 for _ in range(3)]
@@ -91,7 +97,7 @@ def hand(kind: str, max_log_rho: float = 3.0, reward=REWARD, w_d=W_D):
 
 
 def test_td_target():
-    y, diag = TDTarget().targets(windows(), GAMMA)
+    y, diag, *_ = TDTarget().targets(windows(), GAMMA)
     ref = hand("td")[0]
     torch.testing.assert_close(y, ref, rtol=0, atol=1e-12)
     assert torch.isfinite(y).all() and y[1, 2] == 0 and y[1, 3] == 0
@@ -101,7 +107,7 @@ def test_td_target():
 @pytest.mark.parametrize("cls,kind", [(DRTarget, "dr"), (DRAETarget, "dr"), (ISTarget, "is")])
 def test_recursive_targets_match_hand(cls, kind):
     target = cls()
-    y, diag = target.targets(windows(), GAMMA)
+    y, diag, *_ = target.targets(windows(), GAMMA)
     ref, kept, est = hand(kind)
     assert y.shape == (3, 4) and y.dtype == torch.float64
     torch.testing.assert_close(y, ref, rtol=0, atol=1e-12)
@@ -110,10 +116,8 @@ def test_recursive_targets_match_hand(cls, kind):
     assert diag["rho_pi_frac_clipped"] == pytest.approx(1 / 9)  # 9 - (-1) > 3, clamped
     assert diag["rho_var_frac_kept"] == pytest.approx(len(kept) / 9)
     assert len(kept) == 8  # the terminal step has V_DR(s') = 0 and is left out
-    # `values` gives the estimates themselves and leaves the ρ_l accumulator alone
-    before = target.state_dict()
+    # `values` gives the estimates themselves
     torch.testing.assert_close(target.values(windows(), GAMMA), est, rtol=0, atol=1e-12)
-    assert target.state_dict() == before
 
 
 def test_hand_computation_is_sensitive():
@@ -121,60 +125,56 @@ def test_hand_computation_is_sensitive():
     dr = hand("dr")[0]
     assert (dr - hand("is")[0]).abs().max() > 0.1
     assert (dr - hand("dr", max_log_rho=20.0)[0]).abs().max() > 0.1
-    y, _ = DRTarget(replace(DRTarget.Config(), max_log_rho_pi=20.0)).targets(windows(), GAMMA)
+    y, _, *_ = DRTarget(replace(DRTarget.Config(), max_log_rho_pi=20.0)).targets(windows(), GAMMA)
     torch.testing.assert_close(y, hand("dr", max_log_rho=20.0)[0], rtol=0, atol=1e-10)
     w2 = [[2.0 * w for w in row] for row in W_D]
-    y2, _ = DRTarget().targets(windows(w_d=torch.tensor(w2, dtype=torch.float64)), GAMMA)
+    y2, _, *_ = DRTarget().targets(windows(w_d=torch.tensor(w2, dtype=torch.float64)), GAMMA)
     torch.testing.assert_close(y2, hand("dr", w_d=w2)[0], rtol=0, atol=1e-12)
     assert (y2 - dr).abs().max() > 0.1
 
 
 def test_float32_windows():
-    y, _ = DRAETarget().targets(windows(torch.float32), GAMMA)
+    y, _, *_ = DRAETarget().targets(windows(torch.float32), GAMMA)
     assert y.dtype == torch.float32 and torch.isfinite(y).all()
     torch.testing.assert_close(y.double(), hand("dr")[0], rtol=1e-5, atol=1e-5)
 
 
-def test_drae_rho_l_update_and_state_dict():
+def test_rho_var_terms_feed_rho_l_update_and_targets_hold_no_state():
     target = DRAETarget()
-    assert target.rho_l == 0.0
     kept = hand("dr")[1]
     r2 = [
         [x + 0.5 if isinstance(x, float) and math.isfinite(x) else x for x in row] for row in REWARD
     ]
     kept2 = hand("dr", reward=r2)[1]
-    target.targets(windows(), GAMMA)
-    target.targets(windows(reward=torch.tensor(r2, dtype=torch.float64)), GAMMA)
-    out = target.end_iteration()
+    a = target.targets(windows(), GAMMA)
+    b = target.targets(windows(reward=torch.tensor(r2, dtype=torch.float64)), GAMMA)
     expected = (sum(kept) + sum(kept2)) / (len(kept) + len(kept2))
     assert 0.0 < expected < 1.0
-    assert target.rho_l == pytest.approx(expected, abs=1e-12)
-    assert out["rho_l"] == pytest.approx(expected) and out["rho_var_count"] == 16
-    assert target.end_iteration()["rho_l"] == pytest.approx(expected)  # nothing seen: kept
-    _, diag = target.targets(windows(), GAMMA)
-    assert diag["rho_l"] == pytest.approx(expected)
-
-    buf = io.BytesIO()
-    torch.save(target.state_dict(), buf)
-    buf.seek(0)
-    other = DRAETarget()
-    other.load_state_dict(torch.load(buf, weights_only=True))
-    assert other.rho_l == target.rho_l and other.state_dict() == target.state_dict()
+    got = rho_l_update([a.rho_var, b.rho_var], [a.rho_var_kept, b.rho_var_kept])
+    assert got == pytest.approx(expected, abs=1e-12)
+    assert int(a.rho_var_kept.sum()) + int(b.rho_var_kept.sum()) == 16
+    assert a.diagnostics["rho_var_mean"] == pytest.approx(sum(kept) / len(kept))
+    # ρ_l is an argument (the transfer component owns it), reported back as given
+    assert target.targets(windows(), GAMMA, rho_l=expected).diagnostics["rho_l"] == expected
+    assert target.state_dict() == {}
 
 
-def test_dr_and_is_do_not_move_rho_l_unless_drae_weights():
-    dr = DRTarget()
-    dr.targets(windows(), GAMMA)
-    out = dr.end_iteration()
-    assert dr.rho_l == 0.0 and out["rho_var_mean"] > 0.0  # reported, not applied
+def test_only_drae_weights_move_rho_l():
+    assert DRAETarget().updates_rho_l and ISTarget().updates_rho_l
+    assert not DRTarget().updates_rho_l and not TDTarget().updates_rho_l
     is_direct = ISTarget(replace(ISTarget.Config(), dynamics_weight="direct"))
-    is_direct.targets(windows(), GAMMA)
-    is_direct.end_iteration()
-    assert is_direct.rho_l == 0.0
-    is_drae = ISTarget()
-    is_drae.targets(windows(), GAMMA)
-    is_drae.end_iteration()
-    assert is_drae.rho_l > 0.0
+    assert not is_direct.updates_rho_l
+    out = DRTarget().targets(windows(), GAMMA)
+    assert rho_l_update([out.rho_var], [out.rho_var_kept]) > 0.0  # reported, not applied
+    assert TDTarget().targets(windows(), GAMMA).rho_var is None
+
+
+def test_declared_members():
+    for target in (TDTarget(), ISTarget(), DRTarget(), DRAETarget()):
+        assert isinstance(target, ValueTarget)
+        assert target.horizon == (1 if target.name == "td" else 20)
+        assert target.needs_critic == (target.name != "td")
+        assert "target_mean" in target.metrics
 
 
 @pytest.fixture(scope="module")
@@ -195,39 +195,37 @@ def test_dynamics_weights(dynamics):
     lp_j = ens.log_prob(tgt, obs, act, nxt)
     lp_i = ens.log_prob(src, obs, act, nxt)
 
-    w_dr = DRTarget().dynamics_weights(src, tgt, obs, act, nxt, ens)
+    w_dr = weights(DRTarget(), src, tgt, obs, act, nxt, ens)
     assert w_dr.shape == (4, 5)
     torch.testing.assert_close(w_dr, torch.exp((lp_j - lp_i).clamp(-10, 10)))
     cfg_pd = replace(DRTarget.Config(), log_ratio="per_dim")
-    w_pd = DRTarget(cfg_pd).dynamics_weights(src, tgt, obs, act, nxt, ens)
+    w_pd = weights(DRTarget(cfg_pd), src, tgt, obs, act, nxt, ens)
     torch.testing.assert_close(w_pd, torch.exp((lp_j - lp_i) / 2))
 
-    drae = DRAETarget()
-    drae.load_state_dict({"rho_l": 0.05})
-    w = drae.dynamics_weights(src, tgt, obs, act, nxt, ens)
+    w = weights(DRAETarget(), src, tgt, obs, act, nxt, ens, rho_l=0.05)
     sigma = ens.min_std(tgt, obs, act)
     torch.testing.assert_close(w, drae_weights(lp_j, sigma, 2, rho_l=0.05))
     assert (w >= 0.05).all() and (w <= 1.0).all()
     # σ = the smallest predicted std makes the raw ratio ≤ 1, so rho_max never bites
     assert (drae_log_ratio(lp_j, sigma, 2) <= 1e-6).all()
-    w_sig = DRAETarget(replace(DRAETarget.Config(), sigma=0.01)).dynamics_weights(
-        src, tgt, obs, act, nxt, ens
+    w_sig = weights(
+        DRAETarget(replace(DRAETarget.Config(), sigma=0.01)), src, tgt, obs, act, nxt, ens
     )
     torch.testing.assert_close(w_sig, drae_weights(lp_j, 0.01, 2, rho_l=0.0))
 
     # IST keeps DRaT's weights by default; `direct` and `none` are the alternatives
     torch.testing.assert_close(
-        ISTarget().dynamics_weights(src, tgt, obs, act, nxt, ens),
-        DRAETarget().dynamics_weights(src, tgt, obs, act, nxt, ens),
+        weights(ISTarget(), src, tgt, obs, act, nxt, ens),
+        weights(DRAETarget(), src, tgt, obs, act, nxt, ens),
     )
     is_direct = ISTarget(replace(ISTarget.Config(), dynamics_weight="direct"))
-    torch.testing.assert_close(is_direct.dynamics_weights(src, tgt, obs, act, nxt, ens), w_dr)
+    torch.testing.assert_close(weights(is_direct, src, tgt, obs, act, nxt, ens), w_dr)
     is_none = ISTarget(replace(ISTarget.Config(), dynamics_weight="none"))
     assert is_none.needs_dynamics is False and ISTarget().needs_dynamics is True
-    assert (is_none.dynamics_weights(src, tgt, obs, act, nxt, None) == 1).all()
-    assert (TDTarget().dynamics_weights(src, tgt, obs, act, nxt, None) == 1).all()
+    assert (weights(is_none, src, tgt, obs, act, nxt, None) == 1).all()
+    assert (weights(TDTarget(), src, tgt, obs, act, nxt, None) == 1).all()
     with pytest.raises(ValueError):
-        DRAETarget().dynamics_weights(src, tgt, obs, act, nxt, None)
+        weights(DRAETarget(), src, tgt, obs, act, nxt, None)
 
 
 def test_extreme_dynamics_weights_are_finite(dynamics):
@@ -235,13 +233,13 @@ def test_extreme_dynamics_weights_are_finite(dynamics):
     far = obs + 1e4  # log-densities of order −1e9
     src, tgt = torch.tensor([0, 1, 2, 0]), torch.tensor([1, 2, 0, 2])
     for target in (DRTarget(), DRAETarget()):
-        w = target.dynamics_weights(src, tgt, obs, act, far, ens)
+        w = weights(target, src, tgt, obs, act, far, ens)
         assert torch.isfinite(w).all()
     # NaN-padded steps: finite weights, and the valid steps keep their σ and weights
     obs_pad, act_pad, nxt_pad = obs.clone(), act.clone(), (obs + 0.1 * act).clone()
     obs_pad[:, -1], act_pad[:, -1], nxt_pad[:, -1] = math.nan, math.nan, math.nan
-    w_pad = DRAETarget().dynamics_weights(src, tgt, obs_pad, act_pad, nxt_pad, ens)
-    w_ref = DRAETarget().dynamics_weights(src, tgt, obs[:, :-1], act[:, :-1], nxt_pad[:, :-1], ens)
+    w_pad = weights(DRAETarget(), src, tgt, obs_pad, act_pad, nxt_pad, ens)
+    w_ref = weights(DRAETarget(), src, tgt, obs[:, :-1], act[:, :-1], nxt_pad[:, :-1], ens)
     assert torch.isfinite(w_pad).all()
     torch.testing.assert_close(w_pad[:, :-1], w_ref)
 
@@ -280,7 +278,7 @@ def test_direct_dr_targets_stay_finite_on_long_windows():
         target_task=torch.tensor([1, 0]),
     )
     for target in (DRTarget(), ISTarget(), DRAETarget()):
-        y, diag = target.targets(w, 0.99)
+        y, diag, *_ = target.targets(w, 0.99)
         assert torch.isfinite(y).all() and y.abs().max() <= 1e6
         assert torch.isfinite(target.values(w, 0.99)).all()
         assert all(math.isfinite(v) for v in diag.values())

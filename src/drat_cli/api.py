@@ -12,10 +12,13 @@ observations, float32 is accepted); learners speak torch. Actions are always nor
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Protocol, runtime_checkable
+from enum import Enum
+from typing import Any, ClassVar, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
+import torch
 
 PLUGIN_GROUPS: tuple[str, ...] = (
     "drat.envs",
@@ -93,9 +96,25 @@ class TaskFamily(Protocol):
         """Human-readable facts for `drat envs show`: sizes, horizon, varying parameters, reward."""
         ...
 
-    # Goal families (goal_dim > 0) also provide, for hindsight relabelling (HTR):
-    #   reward_for_goals(goals[..., G], state, action, next_state, dense=False) -> reward
-    #   goal_from_state(state[..., state_dim]) -> goals[..., G]   (the goal a state achieves)
+
+@runtime_checkable
+class GoalFamily(TaskFamily, Protocol):
+    """A family whose tasks are goals (goal_dim > 0): what hindsight relabelling (HTR) needs."""
+
+    def reward_for_goals(
+        self,
+        goals: np.ndarray,
+        state: np.ndarray,
+        action: np.ndarray,
+        next_state: np.ndarray,
+        dense: bool = False,
+    ) -> np.ndarray:
+        """Reward under the goals `[..., G]` (broadcast against the transitions)."""
+        ...
+
+    def goal_from_state(self, state: np.ndarray) -> np.ndarray:
+        """`[..., G]` the goal a state `[..., state_dim]` achieves."""
+        ...
 
 
 @runtime_checkable
@@ -130,6 +149,69 @@ class Backend(Protocol):
     def make(self, family: TaskFamily, n_slots: int) -> VecEnv: ...
 
 
+# -- the one trajectory store -------------------------------------------------------------
+@dataclass
+class Episodes:
+    """Whole trajectories read from the store, zero-padded to `T` steps.
+
+    `data[name]` is `[M, T, ...]` (numpy, the buffer's dtypes), `valid[M, T]` marks the steps
+    that exist (a prefix of each row), `length[M]` their count, `source[M]` the task each was
+    collected on and `seq[M]` its episode id (ids grow with arrival: larger is more recent).
+    """
+
+    data: dict[str, np.ndarray]
+    valid: np.ndarray
+    length: np.ndarray
+    source: np.ndarray
+    seq: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.length.shape[0])
+
+    def take(self, idx: np.ndarray) -> Episodes:
+        idx = np.asarray(idx, dtype=np.int64)
+        return Episodes(
+            {k: v[idx] for k, v in self.data.items()},
+            self.valid[idx],
+            self.length[idx],
+            self.source[idx],
+            self.seq[idx],
+        )
+
+    @staticmethod
+    def concat(parts: Sequence[Episodes]) -> Episodes:
+        return Episodes(
+            {k: np.concatenate([p.data[k] for p in parts]) for k in parts[0].data},
+            np.concatenate([p.valid for p in parts]),
+            np.concatenate([p.length for p in parts]),
+            np.concatenate([p.source for p in parts]),
+            np.concatenate([p.seq for p in parts]),
+        )
+
+
+@runtime_checkable
+class EpisodeStore(Protocol):
+    """The task buffers as relabelers read them: by episode (start and length per stored
+    trajectory), never through a copy. Ids are assigned in arrival order over all tasks."""
+
+    n_episodes: int  # episodes ever added (the next one's id)
+
+    def recent_episodes(self, n: int) -> np.ndarray:
+        """Ids of the stored episodes among the `n` most recently added, oldest first."""
+        ...
+
+    def latest_episodes(self, task_ids: np.ndarray, k: int) -> np.ndarray:
+        """Each task's `k` most recent stored episodes: tasks ascending, newest first."""
+        ...
+
+    def episodes(
+        self, ids: np.ndarray, horizon: int, names: Sequence[str] | None = None
+    ) -> Episodes:
+        """The episodes `ids`, zero-padded to `horizon` steps."""
+        ...
+
+
+# -- what relabelers hand over -----------------------------------------------------------
 @dataclass
 class TransferBatch:
     """Trajectories moved from their source tasks to target tasks, with relabelled rewards.
@@ -159,7 +241,7 @@ class TransferBatch:
 
 
 class CriticView(Protocol):
-    """What a base lends a relabeler that scores trajectories with its critic (HFR, AIR-adv).
+    """What a base lends a relabeler that scores trajectories with its critic (HFR).
 
     Arrays are numpy; the base runs its networks without gradient.
     """
@@ -185,33 +267,46 @@ class CriticView(Protocol):
         ...
 
 
+class TransferMode(str, Enum):
+    """How the transfer component uses what a relabeler selects."""
+
+    NONE = "none"  # no transfer: the plain base
+    TRANSFER = "transfer"  # D_j for every train task j, mixed into j's critic batch (DRaT)
+    HINDSIGHT = "hindsight"  # a pool of episodes, each its own task; the relabeler rewrites
+    # meta-batch slots with them when a batch is drawn (HTR)
+
+
+Batch = dict[str, torch.Tensor]  # named fields `[n_slots, n, ...]` as a base draws them
+
+
 @runtime_checkable
 class Relabeler(Protocol):
     """Chooses, for each target task, the informative set of trajectories from other tasks.
 
-    `mode` says how a base uses what `select` returns:
-    - "none": no transfer (plain PEARL);
-    - "transfer": D_j for every train task j, one TransferBatch whose `target_task` names j;
-      the base mixes windows of it into task j's critic batch with the value target's values;
-    - "hindsight" (HTR): a pool of relabelled episodes with `target_task = -1`, each one a
-      task of its own; the base turns a meta-batch slot into such an episode with
-      probability `cfg.relabel_prob` (context and RL batch both from the episode).
+    `mode` (a TransferMode) says what the transfer component does with `select`'s result:
+    - NONE: nothing is selected (plain base);
+    - TRANSFER: D_j for every train task j, one TransferBatch whose `target_task` names j;
+      windows of it join task j's critic batch with the value target's targets;
+    - HINDSIGHT: a pool of relabelled episodes (`target_task = -1`) the relabeler keeps
+      until the next `select`; `transform_batch` turns meta-batch slots into them.
 
-    The relabeler keeps its own cache of recent trajectories from `observe`, which is part
-    of its `state_dict` so that a resumed run selects exactly as an uninterrupted one.
+    Relabelers read trajectories from the one store (the base's replay buffers) by episode;
+    what they keep themselves is small (HFR's decisions), and goes into `state_dict`.
     """
 
     Config: ClassVar[type]
     name: str
-    mode: str
+    mode: TransferMode
 
-    def observe(self, task: int, path: dict[str, np.ndarray]) -> None:
-        """Every trajectory collected on a train task, as arrays `[L, ...]` (buffer fields)."""
+    def check_family(self, family: TaskFamily) -> None:
+        """Raise ValueError when the family cannot be relabelled this way (HTR needs goals);
+        called when a run is built, before anything is written."""
         ...
 
     def select(
         self,
         family: TaskFamily,
+        store: EpisodeStore,
         train_ids: np.ndarray,
         rng: np.random.Generator,
         critic: CriticView | None,
@@ -219,49 +314,31 @@ class Relabeler(Protocol):
         """Once per iteration, after collection: the trajectories to transfer (None: nothing)."""
         ...
 
-    def state_dict(self) -> dict[str, Any]: ...
-
-    def load_state_dict(self, state: dict[str, Any]) -> None: ...
-
-    # optional: check_family(family) raises ValueError when the family cannot be relabelled
-    # this way (HTR needs goals); called when a run is built, before anything is written.
-
-
-@runtime_checkable
-class ValueTarget(Protocol):
-    """Turns transferred windows into critic targets plus diagnostics."""
-
-    Config: ClassVar[type]
-    name: str
-
-
-@runtime_checkable
-class Base(Protocol):
-    """A meta-RL learner: owns its networks, buffers and RNG-driven collection."""
-
-    Config: ClassVar[type]
-    name: str
-
-    def initial_collection(self) -> dict[str, float]: ...
-
-    def train_iteration(self, iteration: int) -> dict[str, float]: ...
-
-    def evaluate(self, split: str, episodes: int, rng: np.random.Generator) -> dict[str, Any]: ...
-
-    def env_steps(self) -> int: ...
+    def transform_batch(
+        self,
+        context: Batch,
+        batch: Batch,
+        rng: np.random.Generator,
+        generator: torch.Generator,
+    ) -> None:
+        """Relabel a freshly drawn meta-batch in place (context fields obs, action, reward,
+        next_obs; RL batch fields as the base names them). A no-op except in HINDSIGHT mode."""
+        ...
 
     def state_dict(self) -> dict[str, Any]: ...
 
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
 
+# -- value targets -----------------------------------------------------------------------
 @dataclass
 class TransferWindows:
     """`B` windows of `H` consecutive transferred transitions, seen from their target task.
 
-    A base builds these from a TransferBatch with its own networks, all evaluated with the
-    target task's latent z_j and without gradient; a ValueTarget turns them into critic
-    targets. Every field is a torch tensor of shape `[B, H]` unless noted.
+    The transfer component builds these from a TransferBatch with values the base computed
+    (its WindowCritic), all under the target task's latent z_j and without gradient; a
+    ValueTarget turns them into critic targets. Every field is a torch tensor of shape
+    `[B, H]` unless noted.
 
     Windows lie inside one trajectory. A window shorter than H (its trajectory terminated
     early) is padded after its terminal step: `valid` is False there and the padded values
@@ -270,15 +347,147 @@ class TransferWindows:
     targets that use none).
     """
 
-    reward: Any  # target-task reward, reward_scale already applied
-    done: Any  # bool: s_{t+1} is terminal
-    valid: Any  # bool: the step exists
-    v: Any  # V(s_t, z_j)
-    q: Any  # min(Q1, Q2)(s_t, a_t, z_j)
-    v_next: Any  # V(s_{t+1}, z_j)
-    v_target_next: Any  # target network V̄(s_{t+1}, z_j)
-    log_pi: Any  # log π(a_t | s_t, z_j) of the stored action
-    behaviour_logp: Any  # log μ(a_t | s_t) stored at collection
-    w_d: Any  # dynamics weight
-    source_task: Any  # [B] long
-    target_task: Any  # [B] long
+    reward: torch.Tensor  # target-task reward, reward_scale already applied
+    done: torch.Tensor  # bool: s_{t+1} is terminal
+    valid: torch.Tensor  # bool: the step exists
+    v: torch.Tensor  # V(s_t, z_j)
+    q: torch.Tensor  # min(Q1, Q2)(s_t, a_t, z_j)
+    v_next: torch.Tensor  # V(s_{t+1}, z_j)
+    v_target_next: torch.Tensor  # target network V̄(s_{t+1}, z_j)
+    log_pi: torch.Tensor  # log π(a_t | s_t, z_j) of the stored action
+    behaviour_logp: torch.Tensor  # log μ(a_t | s_t) stored at collection
+    w_d: torch.Tensor  # dynamics weight
+    source_task: torch.Tensor  # [B] long
+    target_task: torch.Tensor  # [B] long
+
+
+class TargetOutput(NamedTuple):
+    """What `ValueTarget.targets` returns for one batch of windows."""
+
+    targets: torch.Tensor  # [B, H] critic targets, 0 on padded steps
+    diagnostics: dict[str, float]
+    rho_var: torch.Tensor | None  # [B, H] ρ_var (Eq. 10) where the target has a recursion
+    rho_var_kept: torch.Tensor | None  # [B, H] bool: entries that count towards ρ_l
+
+
+class DynamicsModel(Protocol):
+    """The part of p_ψ (dynamics.DynamicsEnsemble) a value target uses for w_d."""
+
+    obs_dim: int
+
+    def log_prob(
+        self, task_ids: Any, obs: Any, act: Any, next_obs: Any, per_dim: bool = False
+    ) -> torch.Tensor: ...
+
+    def min_std(self, task_ids: Any = None, obs: Any = None, act: Any = None) -> float: ...
+
+
+@runtime_checkable
+class ValueTarget(Protocol):
+    """Turns transferred windows into critic targets plus diagnostics (pure, no state)."""
+
+    Config: ClassVar[type]
+    name: str
+    horizon: int  # window length H the transfer component samples (1: single steps)
+    needs_critic: bool  # whether windows need V, Q and log π (else zeros are passed)
+    needs_dynamics: bool  # whether dynamics_weights needs a fitted p_ψ
+    updates_rho_l: bool  # whether ρ_l follows the mean ρ_var (DRaE's weights, Alg. 1 l. 13)
+    metrics: tuple[str, ...]  # diagnostics it reports (keys of `targets`' diagnostics)
+
+    def dynamics_weights(
+        self,
+        source_task: torch.Tensor,
+        target_task: torch.Tensor,
+        obs: torch.Tensor,
+        act: torch.Tensor,
+        next_obs: torch.Tensor,
+        dynamics: DynamicsModel | None,
+        rho_l: float,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """w_d `[M, T]` for the transitions `[M, T, ·]` moved from source to target tasks,
+        and diagnostics of the weights; called once per transfer set."""
+        ...
+
+    def targets(self, windows: TransferWindows, gamma: float, rho_l: float) -> TargetOutput:
+        """Critic targets `[B, H]` of the windows, diagnostics and the ρ_var terms."""
+        ...
+
+    def values(self, windows: TransferWindows, gamma: float) -> torch.Tensor | None:
+        """The estimates V̂(s_t) `[B, H]` themselves (None: the target has no estimator)."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+# -- the transfer component and a base ---------------------------------------------------
+@dataclass
+class WindowValues:
+    """A base's critic on `[B, H]` windows under given latents (no gradient)."""
+
+    v: torch.Tensor  # V(s_t, z)
+    q: torch.Tensor  # min(Q1, Q2)(s_t, a_t, z)
+    v_next: torch.Tensor  # V(s_{t+1}, z)
+    v_target_next: torch.Tensor  # V̄(s_{t+1}, z)
+    log_pi: torch.Tensor  # log π(a_t | s_t, z)
+
+
+class WindowCritic(CriticView, Protocol):
+    """The narrow view a base lends the transfer component (and, as a CriticView, the
+    relabelers): its critic on given windows under given latents, nothing else of the base."""
+
+    discount: float  # γ of the critic targets
+    reward_scale: float  # applied to transferred rewards as to the base's own
+    reward_field: str  # "reward" or "dense_reward": which stored reward the critic learns
+
+    def window_values(
+        self,
+        obs: torch.Tensor,  # [B, H, obs_dim]
+        action: torch.Tensor,  # [B, H, action_dim]
+        pre_tanh_action: torch.Tensor,  # [B, H, action_dim]
+        next_obs: torch.Tensor,  # [B, H, obs_dim]
+        z: torch.Tensor,  # [B, latent] one latent per window
+        needs_critic: bool,  # False: only v_target_next is needed, the rest may be zeros
+    ) -> WindowValues: ...
+
+    def infer_z(self, task_ids: np.ndarray) -> torch.Tensor:
+        """[K, latent] z ~ q(z | context) from each task's encoder buffer."""
+        ...
+
+
+@dataclass
+class TransferRows:
+    """Extra critic rows: transitions of meta-batch slot `slot[k]` with fixed critic `target[k]`."""
+
+    obs: torch.Tensor  # [K, obs_dim]
+    action: torch.Tensor  # [K, action_dim]
+    slot: torch.Tensor  # [K] long, index into the meta-batch
+    target: torch.Tensor  # [K]
+
+    def __len__(self) -> int:
+        return int(self.slot.shape[0])
+
+
+@runtime_checkable
+class Base(Protocol):
+    """A meta-RL learner: owns its networks, buffers and RNG-driven collection."""
+
+    Config: ClassVar[type]
+    name: str
+    num_evals: int  # evaluation repeats per task when `evaluate` is given no count
+    metrics: tuple[str, ...]  # progress keys of `train_iteration` (besides the transfer's)
+
+    def initial_collection(self) -> dict[str, float]: ...
+
+    def train_iteration(self, iteration: int) -> dict[str, float]: ...
+
+    def evaluate(
+        self, split: str, episodes: int | None, rng: np.random.Generator
+    ) -> dict[str, Any]: ...
+
+    def env_steps(self) -> int: ...
+
+    def state_dict(self, buffers: bool = True) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any], weights_only: bool = False) -> None: ...

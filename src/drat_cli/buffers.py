@@ -1,22 +1,32 @@
-"""Per-task replay buffers as preallocated tensors `[n_tasks, capacity, ...]`.
+"""Per-task replay buffers: preallocated tensors `[n_tasks, capacity, ...]`, an episode index.
 
 One tensor per field for all tasks lets a meta-batch of `B` tasks × `b` transitions be
 drawn with a single gather. Storage grows by doubling up to `max_size` transitions per
-task, then becomes a ring. Every transition carries what sample transfer needs (SPEC §3):
-its step index, trajectory id and the behaviour policy's log-probability.
+task, then becomes a ring. Every transition carries what sample transfer needs
+(docs/design.md, "What is stored"): the simulator states the reward functions read and the
+behaviour policy's log-probability.
+
+The buffers are the one trajectory store of a run. Relabelers do not keep copies: they read
+whole trajectories through the episode index, which records for every stored trajectory
+its task, where it starts in its task's stream and how many steps it has, in arrival order
+over all tasks. A trajectory the ring has (partly) overwritten drops out of the index.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch
 
+from drat_cli.api import Episodes
+
 INITIAL_CAPACITY = 1024
 
+FieldSpec = tuple[tuple[int, ...], torch.dtype]
 
-def transition_fields(obs_dim: int, state_dim: int, action_dim: int) -> dict[str, tuple]:
+
+def transition_fields(obs_dim: int, state_dim: int, action_dim: int) -> dict[str, FieldSpec]:
     """Field name → (per-transition shape, dtype)."""
     f32 = torch.float32
     return {
@@ -24,21 +34,31 @@ def transition_fields(obs_dim: int, state_dim: int, action_dim: int) -> dict[str
         "action": ((action_dim,), f32),
         "pre_tanh_action": ((action_dim,), f32),
         "next_obs": ((obs_dim,), f32),
+        # float64: relabelling recomputes rewards from these, and rounding them to float32
+        # would move rewards (see docs/benchmarks.md, memory)
         "state": ((state_dim,), torch.float64),
         "next_state": ((state_dim,), torch.float64),
         "reward": ((), f32),
         "dense_reward": ((), f32),
         "terminal": ((), torch.bool),
         "behaviour_logp": ((), f32),
-        "step": ((), torch.int32),
-        "traj_id": ((), torch.int64),
     }
 
 
 class TaskBuffers:
-    """Replay storage for `n_tasks` tasks; `size[k]` transitions are valid for task k."""
+    """Replay storage for `n_tasks` tasks; `size[k]` transitions are valid for task k.
 
-    def __init__(self, n_tasks: int, fields: Mapping[str, tuple], max_size: int) -> None:
+    With `index_episodes` (the default) every `add_path` is one episode of the index; the
+    encoder buffers, which are cleared every iteration and never read by episode, skip it.
+    """
+
+    def __init__(
+        self,
+        n_tasks: int,
+        fields: Mapping[str, FieldSpec],
+        max_size: int,
+        index_episodes: bool = True,
+    ) -> None:
         self.n_tasks = int(n_tasks)
         self.fields = dict(fields)
         self.max_size = int(max_size)
@@ -49,7 +69,11 @@ class TaskBuffers:
         }
         self.size = np.zeros(self.n_tasks, dtype=np.int64)
         self.ptr = np.zeros(self.n_tasks, dtype=np.int64)
-        self.next_traj_id = 0
+        self.index_episodes = bool(index_episodes)
+        # transitions written to each task since its last clear (positions never wrap here)
+        self.written = np.zeros(self.n_tasks, dtype=np.int64)
+        self.n_episodes = 0  # episodes ever added: the next episode's id
+        self._ep = _EpisodeIndex()
 
     def _grow(self, needed: int) -> None:
         new_cap = self.capacity
@@ -64,11 +88,12 @@ class TaskBuffers:
             self.data[name] = new
         self.capacity = new_cap
 
-    def add_path(self, task: int, path: Mapping[str, np.ndarray | torch.Tensor]) -> None:
-        """Append one trajectory (arrays `[L, ...]`) to task `task`; assigns its trajectory id."""
+    def add_path(self, task: int, path: Mapping[str, np.ndarray | torch.Tensor]) -> int:
+        """Append one trajectory (arrays `[L, ...]`) to task `task`; returns its episode id
+        (-1 for an empty path). Fields of `path` the buffer does not store are ignored."""
         length = int(len(path["obs"]))
         if length == 0:
-            return
+            return -1
         if length > self.max_size:
             raise ValueError(f"a path of {length} steps does not fit max_size {self.max_size}")
         self._grow(int(self.ptr[task]) + length)
@@ -76,29 +101,35 @@ class TaskBuffers:
         idx = (start + np.arange(length)) % self.capacity
         idx_t = torch.from_numpy(idx)
         for name, tensor in self.data.items():
-            if name == "traj_id":
-                tensor[task, idx_t] = self.next_traj_id
-                continue
             value = path[name]
             if not isinstance(value, torch.Tensor):
                 value = torch.from_numpy(np.asarray(value))
             tensor[task, idx_t] = value.to(tensor.dtype).reshape(length, *tensor.shape[2:])
-        self.next_traj_id += 1
+        episode = -1
+        if self.index_episodes:
+            episode = self.n_episodes
+            self._ep.append(episode, int(task), int(self.written[task]), length)
+            self.n_episodes += 1
+        self.written[task] += length
         self.ptr[task] = (
             (start + length) % self.max_size if self.capacity == self.max_size else (start + length)
         )
         self.size[task] = min(int(self.size[task]) + length, self.max_size)
+        return episode
 
     def clear(self, task: int) -> None:
         self.size[task] = 0
         self.ptr[task] = 0
+        self.written[task] = 0
+        if self.index_episodes:
+            self._ep.drop_task(int(task))
 
     def sample(
         self,
         task_ids: np.ndarray,
         batch_size: int,
         generator: torch.Generator,
-        names: tuple[str, ...] | None = None,
+        names: Sequence[str] | None = None,
     ) -> dict[str, torch.Tensor]:
         """Uniform sample with replacement: `[len(task_ids), batch_size, ...]` per field."""
         task_ids = np.asarray(task_ids)
@@ -112,13 +143,76 @@ class TaskBuffers:
         names = names or tuple(self.data)
         return {name: self.data[name][rows, idx] for name in names}
 
-    def task_view(self, task: int) -> dict[str, torch.Tensor]:
+    def task_view(self, task: int, names: Sequence[str] | None = None) -> dict[str, torch.Tensor]:
         """The valid transitions of one task, oldest first."""
         n = int(self.size[task])
+        names = names or tuple(self.data)
         if n < self.capacity or int(self.ptr[task]) == 0:
-            return {name: t[task, :n] for name, t in self.data.items()}
+            return {name: self.data[name][task, :n] for name in names}
         order = torch.from_numpy((int(self.ptr[task]) + np.arange(n)) % self.capacity)
-        return {name: t[task, order] for name, t in self.data.items()}
+        return {name: self.data[name][task, order] for name in names}
+
+    # -- the episode index ----------------------------------------------------------------
+    def _intact(self) -> np.ndarray:
+        """Mask over index entries: the episode's first step has not been overwritten."""
+        ep = self._ep
+        oldest = self.written[ep.task] - self.size[ep.task]
+        return ep.start >= oldest
+
+    def recent_episodes(self, n: int) -> np.ndarray:
+        """Ids of the stored episodes among the `n` most recently added (all tasks), oldest
+        first."""
+        ep = self._ep
+        last = np.flatnonzero(ep.seq >= self.n_episodes - int(n))
+        return ep.seq[last[self._intact()[last]]]
+
+    def latest_episodes(self, task_ids: np.ndarray, k: int) -> np.ndarray:
+        """Ids of each task's `k` most recent stored episodes: tasks in ascending order,
+        newest first within a task; tasks without episodes give none."""
+        ep = self._ep
+        intact = self._intact()
+        out = []
+        for task in np.unique(np.asarray(task_ids, dtype=np.int64)):
+            own = np.flatnonzero((ep.task == task) & intact)
+            out.append(ep.seq[own[::-1][: int(k)]])
+        return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
+
+    def episode_start_obs(self, task: int) -> torch.Tensor:
+        """Observations at the first step of task `task`'s stored episodes, oldest first."""
+        ep = self._ep
+        own = np.flatnonzero((ep.task == task) & self._intact())
+        pos = torch.from_numpy(ep.start[own] % self.capacity)
+        return self.data["obs"][task, pos]
+
+    def episodes(
+        self, ids: np.ndarray, horizon: int, names: Sequence[str] | None = None
+    ) -> Episodes:
+        """The episodes `ids` as zero-padded numpy arrays `[M, horizon, ...]` (one gather)."""
+        ep = self._ep
+        at = np.searchsorted(ep.seq, np.asarray(ids, dtype=np.int64))
+        if len(at) and (at.max() >= len(ep.seq) or not np.array_equal(ep.seq[at], ids)):
+            raise KeyError("episode ids not in the index (overwritten or cleared)")
+        task, start, length = ep.task[at], ep.start[at], ep.length[at]
+        if len(at) and int(length.max()) > horizon:
+            raise ValueError(f"an episode of {int(length.max())} steps exceeds {horizon}")
+        valid = np.arange(horizon)[None, :] < length[:, None]
+        pos = (start[:, None] + np.minimum(np.arange(horizon)[None, :], length[:, None] - 1)) % (
+            self.capacity
+        )
+        rows, cols = torch.from_numpy(task)[:, None], torch.from_numpy(pos)
+        valid_t = torch.from_numpy(valid)
+        data = {}
+        for name in names or tuple(self.data):
+            x = self.data[name][rows, cols]
+            mask = valid_t.reshape(valid_t.shape + (1,) * (x.dim() - 2))
+            data[name] = torch.where(mask, x, torch.zeros((), dtype=x.dtype)).numpy()
+        return Episodes(
+            data=data,
+            valid=valid,
+            length=length.copy(),
+            source=task.copy(),
+            seq=np.asarray(ids, dtype=np.int64).copy(),
+        )
 
     # -- checkpointing ----------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -129,7 +223,9 @@ class TaskBuffers:
             "capacity": self.capacity,
             "size": torch.from_numpy(self.size.copy()),
             "ptr": torch.from_numpy(self.ptr.copy()),
-            "next_traj_id": self.next_traj_id,
+            "written": torch.from_numpy(self.written.copy()),
+            "n_episodes": self.n_episodes,
+            "episodes": self._ep.state_dict(),
             "data": {name: t[:, :used].clone() for name, t in self.data.items()},
         }
 
@@ -145,4 +241,57 @@ class TaskBuffers:
             self.data[name][:, : saved.shape[1]] = saved
         self.size = state["size"].numpy().copy()
         self.ptr = state["ptr"].numpy().copy()
-        self.next_traj_id = int(state["next_traj_id"])
+        self.written = state["written"].numpy().copy()
+        self.n_episodes = int(state["n_episodes"])
+        self._ep.load_state_dict(state["episodes"])
+
+
+class _EpisodeIndex:
+    """Growable columns (id, task, start, length) of the stored episodes, ids ascending."""
+
+    COLUMNS = ("seq", "task", "start", "length")
+
+    def __init__(self) -> None:
+        self._n = 0
+        self._cols = {c: np.zeros(256, dtype=np.int64) for c in self.COLUMNS}
+
+    def append(self, seq: int, task: int, start: int, length: int) -> None:
+        if self._n == len(self._cols["seq"]):
+            self._cols = {c: np.concatenate([v, np.zeros_like(v)]) for c, v in self._cols.items()}
+        for c, v in zip(self.COLUMNS, (seq, task, start, length), strict=True):
+            self._cols[c][self._n] = v
+        self._n += 1
+
+    def drop_task(self, task: int) -> None:
+        keep = self.task != task
+        n = int(keep.sum())
+        for v in self._cols.values():
+            v[:n] = v[: self._n][keep]
+        self._n = n
+
+    @property
+    def seq(self) -> np.ndarray:
+        return self._cols["seq"][: self._n]
+
+    @property
+    def task(self) -> np.ndarray:
+        return self._cols["task"][: self._n]
+
+    @property
+    def start(self) -> np.ndarray:
+        return self._cols["start"][: self._n]
+
+    @property
+    def length(self) -> np.ndarray:
+        return self._cols["length"][: self._n]
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {c: torch.from_numpy(v[: self._n].copy()) for c, v in self._cols.items()}
+
+    def load_state_dict(self, state: Mapping[str, torch.Tensor]) -> None:
+        cols = {c: np.asarray(state[c].numpy(), dtype=np.int64) for c in self.COLUMNS}
+        self._n = len(cols["seq"])
+        size = max(256, self._n)
+        self._cols = {c: np.zeros(size, dtype=np.int64) for c in self.COLUMNS}
+        for c, v in cols.items():
+            self._cols[c][: self._n] = v

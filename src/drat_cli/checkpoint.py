@@ -15,7 +15,7 @@ from typing import Any
 import torch
 
 FORMAT = "drat-checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: one trajectory store, the transfer state inside the base's
 
 
 class CheckpointError(Exception):

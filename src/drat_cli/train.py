@@ -60,9 +60,7 @@ def build(cfg: DictConfig) -> Components:
             )
         backend = registry.load("backends", backend_name)()
         relabeler = registry.load("relabelers", cfg.relabel.name)(cfg.relabel)
-        check = getattr(relabeler, "check_family", None)  # optional protocol method
-        if check is not None:
-            check(family)
+        relabeler.check_family(family)
         target = registry.load("targets", cfg.target.name)(cfg.target)
         base = registry.load("bases", cfg.base.name)(cfg, family, backend, relabeler, target)
     except registry.PluginError as exc:
@@ -123,17 +121,12 @@ def checkpoint_payload(cfg: DictConfig, comps: Components, iteration: int, buffe
     return {
         "config": to_yaml(cfg),
         "iteration": int(iteration),
-        "base": comps.base.state_dict(buffers=buffers),
-        "relabeler": comps.relabeler.state_dict(),
-        "target": comps.target.state_dict(),
+        "base": comps.base.state_dict(buffers=buffers),  # holds the transfer component's state
     }
 
 
 def restore(comps: Components, payload: dict, weights_only: bool = False) -> None:
     comps.base.load_state_dict(payload["base"], weights_only=weights_only)
-    if not weights_only:
-        comps.relabeler.load_state_dict(payload["relabeler"])
-        comps.target.load_state_dict(payload["target"])
 
 
 def prepare_new_run(run_dir: Path, cfg: DictConfig) -> None:
@@ -241,7 +234,7 @@ def train(
 def evaluate_checkpoint(
     path: Path, split: str, episodes: int | None, seed: int, backend: str | None = None
 ) -> dict[str, Any]:
-    """Rebuild the agent from the checkpoint's embedded config and run SPEC §2's evaluation."""
+    """Rebuild the agent from the checkpoint's embedded config and run the base's evaluation."""
     payload = checkpoint.load(path)
     cfg = load_resolved(payload["config"], f"{path} (embedded config)")
     if backend:
@@ -257,7 +250,7 @@ def evaluate_checkpoint(
             "iteration": int(payload["iteration"]),
             "seed": int(seed),
             "env": cfg.env.name,
-            "episodes": episodes if episodes is not None else int(cfg.base.get("num_evals", 1)),
+            "episodes": episodes if episodes is not None else comps.base.num_evals,
         }
     )
     return result

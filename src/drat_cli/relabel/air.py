@@ -1,4 +1,4 @@
-"""`air`: approximate inverse-RL relabelling (Generalized Hindsight), SPEC §4.
+"""`air`: approximate inverse-RL relabelling (Generalized Hindsight).
 
 Candidates are the `candidates_per_task` most recent trajectories of every train task (N
 candidates for one per task, as the DRaT paper does). Each is relabelled to the task under
@@ -21,10 +21,17 @@ from typing import Any
 
 import numpy as np
 
-from drat_cli.api import CriticView, TransferBatch
-from drat_cli.relabel.cache import (
-    CachedRelabeler,
-    Rows,
+from drat_cli.api import (
+    CriticView,
+    Episodes,
+    EpisodeStore,
+    TaskFamily,
+    TransferBatch,
+    TransferMode,
+)
+from drat_cli.relabel.episodes import (
+    TRAJ_FIELDS,
+    StoreRelabeler,
     dense_rewards,
     reward_matrix,
     transfer_batch,
@@ -65,34 +72,40 @@ def air_choice(
     return choice
 
 
-class AIRRelabel(CachedRelabeler):
+class AIRRelabel(StoreRelabeler):
     """D_j = recent trajectories of other tasks that rank highest (percentile) under task j."""
 
     Config = AIRRelabelConfig
     name = "air"
-    mode = "transfer"
+    mode = TransferMode.TRANSFER
 
     def __init__(self, cfg: Any = None) -> None:
-        cfg = cfg if cfg is not None else AIRRelabelConfig()
-        super().__init__(cfg, per_task=int(cfg.candidates_per_task))
+        super().__init__(cfg)
+        if int(self.cfg.candidates_per_task) < 1:
+            raise ValueError(
+                f"relabel.candidates_per_task must be at least 1 "
+                f"(got {self.cfg.candidates_per_task})."
+            )
 
     def select(
         self,
-        family: Any,
+        family: TaskFamily,
+        store: EpisodeStore,
         train_ids: np.ndarray,
         rng: np.random.Generator,
         critic: CriticView | None = None,
     ) -> TransferBatch | None:
-        """One reward call for the return matrix over candidates ∪ cache; no randomness."""
-        self.prepare(family)
-        if len(self.cache) == 0:
+        """One reward call for the return matrix over candidates ∪ window; no randomness."""
+        window = self.recent(store, family)
+        if len(window) == 0:
             return None
         targets = np.sort(np.asarray(train_ids, dtype=np.int64))
-        candidates = self.cache.recent_rows(targets)
+        ids = store.latest_episodes(targets, int(self.cfg.candidates_per_task))
+        candidates = store.episodes(ids, int(family.max_path_length), TRAJ_FIELDS)
         n = len(candidates)
         if n == 0:
             return None
-        both = Rows.concat([candidates, self.cache.ring.rows(self.cache.ring_slots())])
+        both = Episodes.concat([candidates, window])
         per_step = reward_matrix(family, targets, both)  # [K, N + M, T]
         returns = per_step.sum(-1).T  # [N + M, K]
         own = np.searchsorted(targets, candidates.source)

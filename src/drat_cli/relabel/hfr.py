@@ -1,14 +1,15 @@
-"""`hfr`: Hindsight Foresight Relabeling, `hfr-q` (SPEC §4, baselines §2).
+"""`hfr`: Hindsight Foresight Relabeling, `hfr-q` (docs/design.md, relabelers).
 
-For every trajectory τ new since the last `select`: with probability `original_prob` it is
+For every stored trajectory τ new since the last `select`: with probability `original_prob` it is
 kept for its own task only (not transferred). Otherwise, for every train task k, the
 utility U(τ, k) is the critic's mean min-Q over `utility_batch_size` start states of k with
 z inferred from τ relabelled under k; log Z_k = logsumexp over `log_z_samples` contexts of
 k's own data − log(log_z_samples); τ goes to k ~ softmax_k(U(τ, k) − log Z_k).
 
-A trajectory is decided once, when it is first seen (HFR stores it once); D_j is every
-cached trajectory of another task whose decision is j, so the transfer set is a window of
-recent decisions like the other relabelers' and is rebuilt the same way each iteration.
+A trajectory is decided once, when `select` first sees it (HFR stores it once); D_j is every
+trajectory of the window (the `cache_size` most recent) of another task whose decision is
+j, so the transfer set is a window of recent decisions like the other relabelers' and is
+rebuilt the same way each iteration.
 All start states of task k in one select are the same draw, for U and log Z alike
 (common random numbers: U − log Z then compares like with like). The coin comes first, so
 kept trajectories cost no critic calls.
@@ -22,17 +23,23 @@ from typing import Any
 import numpy as np
 import torch
 
-from drat_cli.api import CriticView, TransferBatch
-from drat_cli.relabel.cache import (
-    CachedRelabeler,
-    Rows,
+from drat_cli.api import (
+    CriticView,
+    Episodes,
+    EpisodeStore,
+    TaskFamily,
+    TransferBatch,
+    TransferMode,
+)
+from drat_cli.relabel.episodes import (
+    TRAJ_FIELDS,
+    StoreRelabeler,
     as_numpy,
     dense_rewards,
     reward_matrix,
     transfer_batch,
 )
 
-UNDECIDED = -2  # seen by observe, not yet by select
 KEPT = -1  # kept for its own task: not transferred
 
 
@@ -64,12 +71,12 @@ def _pad(x: np.ndarray, length: int) -> np.ndarray:
     return out
 
 
-class HFRRelabel(CachedRelabeler):
+class HFRRelabel(StoreRelabeler):
     """D_j = recent trajectories of other tasks that HFR's task posterior sent to j."""
 
     Config = HFRRelabelConfig
     name = "hfr"
-    mode = "transfer"
+    mode = TransferMode.TRANSFER
 
     def __init__(self, cfg: Any = None) -> None:
         super().__init__(cfg)
@@ -79,17 +86,23 @@ class HFRRelabel(CachedRelabeler):
         for key in ("utility_batch_size", "log_z_samples", "utility_chunk_size"):
             if int(getattr(c, key)) < 1:
                 raise ValueError(f"relabel.{key} must be at least 1 (got {getattr(c, key)}).")
-        self.decision = np.full(self.cache.capacity, UNDECIDED, dtype=np.int64)
-        self.target_reward = np.zeros((self.cache.capacity, 0))  # r under the decided task
-
-    def observe(self, task: int, path: dict[str, np.ndarray]) -> None:
-        slot = self.cache.add(task, path)
-        if slot >= 0:
-            self.decision[slot] = UNDECIDED
+        # decisions about the window's episodes, at slot `id % cache_size`: the episode id
+        # decided there (-1: none yet), its task, the decision (KEPT or a task) and its
+        # rewards under the decided task
+        n = self.window
+        self.decided = np.full(n, -1, dtype=np.int64)
+        self.source = np.full(n, -1, dtype=np.int64)
+        self.decision = np.full(n, KEPT, dtype=np.int64)
+        self.target_reward = np.zeros((n, 0))
 
     # -- the task posterior -------------------------------------------------------------
     def task_log_probs(
-        self, family: Any, targets: np.ndarray, rows: Rows, per_step: np.ndarray, critic: Any
+        self,
+        family: TaskFamily,
+        targets: np.ndarray,
+        rows: Episodes,
+        per_step: np.ndarray,
+        critic: CriticView,
     ) -> np.ndarray:
         """`[N, K]` log softmax_k(U(τ, k) − log Z_k) for the trajectories `rows`.
 
@@ -155,52 +168,67 @@ class HFRRelabel(CachedRelabeler):
     # -- select -------------------------------------------------------------------------
     def select(
         self,
-        family: Any,
+        family: TaskFamily,
+        store: EpisodeStore,
         train_ids: np.ndarray,
         rng: np.random.Generator,
         critic: CriticView | None = None,
     ) -> TransferBatch | None:
         """Decide the new trajectories (one reward call, chunked utility calls), then return
-        every cached trajectory decided for another task."""
-        self.prepare(family)
-        slots = self.cache.ring_slots()
-        if len(slots) == 0:
+        every trajectory of the window decided for another task."""
+        ids = store.recent_episodes(self.window)
+        if len(ids) == 0:
             return None
-        horizon = self.cache.ring.horizon
+        horizon = int(family.max_path_length)
         if self.target_reward.shape[1] < horizon:
             self.target_reward = _pad(self.target_reward, horizon)
         targets = np.sort(np.asarray(train_ids, dtype=np.int64))
-        new = slots[self.decision[slots] == UNDECIDED]
+        slot = ids % self.window
+        new = ids[self.decided[slot] != ids]
         if len(new):
             keep = rng.random(len(new)) < float(self.cfg.original_prob)
-            self.decision[new[keep]] = KEPT
+            at = new % self.window
+            self.decided[at] = new
+            self.decision[at[keep]] = KEPT
             move = new[~keep]
             if len(move):
                 if critic is None:
                     raise ValueError("relabeler hfr needs the base's CriticView (got None).")
-                rows = self.cache.ring.rows(move)
+                rows = store.episodes(move, horizon, TRAJ_FIELDS)
                 per_step = reward_matrix(family, targets, rows)  # [K, N, T]
                 probs = np.exp(self.task_log_probs(family, targets, rows, per_step, critic))
                 u = rng.random(len(move))
                 k = np.minimum((np.cumsum(probs, axis=1) < u[:, None]).sum(1), len(targets) - 1)
-                self.decision[move] = targets[k]
-                self.target_reward[move] = per_step[k, np.arange(len(move))]
-        source = self.cache.ring.source[slots]
-        out = slots[(self.decision[slots] >= 0) & (self.decision[slots] != source)]
+                m = move % self.window
+                self.decision[m] = targets[k]
+                self.source[m] = rows.source
+                self.target_reward[m] = per_step[k, np.arange(len(move))]
+        d, src = self.decision[slot], self.source[slot]
+        out = ids[(d >= 0) & (d != src)]
         if len(out) == 0:
             return None
-        chosen = self.cache.ring.rows(out)
-        target = self.decision[out]
-        reward = self.target_reward[out]
+        chosen = store.episodes(out, horizon, TRAJ_FIELDS)
+        at = out % self.window
+        target = self.decision[at]
+        reward = self.target_reward[at]
         return transfer_batch(chosen, target, reward, dense_rewards(family, target, chosen, reward))
 
     def state_dict(self) -> dict[str, Any]:
-        state = super().state_dict()
-        state["decision"] = torch.from_numpy(self.decision.copy())
-        state["target_reward"] = torch.from_numpy(self.target_reward.copy())
-        return state
+        return {
+            "decided": torch.from_numpy(self.decided.copy()),
+            "source": torch.from_numpy(self.source.copy()),
+            "decision": torch.from_numpy(self.decision.copy()),
+            "target_reward": torch.from_numpy(self.target_reward.copy()),
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        super().load_state_dict(state)
+        saved = int(state["decided"].shape[0])
+        if saved != self.window:
+            raise ValueError(
+                f"relabeler hfr state was saved with cache_size {saved}; this run has "
+                f"{self.window}."
+            )
+        self.decided = as_numpy(state["decided"]).astype(np.int64)
+        self.source = as_numpy(state["source"]).astype(np.int64)
         self.decision = as_numpy(state["decision"]).astype(np.int64)
         self.target_reward = as_numpy(state["target_reward"]).astype(np.float64)

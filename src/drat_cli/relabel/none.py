@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from drat_cli.api import Batch, CriticView, EpisodeStore, TaskFamily, TransferMode
 
 
 @dataclass
@@ -15,19 +21,31 @@ class NoRelabel:
 
     Config = NoRelabelConfig
     name = "none"
-    mode = "none"
+    mode = TransferMode.NONE
 
     def __init__(self, cfg: NoRelabelConfig | None = None) -> None:
         self.cfg = cfg or NoRelabelConfig()
 
-    def observe(self, task: int, path: dict) -> None:
-        pass
+    def check_family(self, family: TaskFamily) -> None:
+        del family
 
-    def select(self, family, train_ids, rng, critic) -> None:
+    def select(
+        self,
+        family: TaskFamily,
+        store: EpisodeStore,
+        train_ids: np.ndarray,
+        rng: np.random.Generator,
+        critic: CriticView | None,
+    ) -> None:
         return None
 
-    def state_dict(self) -> dict:
+    def transform_batch(
+        self, context: Batch, batch: Batch, rng: np.random.Generator, generator: torch.Generator
+    ) -> None:
+        del context, batch, rng, generator
+
+    def state_dict(self) -> dict[str, Any]:
         return {}
 
-    def load_state_dict(self, state: dict) -> None:
-        pass
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        del state

@@ -1,4 +1,4 @@
-"""`return`: the highest-return trajectories of other tasks (SPEC §4, DRaT Alg. 1 line 8).
+"""`return`: the highest-return trajectories of other tasks (DRaT Alg. 1 line 8).
 
 Meant for families whose tasks share one reward (`family.shared_reward`, e.g. the
 `*-params` families that differ only in dynamics), where "informative for task j" simply
@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from drat_cli.api import CriticView, TransferBatch
-from drat_cli.relabel.cache import (
-    CachedRelabeler,
+from drat_cli.api import CriticView, EpisodeStore, TaskFamily, TransferBatch, TransferMode
+from drat_cli.relabel.episodes import (
+    StoreRelabeler,
     dense_rewards,
     reward_matrix,
     transfer_batch,
@@ -29,7 +29,9 @@ class ReturnRelabelConfig:
     top_k: int = 5  # trajectories per target task
 
 
-def top_k_by_return(returns: np.ndarray, source: np.ndarray, targets: np.ndarray, k: int):
+def top_k_by_return(
+    returns: np.ndarray, source: np.ndarray, targets: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
     """For each target task (row of `returns[K, M]`), the columns of the `k` highest returns
     among trajectories from other tasks; ties go to the later column (columns must be
     ordered oldest first, so the later one is the more recent).
@@ -45,12 +47,12 @@ def top_k_by_return(returns: np.ndarray, source: np.ndarray, targets: np.ndarray
     return rows[keep], cols[keep]
 
 
-class ReturnRelabel(CachedRelabeler):
+class ReturnRelabel(StoreRelabeler):
     """D_j = the `top_k` recent trajectories of other tasks with the highest return under j."""
 
     Config = ReturnRelabelConfig
     name = "return"
-    mode = "transfer"
+    mode = TransferMode.TRANSFER
 
     def __init__(self, cfg: Any = None) -> None:
         super().__init__(cfg)
@@ -59,17 +61,17 @@ class ReturnRelabel(CachedRelabeler):
 
     def select(
         self,
-        family: Any,
+        family: TaskFamily,
+        store: EpisodeStore,
         train_ids: np.ndarray,
         rng: np.random.Generator,
         critic: CriticView | None = None,
     ) -> TransferBatch | None:
-        """Rank the cache under every train task with one reward call; no randomness."""
-        self.prepare(family)
-        if len(self.cache) == 0:
+        """Rank the window under every train task with one reward call; no randomness."""
+        rows = self.recent(store, family)
+        if len(rows) == 0:
             return None
         targets = np.sort(np.asarray(train_ids, dtype=np.int64))
-        rows = self.cache.ring.rows(self.cache.ring_slots())
         per_step = reward_matrix(family, targets, rows)  # [K, M, T]
         ti, col = top_k_by_return(per_step.sum(-1), rows.source, targets, int(self.cfg.top_k))
         if len(col) == 0:

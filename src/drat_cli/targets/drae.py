@@ -1,6 +1,6 @@
 """`dr` (direct DR, paper Sec. 3.2) and `drae` (DRaT's DRaE, Alg. 1) value targets.
 
-Both run the per-decision DR recursion of SPEC §5 over `[B, H]` windows,
+Both run the per-decision DR recursion (paper Eq. 5, docs/design.md) over `[B, H]` windows,
 
     V_DR(s_t) = V(s_t) + ρπ(t) [r_j(t) + γ w_d(t) V_DR(s_{t+1}) − Q(s_t, a_t)],
 
@@ -10,12 +10,13 @@ in the dynamics weight w_d computed once per transfer set by `dynamics_weights`:
 - `dr`:   w_d = p_ψ^j(s'|s,a) / p_ψ^i(s'|s,a), unclipped (a finite guard `max_log_w_d` only).
 - `drae`: w_d = clip(p_ψ^j(s'|s,a) / N(s'; s', σ), ρ_l, ρ_max), ρ_l from Eq. 10 (below).
 
-ρ_l starts at 0; each `targets` call accumulates ρ_var (Eq. 10 with the critic standing in
-for V_j, and the window's own V_DR(s_{t+1})) over its valid transitions, and
-`end_iteration` sets ρ_l to the mean of clip(ρ_var, 0, 1) over them (denominators below
-1e-8 in magnitude left out; ρ_l unchanged when no transition was kept). Weights of a
-transfer set built after `end_iteration` use the new ρ_l, as in Alg. 1 (line 10 uses the
-ρ_l that line 13 set in the previous iteration).
+Targets hold no state: ρ_l is the transfer component's (transfer/component.py). Each
+`targets` call returns ρ_var (Eq. 10 with the critic standing in for V_j, and the window's
+own V_DR(s_{t+1})) on its valid transitions; at the end of an iteration the transfer
+component sets ρ_l to the mean of clip(ρ_var, 0, 1) over them (`rho_l_update`;
+denominators below 1e-8 in magnitude left out; ρ_l unchanged when no transition was kept)
+when `updates_rho_l`. Weights of a transfer set built after that use the new ρ_l, as in
+Alg. 1 (line 10 uses the ρ_l that line 13 set in the previous iteration).
 """
 
 from __future__ import annotations
@@ -26,18 +27,41 @@ from typing import Any, ClassVar
 
 import torch
 
+from drat_cli.api import DynamicsModel, TargetOutput, TransferWindows
 from drat_cli.targets.estimators import (
     LOG_RATIO_MODES,
     RHO_VAR_EPS,
     PreparedWindows,
     dr_values,
     drae_log_ratio,
-    log_ratio_to_weight,
+    drae_weights,
     next_values,
+    rho_l_update,
     rho_var,
 )
 
 WEIGHT_KINDS = ("drae", "direct", "none")
+
+# what `targets` reports for every batch of windows (the transfer component averages them
+# over an iteration and adds the weights' diagnostics; logged under `target/`)
+DIAGNOSTICS = (
+    "rho_pi_mean",
+    "rho_pi_std",
+    "rho_pi_frac_clipped",
+    "w_d_mean",
+    "w_d_std",
+    "w_d_frac_at_rho_l",
+    "rho_l",
+    "rho_var_mean",
+    "rho_var_frac_kept",
+    "v_est_mean",
+    "v_est_std",
+    "v_mean",
+    "target_mean",
+    "target_std",
+    "target_frac_at_bound",
+    "rho_var_count",
+)
 
 
 @dataclass
@@ -66,48 +90,50 @@ class DRAEConfig:
 
 
 class RecursiveTarget:
-    """Shared machinery of `is`, `dr` and `drae`: weights, windows, ρ_l bookkeeping.
+    """Shared machinery of `is`, `dr` and `drae`: weights and the recursion's targets.
 
     Subclasses set `Config`, `weight_kind` (drae | direct | none) and `_estimate`.
     """
 
     Config: ClassVar[type]
     weight_kind: str = "drae"
-    needs_dynamics: bool = True  # instance value follows weight_kind
+    needs_critic: bool = True
+    metrics: tuple[str, ...] = DIAGNOSTICS
 
     def __init__(self, cfg: Any = None) -> None:
         self.cfg = cfg if cfg is not None else self.Config()
         self.name: str = str(self.cfg.name)
-        mode = str(getattr(self.cfg, "log_ratio", "joint"))
+        mode = str(self.cfg.log_ratio)
         if mode not in LOG_RATIO_MODES:
             raise ValueError(f"target {self.name}: log_ratio must be one of {LOG_RATIO_MODES}")
         if self.weight_kind not in WEIGHT_KINDS:
             raise ValueError(f"target {self.name}: dynamics weight must be one of {WEIGHT_KINDS}")
+        self.horizon: int = int(self.cfg.horizon)
         self.needs_dynamics: bool = self.weight_kind != "none"
-        self.rho_l = 0.0
-        self._acc_sum = 0.0
-        self._acc_count = 0
-        self._weight_diag: dict[str, float] = {}
+        self.updates_rho_l: bool = self.weight_kind == "drae"
 
     # ------------------------------------------------------------ weights
     @torch.no_grad()
     def dynamics_weights(
         self,
-        source_task: Any,
-        target_task: Any,
-        obs: Any,
-        act: Any,
-        next_obs: Any,
-        dynamics: Any = None,
-    ) -> torch.Tensor:
-        """w_d `[M, T]` of transitions `obs/act/next_obs[M, T, ·]` moved from source to target.
+        source_task: torch.Tensor,
+        target_task: torch.Tensor,
+        obs: torch.Tensor,
+        act: torch.Tensor,
+        next_obs: torch.Tensor,
+        dynamics: DynamicsModel | None = None,
+        rho_l: float = 0.0,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """w_d `[M, T]` of transitions `obs/act/next_obs[M, T, ·]` moved from source to target,
+        and diagnostics of the weights.
 
-        Called once per iteration when the transfer set is built; the base stores the
-        result in `TransferWindows.w_d`. Padded steps get finite (ignored) weights.
+        Called once per iteration when the transfer set is built; the transfer component
+        stores the result in `TransferWindows.w_d`. Padded steps get finite (ignored)
+        weights. `rho_l` is DRaE's lower clip (Alg. 1 line 10).
         """
         shape = tuple(torch.as_tensor(obs).shape[:2])
         if self.weight_kind == "none":
-            return torch.ones(shape, dtype=torch.float32)
+            return torch.ones(shape, dtype=torch.float32), {}
         if dynamics is None:
             raise ValueError(f"target {self.name} needs a dynamics model for its weights")
         mode = str(self.cfg.log_ratio)
@@ -119,22 +145,20 @@ class RecursiveTarget:
             log_w = log_w / d if mode == "per_dim" else log_w
             bound = float(self.cfg.max_log_w_d)
             w = torch.exp(torch.nan_to_num(log_w, nan=-math.inf).clamp(-bound, bound))
-            self._weight_diag = {"w_d_frac_guarded": float((log_w.abs() > bound).float().mean())}
-            return w
+            return w, {"w_d_frac_guarded": float((log_w.abs() > bound).float().mean())}
         sigma = self.cfg.sigma
         if sigma is None:
             sigma = dynamics.min_std(target_task, obs, act)
-        log_w = drae_log_ratio(lp_j, float(sigma), d, mode)
         rho_max = float(self.cfg.rho_max)
-        w = log_ratio_to_weight(log_w, self.rho_l, rho_max)
-        log_lo = math.log(self.rho_l) if self.rho_l > 0 else -math.inf
-        self._weight_diag = {
+        w = drae_weights(lp_j, float(sigma), d, rho_l, rho_max, mode)
+        log_w = drae_log_ratio(lp_j, float(sigma), d, mode)
+        log_lo = math.log(rho_l) if rho_l > 0 else -math.inf
+        return w, {
             "sigma": float(sigma),
             "w_d_frac_clipped_low": float((~(log_w > log_lo)).float().mean()),
             "w_d_frac_clipped_high": float((log_w > math.log(rho_max)).float().mean()),
             "log_ratio_mean": float(torch.nan_to_num(log_w).clamp(-1e6, 1e6).mean()),
         }
-        return w
 
     # ------------------------------------------------------------ targets
     def _estimate(self, p: PreparedWindows, gamma: float) -> torch.Tensor:
@@ -142,17 +166,18 @@ class RecursiveTarget:
         return dr_values(p.reward, p.v, p.q, p.rho_pi, p.w_d, p.bootstrap, gamma, p.done, clip=clip)
 
     @torch.no_grad()
-    def values(self, windows: Any, gamma: float) -> torch.Tensor:
+    def values(self, windows: TransferWindows, gamma: float) -> torch.Tensor:
         """The estimates V̂(s_t) themselves (V_DR, or V_IS for `is`) `[B, H]`, 0 where padded.
 
-        Pure: no ρ_var is accumulated (for diagnostics such as the value error vs returns).
+        For diagnostics such as the value error against Monte-Carlo returns.
         """
         p = PreparedWindows(windows, float(self.cfg.max_log_rho_pi))
         return torch.where(p.valid, self._estimate(p, gamma), 0.0)
 
     @torch.no_grad()
-    def targets(self, windows: Any, gamma: float) -> tuple[torch.Tensor, dict[str, float]]:
-        """Critic targets `r(t) + γ w_d(t) V̂(s_{t+1})` `[B, H]` (0 where padded), diagnostics."""
+    def targets(self, windows: TransferWindows, gamma: float, rho_l: float = 0.0) -> TargetOutput:
+        """Critic targets `r(t) + γ w_d(t) V̂(s_{t+1})` `[B, H]` (0 where padded), diagnostics,
+        and ρ_var with the mask of the transitions that count towards ρ_l."""
         p = PreparedWindows(windows, float(self.cfg.max_log_rho_pi))
         est = self._estimate(p, gamma)
         nxt = next_values(est, p.bootstrap, p.done)
@@ -160,16 +185,13 @@ class RecursiveTarget:
         y = torch.where(p.valid, (p.reward + gamma * p.w_d * nxt).clamp(-bound, bound), 0.0)
         rv, keep = rho_var(p.rho_pi, p.v, p.v_next, nxt, gamma, RHO_VAR_EPS)
         keep = keep & p.valid
-        n_keep = int(keep.sum())
-        rv_sum = float(rv.clamp(0.0, 1.0)[keep].sum())
-        self._acc_sum += rv_sum
-        self._acc_count += n_keep
+        rv_mean = rho_l_update([rv], [keep])
         rho_mean, rho_std = p.masked_stats(p.rho_pi)
         w_mean, w_std = p.masked_stats(p.w_d)
         est_mean, est_std = p.masked_stats(est)
         y_mean, y_std = p.masked_stats(y)
         if self.weight_kind == "drae":
-            at_low = p.w_d <= self.rho_l * (1.0 + 1e-6)
+            at_low = p.w_d <= rho_l * (1.0 + 1e-6)
         else:
             at_low = torch.zeros_like(p.valid)
         diag = {
@@ -179,8 +201,8 @@ class RecursiveTarget:
             "w_d_mean": w_mean,
             "w_d_std": w_std,
             "w_d_frac_at_rho_l": p.frac(at_low),
-            "rho_l": self.rho_l,
-            "rho_var_mean": rv_sum / n_keep if n_keep else 0.0,
+            "rho_l": rho_l,
+            "rho_var_mean": rv_mean if rv_mean is not None else 0.0,
             "rho_var_frac_kept": p.frac(keep),
             "v_est_mean": est_mean,
             "v_est_std": est_std,
@@ -188,28 +210,14 @@ class RecursiveTarget:
             "target_mean": y_mean,
             "target_std": y_std,
             "target_frac_at_bound": p.frac((y.abs() >= bound) | (est.abs() >= bound)),
-            **self._weight_diag,
         }
-        return y, diag
-
-    def end_iteration(self) -> dict[str, float]:
-        """Close the iteration: `drae` sets ρ_l = mean clip(ρ_var, 0, 1); all report it."""
-        out = {"rho_var_count": float(self._acc_count), "rho_l": self.rho_l}
-        if self._acc_count:  # no transferred transition this iteration: nothing to report
-            mean = self._acc_sum / self._acc_count
-            out["rho_var_mean"] = mean
-            if self.weight_kind == "drae":
-                self.rho_l = out["rho_l"] = mean
-        self._acc_sum, self._acc_count = 0.0, 0
-        return out
+        return TargetOutput(y, diag, rv, keep)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"rho_l": self.rho_l, "acc_sum": self._acc_sum, "acc_count": self._acc_count}
+        return {}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.rho_l = float(state["rho_l"])
-        self._acc_sum = float(state.get("acc_sum", 0.0))
-        self._acc_count = int(state.get("acc_count", 0))
+        del state
 
 
 class DRTarget(RecursiveTarget):

@@ -4,14 +4,15 @@ Everything here is batched over a leading dimension B, works in float32 and floa
 uses no autograd state (callers run it under `torch.no_grad()`). Ratios are formed in log
 space and clamped before `exp`, so extreme log-densities give finite weights.
 
-Conventions (SPEC §5): `rho_pi[b, t] = π(a_t|s_t, z_j) / μ(a_t|s_t)`, `w_d[b, t]` the
-dynamics weight of (s_t, a_t, s_{t+1}), `bootstrap[b] = V̄(s_{t+H})`, `dones[b, t]` True when
-s_{t+1} is terminal (its value is then 0).
+Conventions (docs/design.md, "Notation"): `rho_pi[b, t] = π(a_t|s_t, z_j) / μ(a_t|s_t)`,
+`w_d[b, t]` the dynamics weight of (s_t, a_t, s_{t+1}), `bootstrap[b] = V̄(s_{t+H})`,
+`dones[b, t]` True when s_{t+1} is terminal (its value is then 0).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -26,6 +27,46 @@ def _next_value(nxt: torch.Tensor, dones: torch.Tensor | None, t: int) -> torch.
     return torch.where(dones[:, t], torch.zeros_like(nxt), nxt)
 
 
+def off_policy_values(
+    rewards: torch.Tensor,
+    rho_pi: torch.Tensor,
+    w_d: torch.Tensor,
+    bootstrap: torch.Tensor,
+    gamma: float,
+    dones: torch.Tensor | None = None,
+    values: torch.Tensor | None = None,
+    q_values: torch.Tensor | None = None,
+    *,
+    clip: float | None = None,
+) -> torch.Tensor:
+    """The one per-decision off-policy recursion behind DR and IS (paper Eq. 5), `[B, H]`.
+
+    `out[:, t] = V(s_t) + ρπ(t) (r(t) + γ w_d(t) out[:, t+1] − Q(s_t, a_t))`, recursing
+    backwards from `bootstrap` (the value of s_{t+H}) and cutting at terminal steps. Without
+    `values` and `q_values` the control variate is V = Q = 0, which is per-decision
+    importance sampling; the terms are then skipped rather than added as zeros. A loop over
+    H, batched over B. `clip` (optional) clamps every step's estimate to [−clip, clip]
+    before it feeds the previous step: products of large weights over long windows overflow
+    float32 otherwise.
+    """
+    if (values is None) != (q_values is None):
+        raise ValueError("give both values and q_values (DR) or neither (IS)")
+    horizon = rewards.shape[1]
+    out = torch.empty_like(rewards)
+    nxt = bootstrap
+    for t in range(horizon - 1, -1, -1):
+        nxt_t = _next_value(nxt, dones, t)
+        if values is None or q_values is None:
+            step = rho_pi[:, t] * (rewards[:, t] + gamma * w_d[:, t] * nxt_t)
+        else:
+            step = values[:, t] + rho_pi[:, t] * (
+                rewards[:, t] + gamma * w_d[:, t] * nxt_t - q_values[:, t]
+            )
+        out[:, t] = step if clip is None else step.clamp(-clip, clip)
+        nxt = out[:, t]
+    return out
+
+
 def dr_values(
     rewards: torch.Tensor,
     values: torch.Tensor,
@@ -38,24 +79,10 @@ def dr_values(
     *,
     clip: float | None = None,
 ) -> torch.Tensor:
-    """Per-decision DR estimates V_DR(s_t) for every step of `[B, H]` windows (Eq. 5).
-
-    `out[:, t] = V(s_t) + ρπ(t) (r(t) + γ w_d(t) V_DR(s_{t+1}) − Q(s_t, a_t))`, recursing
-    backwards from `bootstrap` and cutting at terminal steps. A loop over H, batched over B.
-    `clip` (optional) clamps every step's estimate to [−clip, clip] before it feeds the
-    previous step: products of large weights over long windows overflow float32 otherwise.
-    """
-    horizon = rewards.shape[1]
-    out = torch.empty_like(rewards)
-    nxt = bootstrap
-    for t in range(horizon - 1, -1, -1):
-        nxt_t = _next_value(nxt, dones, t)
-        step = values[:, t] + rho_pi[:, t] * (
-            rewards[:, t] + gamma * w_d[:, t] * nxt_t - q_values[:, t]
-        )
-        out[:, t] = step if clip is None else step.clamp(-clip, clip)
-        nxt = out[:, t]
-    return out
+    """Per-decision DR estimates V_DR(s_t) (Eq. 5): `off_policy_values` with V and Q."""
+    return off_policy_values(
+        rewards, rho_pi, w_d, bootstrap, gamma, dones, values, q_values, clip=clip
+    )
 
 
 def is_values(
@@ -68,19 +95,9 @@ def is_values(
     *,
     clip: float | None = None,
 ) -> torch.Tensor:
-    """Per-decision IS estimates `ρπ(t) (r(t) + γ w_d(t) V_IS(s_{t+1}))`: DR, no control variate.
-
-    `clip` as in `dr_values`.
-    """
-    horizon = rewards.shape[1]
-    out = torch.empty_like(rewards)
-    nxt = bootstrap
-    for t in range(horizon - 1, -1, -1):
-        nxt_t = _next_value(nxt, dones, t)
-        step = rho_pi[:, t] * (rewards[:, t] + gamma * w_d[:, t] * nxt_t)
-        out[:, t] = step if clip is None else step.clamp(-clip, clip)
-        nxt = out[:, t]
-    return out
+    """Per-decision IS estimates `ρπ(t) (r(t) + γ w_d(t) V_IS(s_{t+1}))`: `off_policy_values`
+    with V = Q = 0 (no control variate)."""
+    return off_policy_values(rewards, rho_pi, w_d, bootstrap, gamma, dones, clip=clip)
 
 
 def next_values(
@@ -138,7 +155,7 @@ def drae_log_ratio(
     """log(p^j(s'|s,a) / N(s'; s', σ)), joint or per state dimension (the joint one over d).
 
     `per_dim` is the geometric mean of the per-dimension ratios, which equals the joint
-    ratio to the power 1/d when p^j is a diagonal Gaussian (SPEC §5, our variant).
+    ratio to the power 1/d when p^j is a diagonal Gaussian (our variant, docs/design.md).
     """
     if log_ratio not in LOG_RATIO_MODES:
         raise ValueError(f"log_ratio must be one of {LOG_RATIO_MODES}, got {log_ratio!r}")
@@ -188,12 +205,20 @@ def rho_var(
     return torch.where(keep, values, torch.zeros_like(values)), keep
 
 
-def rho_l_update(rho_var_values: torch.Tensor, mask: torch.Tensor) -> float:
-    """ρ_l = mean of clip(ρ_var, 0, 1) over the kept transitions (0 when none is kept)."""
-    count = int(mask.sum())
-    if count == 0:
-        return 0.0
-    return float(rho_var_values.clamp(0.0, 1.0)[mask].sum()) / count
+def rho_l_update(
+    rho_var_values: Sequence[torch.Tensor], masks: Sequence[torch.Tensor]
+) -> float | None:
+    """ρ_l = mean of clip(ρ_var, 0, 1) over the kept transitions of all the batches given
+    (Alg. 1 line 13); None when none is kept (ρ_l then stays where it was).
+
+    Each batch's clipped sum is formed on its own and the sums are added in order, so an
+    iteration's ρ_l does not depend on how its windows were batched beyond float rounding.
+    """
+    total, count = 0.0, 0
+    for values, mask in zip(rho_var_values, masks, strict=True):
+        total += float(values.clamp(0.0, 1.0)[mask].sum())
+        count += int(mask.sum())
+    return total / count if count else None
 
 
 class PreparedWindows:

@@ -4,8 +4,8 @@ The DR recursion without its control variate (V, Q). The critic target of step t
 `r_j(t) + γ w_d(t) V_IS(s_{t+1})`, the same form as `dr` and `drae`.
 
 Which dynamics weight: the paper's IST "uses the IS estimator instead of our DRaE, while
-keeping all the other settings the same as in DRaT" (Sec. 5.2), and SPEC §5 says "the same
-weights". We therefore default to DRaT's weights (`dynamics_weight: drae`: clipped
+keeping all the other settings the same as in DRaT" (Sec. 5.2), that is the same
+weights. We therefore default to DRaT's weights (`dynamics_weight: drae`: clipped
 p^j / N(σ) with ρ_l from Eq. 10, where V_IS(s_{t+1}) stands in for Ṽ_DR(s_{t+1}) in the
 denominator); `direct` uses the unclipped ratio p^j / p^i of `dr`, `none` uses w_d = 1.
 """

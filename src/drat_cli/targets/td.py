@@ -11,6 +11,7 @@ from typing import Any, ClassVar
 
 import torch
 
+from drat_cli.api import DynamicsModel, TargetOutput, TransferWindows
 from drat_cli.targets.estimators import PreparedWindows
 
 
@@ -19,7 +20,9 @@ class TDConfig:
     """Keys under `target:` for `td`."""
 
     name: str = "td"
-    horizon: int = 20  # window length H the base samples; td reads each step on its own
+    # accepted so that configs of every target share the key; td reads each transferred step
+    # on its own, so its windows are single steps whatever this says
+    horizon: int = 20
 
 
 class TDTarget:
@@ -27,8 +30,11 @@ class TDTarget:
 
     Config: ClassVar[type] = TDConfig
     name = "td"
+    horizon = 1  # single steps: the transfer budget is `transfer_batch_size` transitions
     needs_dynamics: bool = False
     needs_critic: bool = False  # the base need not evaluate V, Q or π on transferred windows
+    updates_rho_l: bool = False
+    metrics: tuple[str, ...] = ("target_mean", "target_std")
 
     def __init__(self, cfg: Any = None) -> None:
         self.cfg = cfg if cfg is not None else self.Config()
@@ -36,27 +42,29 @@ class TDTarget:
 
     def dynamics_weights(
         self,
-        source_task: Any,
-        target_task: Any,
-        obs: Any,
-        act: Any,
-        next_obs: Any,
-        dynamics: Any = None,
-    ) -> torch.Tensor:
+        source_task: torch.Tensor,
+        target_task: torch.Tensor,
+        obs: torch.Tensor,
+        act: torch.Tensor,
+        next_obs: torch.Tensor,
+        dynamics: DynamicsModel | None = None,
+        rho_l: float = 0.0,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
         """All ones `[M, T]`: td uses no dynamics weight."""
-        return torch.ones(tuple(torch.as_tensor(obs).shape[:2]), dtype=torch.float32)
+        return torch.ones(tuple(torch.as_tensor(obs).shape[:2]), dtype=torch.float32), {}
 
     @torch.no_grad()
-    def targets(self, windows: Any, gamma: float) -> tuple[torch.Tensor, dict[str, float]]:
+    def targets(self, windows: TransferWindows, gamma: float, rho_l: float = 0.0) -> TargetOutput:
         """`r + γ (1 − done) V̄(s_{t+1})` per step `[B, H]`; padded steps get 0."""
         p = PreparedWindows(windows, max_log_rho_pi=0.0)
         not_done = (~p.done).to(p.reward.dtype)
         y = torch.where(p.valid, p.reward + gamma * not_done * p.v_target_next, 0.0)
         mean, std = p.masked_stats(y)
-        return y, {"target_mean": mean, "target_std": std}
+        return TargetOutput(y, {"target_mean": mean, "target_std": std}, None, None)
 
-    def end_iteration(self) -> dict[str, float]:
-        return {}
+    def values(self, windows: TransferWindows, gamma: float) -> None:
+        """td has no estimator of V of its own."""
+        return None
 
     def state_dict(self) -> dict[str, Any]:
         return {}

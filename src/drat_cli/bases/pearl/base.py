@@ -1,9 +1,12 @@
 """The `pearl` base: PEARL (Rakelly et al. 2019) as oyster runs it, collection batched over tasks.
 
-One iteration: sample `num_tasks_sample` train tasks, clear their encoder buffers, collect
-prior / posterior / extra-posterior data for all of them together, then take
-`num_train_steps_per_itr` gradient steps on `meta_batch` tasks. Evaluation follows oyster's
-`_do_eval` on every test task at once (SPEC §2).
+One iteration (`train_iteration`, DRaT's Algorithm 1 with PEARL as the base): sample
+`num_tasks_sample` train tasks, clear their encoder buffers, collect prior / posterior /
+extra-posterior data for all of them together; hand the iteration to the transfer
+component (transfer/), which selects and weighs D_j; take `num_train_steps_per_itr`
+gradient steps on `meta_batch` tasks, each with the transferred critic rows of its slots;
+close the iteration (ρ_l, diagnostics). Evaluation follows oyster's `_do_eval` on every
+test task at once (docs/design.md, "PEARL").
 """
 
 from __future__ import annotations
@@ -14,17 +17,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from drat_cli.api import Backend, Relabeler, TaskFamily, ValueTarget
 from drat_cli.bases.pearl.agent import PearlAgent
-from drat_cli.bases.pearl.critic_view import PearlCriticView
-from drat_cli.bases.pearl.learner import PearlLearner, TransferRows
+from drat_cli.bases.pearl.critic_view import PearlCritic
+from drat_cli.bases.pearl.learner import METRICS, PearlLearner
 from drat_cli.bases.pearl.rollout import ONLINE, POSTERIOR, PRIOR, Phase, run_phases
-from drat_cli.bases.pearl.transfer import (
-    TransferSet,
-    evaluate_windows,
-    hindsight_tensors,
-    sample_windows,
-)
 from drat_cli.buffers import TaskBuffers, transition_fields
+from drat_cli.transfer import SampleTransfer, TransferSettings
 
 
 @dataclass
@@ -63,9 +62,9 @@ class PearlConfig:
     # "family": the family's own reward (sparse in sparse families, what DRaT is about);
     # "dense": oyster's choice of training the critic on the dense reward.
     critic_reward: str = "family"
-    # transferred transitions mixed into each task's critic batch (SPEC §3)
+    # DRaT's sample transfer (transfer/): transferred transitions mixed into each task's
+    # critic batch, and the per-task dynamics ensemble p_ψ (used by the dr and drae targets)
     transfer_batch_size: int = 64
-    # per-task dynamics ensemble p_ψ (used by the dr and drae value targets)
     dynamics_hidden: list[int] = field(default_factory=lambda: [128, 128])
     dynamics_train_steps: int = 100  # Adam steps per iteration on each task's own buffer
     dynamics_batch_size: int = 128
@@ -81,7 +80,14 @@ class Pearl:
     Config = PearlConfig
     name = "pearl"
 
-    def __init__(self, cfg: Any, family: Any, backend: Any, relabeler: Any, target: Any) -> None:
+    def __init__(
+        self,
+        cfg: Any,
+        family: TaskFamily,
+        backend: Backend,
+        relabeler: Relabeler,
+        target: ValueTarget,
+    ) -> None:
         self.cfg = cfg
         c = cfg.base
         if c.critic_reward not in CRITIC_REWARDS:
@@ -91,8 +97,7 @@ class Pearl:
             )
         self.c = c
         self.family = family
-        self.relabeler = relabeler
-        self.target = target
+        self.num_evals = int(c.num_evals)
         seed = int(cfg.run.seed)
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
@@ -122,47 +127,52 @@ class Pearl:
         n_tasks = len(family.tasks)
         fields = transition_fields(family.obs_dim, family.state_dim, family.action_dim)
         self.replay = TaskBuffers(n_tasks, fields, int(c.replay_buffer_size))
-        self.encoder_buffer = TaskBuffers(n_tasks, fields, int(c.replay_buffer_size))
+        self.encoder_buffer = TaskBuffers(
+            n_tasks, fields, int(c.replay_buffer_size), index_episodes=False
+        )
         n_eval = len(family.test_ids)
         self.n_slots = max(int(c.num_tasks_sample), n_eval, 1)
         self.env = backend.make(family, self.n_slots)
         self.total_env_steps = 0
         self.critic_key = "dense_reward" if c.critic_reward == "dense" else "reward"
-        self.mode = getattr(relabeler, "mode", "none")
-        self.needs_critic = bool(getattr(target, "needs_critic", target.name != "td"))
-        horizon = int(getattr(target.cfg, "horizon", 1)) if self.needs_critic else 1
-        self.horizon = max(1, min(horizon, family.max_path_length))
-        self.dynamics = None
-        if self.mode == "transfer" and getattr(target, "needs_dynamics", False):
-            from drat_cli.dynamics import DynamicsEnsemble
-
-            self.dynamics = DynamicsEnsemble(
-                n_tasks=len(family.train_ids),
-                obs_dim=family.obs_dim,
-                action_dim=family.action_dim,
-                hidden=tuple(int(h) for h in c.dynamics_hidden),
-                shared=bool(c.dynamics_shared),
-                generator=self.gen,
-            )
-        self.transfer_set: TransferSet | None = None
-        self.hindsight: dict[str, torch.Tensor] | None = None
-        self._diag_sums: dict[str, float] = {}
-        self._diag_count = 0
+        self.critic = PearlCritic(
+            self.agent,
+            self.replay,
+            self.encoder_buffer,
+            self.rng,
+            self.gen,
+            discount=float(c.discount),
+            reward_scale=float(c.reward_scale),
+            reward_field=self.critic_key,
+            embedding_batch_size=int(c.embedding_batch_size),
+        )
+        self.transfer = SampleTransfer(
+            relabeler,
+            target,
+            family,
+            TransferSettings(
+                transfer_batch_size=int(c.transfer_batch_size),
+                dynamics_hidden=tuple(int(h) for h in c.dynamics_hidden),
+                dynamics_train_steps=int(c.dynamics_train_steps),
+                dynamics_batch_size=int(c.dynamics_batch_size),
+                dynamics_shared=bool(c.dynamics_shared),
+            ),
+            generator=self.gen,
+        )
+        self.metrics = ("collect/steps", *METRICS, *self.transfer.metrics)
 
     # -- data ---------------------------------------------------------------------------
     def collect(self, task_ids: np.ndarray, phases: list[Phase]) -> int:
         """Collect for `task_ids` (in chunks of n_slots) into the buffers; returns env steps."""
         steps = 0
 
-        def store(slot: int, path: dict[str, np.ndarray], phase: Phase, chunk: np.ndarray):
+        def store(slot: int, path: dict[str, np.ndarray], phase: Phase, chunk: np.ndarray) -> None:
             nonlocal steps
             task = int(chunk[slot])
             steps += len(path["obs"])
             self.replay.add_path(task, path)
             if phase.to_encoder:
                 self.encoder_buffer.add_path(task, path)
-            if self.mode != "none":
-                self.relabeler.observe(task, path)
 
         for start in range(0, len(task_ids), self.n_slots):
             chunk = np.asarray(task_ids[start : start + self.n_slots])
@@ -176,19 +186,9 @@ class Pearl:
                 self.family.max_path_length,
                 deterministic=False,
                 on_path=lambda s, p, ph, chunk=chunk: store(s, p, ph, chunk),
-                sample_context=self.sample_context,
+                sample_context=self.critic.context,
             )
         return steps
-
-    def sample_context(self, task_ids: np.ndarray) -> torch.Tensor:
-        """Context [k, embedding_batch_size, ctx] from the encoder buffers (family reward)."""
-        b = self.encoder_buffer.sample(
-            task_ids,
-            int(self.c.embedding_batch_size),
-            self.gen,
-            names=("obs", "action", "reward", "next_obs"),
-        )
-        return self.agent.context_rows(b["obs"], b["action"], b["reward"], b["next_obs"])
 
     def initial_collection(self) -> dict[str, float]:
         c = self.c
@@ -210,6 +210,7 @@ class Pearl:
     # -- one iteration ----------------------------------------------------------------
     def train_iteration(self, iteration: int) -> dict[str, float]:
         c = self.c
+        # Alg. 1 lines 3–6: collect on a few train tasks, their context from fresh data only
         train_ids = self.family.train_ids
         k = min(int(c.num_tasks_sample), len(train_ids))
         tasks = self.rng.choice(train_ids, size=k, replace=False)
@@ -218,213 +219,56 @@ class Pearl:
         steps = self.collect(tasks, self.collection_phases())
         self.total_env_steps += steps
         out: dict[str, float] = {"collect/steps": float(steps)}
-        out.update(self.prepare_transfer())
+        # Alg. 1 lines 7–10: sample transfer (p_ψ, D_j, w_d); nothing for plain PEARL
+        out.update(self.transfer.prepare(self.replay, self.critic, self.rng, self.gen))
+        # Alg. 1 lines 11–12: gradient steps
         sums: dict[str, torch.Tensor] = {}
         n_steps = int(c.num_train_steps_per_itr)
         for _ in range(n_steps):
-            metrics = self.gradient_step()
-            for key, value in metrics.items():
+            for key, value in self.gradient_step().items():
                 sums[key] = sums.get(key, 0.0) + value
         out.update({key: float(v) / max(n_steps, 1) for key, v in sums.items()})
-        if self._diag_count:
-            out.update({k: v / self._diag_count for k, v in self._diag_sums.items()})
-        self._diag_sums, self._diag_count = {}, 0
-        if self.transfer_set is not None:
-            out.update(self.value_error_diagnostics())
-        out.update({f"target/{k}": float(v) for k, v in self.target.end_iteration().items()})
+        # Alg. 1 line 13: ρ_l, and the transfer's diagnostics
+        out.update(self.transfer.end_iteration(self.critic, self.rng))
         return out
 
-    # -- sample transfer --------------------------------------------------------------
-    def prepare_transfer(self) -> dict[str, float]:
-        """Algorithm 1 lines 7–8 and the dynamics model: D_j for every train task, once."""
-        self.transfer_set = None
-        self.hindsight = None
-        if self.mode == "none":
-            return {}
-        out: dict[str, float] = {}
-        if self.dynamics is not None:
-            out.update(self.fit_dynamics())
-        critic = PearlCriticView(self)
-        batch = self.relabeler.select(self.family, self.family.train_ids, self.rng, critic)
-        if batch is None or len(batch) == 0:
-            out["transfer/trajectories"] = 0.0
-            return out
-        out["transfer/trajectories"] = float(len(batch))
-        if self.mode == "hindsight":
-            self.hindsight = hindsight_tensors(batch)
-            return out
-        w_d = self.target.dynamics_weights(
-            torch.as_tensor(batch.source_task),
-            torch.as_tensor(batch.target_task),
-            torch.as_tensor(batch.obs, dtype=torch.float32),
-            torch.as_tensor(batch.action, dtype=torch.float32),
-            torch.as_tensor(batch.next_obs, dtype=torch.float32),
-            self.dynamics,
-        )
-        self.transfer_set = TransferSet.from_batch(batch, len(self.family.tasks), w_d)
-        return out
-
-    def fit_dynamics(self) -> dict[str, float]:
-        """Train p_ψ^k on task k's own replay data for every train task (one batched model).
-
-        The newest 10 % of each task's data is held out, and the held-out NLL per task
-        (normalised space, nats per transition) is reported as its mean and worst task.
-        """
+    def draw_batch(self, indices: np.ndarray) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Context `[S, L, ctx]` and the RL batch of the slots' tasks, as the relabeler's batch
+        transform leaves them (HTR's hindsight slots; unchanged otherwise)."""
         c = self.c
-        views = [self.replay.task_view(int(k)) for k in self.family.train_ids]
-        cut = [len(v["obs"]) - max(1, len(v["obs"]) // 10) for v in views]
-        part = {
-            split: {
-                key: [
-                    v[key][:n] if split == "fit" else v[key][n:]
-                    for v, n in zip(views, cut, strict=True)
-                ]
-                for key in ("obs", "action", "next_obs")
-            }
-            for split in ("fit", "heldout")
-        }
-        fit, held = part["fit"], part["heldout"]
-        out = self.dynamics.fit(
-            fit["obs"],
-            fit["action"],
-            fit["next_obs"],
-            steps=int(c.dynamics_train_steps),
-            batch_size=int(c.dynamics_batch_size),
-            generator=self.gen,
-        )
-        with torch.no_grad():
-            nll = self.dynamics.heldout_nll(held["obs"], held["action"], held["next_obs"])
-        nll = nll[torch.isfinite(nll)]
-        if nll.numel():
-            out["dynamics/heldout_nll_mean"] = float(nll.mean())
-            out["dynamics/heldout_nll_worst"] = float(nll.max())
-        return out
-
-    def transfer_rows(self, indices: np.ndarray):
-        """A callback for the learner: transferred critic rows for the meta-batch slots."""
-        ts = self.transfer_set
-        if ts is None or len(ts) == 0:
-            return None
-        per_slot = max(1, int(self.c.transfer_batch_size) // self.horizon)
-        win, slots, rows = sample_windows(ts, indices, per_slot, self.horizon, self.rng)
-        if len(slots) == 0:
-            return None
-        key = self.critic_key
-
-        def rows_for(z: torch.Tensor) -> TransferRows:
-            w = evaluate_windows(
-                self.agent,
-                win,
-                z[slots],
-                key,
-                float(self.c.reward_scale),
-                self.needs_critic,
-                ts.source_task[rows],
-                ts.target_task[rows],
-            )
-            target, diag = self.target.targets(w, float(self.c.discount))
-            for k, v in diag.items():
-                self._diag_sums[f"target/{k}"] = self._diag_sums.get(f"target/{k}", 0.0) + v
-            self._diag_count += 1
-            valid = w.valid
-            n_rows = valid.shape
-            return TransferRows(
-                obs=win["obs"][valid],
-                action=win["action"][valid],
-                slot=slots[:, None].expand(n_rows)[valid],
-                target=target[valid],
-            )
-
-        return rows_for
-
-    def value_error_diagnostics(self, n: int = 64) -> dict[str, float]:
-        """|mean V̂ − mean Monte-Carlo return| at trajectory starts of transferred data.
-
-        The paper's Figs. 4–5: for V_DR (the target's recursion over whole trajectories)
-        and for the plain critic V, both under the target task's latent and reward.
-        """
-        ts = self.transfer_set
-        m = min(n, len(ts))
-        rows = torch.from_numpy(self.rng.choice(len(ts), size=m, replace=False))
-        T = ts.data["valid"].shape[1]
-        win = {name: t[rows] for name, t in ts.data.items()}
-        win["w_d"] = ts.w_d[rows]
-        targets = ts.target_task[rows].numpy()
-        with torch.no_grad():
-            z = self.agent.sample_z(self.sample_context(targets), None, self.gen)
-            w = evaluate_windows(
-                self.agent,
-                win,
-                z,
-                self.critic_key,
-                float(self.c.reward_scale),
-                True,
-                ts.source_task[rows],
-                ts.target_task[rows],
-            )
-        gamma = float(self.c.discount)
-        disc = gamma ** torch.arange(T, dtype=torch.float32)
-        mc = (w.reward * w.valid * disc).sum(-1)
-        out = {"diag/value_error_v": float((w.v[:, 0].mean() - mc.mean()).abs())}
-        values = getattr(self.target, "values", None)
-        if values is not None:
-            v_dr = values(w, gamma)[:, 0]
-            out["diag/value_error_dr"] = float((v_dr.mean() - mc.mean()).abs())
-        return out
-
-    def gradient_step(self) -> dict[str, torch.Tensor]:
-        c = self.c
-        indices = self.rng.choice(self.family.train_ids, size=int(c.meta_batch))
-        context = self.sample_context(indices)
+        context = self.critic.context_fields(indices, int(c.embedding_batch_size))
         batch = self.replay.sample(
             indices,
             int(c.batch_size),
             self.gen,
             names=("obs", "action", self.critic_key, "next_obs", "terminal"),
         )
-        if self.hindsight is not None:
-            self.apply_hindsight_slots(context, batch)
+        self.transfer.transform_batch(context, batch, self.rng, self.gen)
+        rows = self.agent.context_rows(
+            context["obs"], context["action"], context["reward"], context["next_obs"]
+        )
+        return rows, batch
+
+    def gradient_step(self) -> dict[str, torch.Tensor]:
+        indices = self.rng.choice(self.family.train_ids, size=int(self.c.meta_batch))
+        context, batch = self.draw_batch(indices)
+        latents = self.learner.infer_latents(context, self.gen)
+        transfer = self.transfer.critic_rows(indices, latents.z.detach(), self.critic, self.rng)
         return self.learner.update(
             batch["obs"],
             batch["action"],
             batch[self.critic_key],
             batch["next_obs"],
             batch["terminal"],
-            context,
+            latents,
             self.gen,
-            transfer=self.transfer_rows(indices),
+            transfer,
         )
 
-    def apply_hindsight_slots(self, context: torch.Tensor, batch: dict[str, torch.Tensor]):
-        """HTR: with probability relabel_prob a slot becomes one relabelled episode, used for
-        both its context and its RL batch (in place)."""
-        prob = float(self.relabeler.cfg.relabel_prob)
-        n_slots = context.shape[0]
-        chosen = np.flatnonzero(self.rng.random(n_slots) < prob)
-        if len(chosen) == 0:
-            return
-        pool = self.hindsight
-        ep = torch.from_numpy(self.rng.integers(0, pool["length"].shape[0], size=len(chosen)))
-        lengths = pool["length"][ep].to(torch.float64)
-        for size, target in ((context.shape[1], "context"), (batch["obs"].shape[1], "batch")):
-            u = torch.rand((len(chosen), size), generator=self.gen, dtype=torch.float64)
-            t = (u * lengths[:, None]).long()
-            e = ep[:, None]
-            obs, act = pool["obs"][e, t], pool["action"][e, t]
-            rew, nxt = (
-                pool[self.critic_key if target == "batch" else "reward"][e, t],
-                pool["next_obs"][e, t],
-            )
-            slots = torch.from_numpy(chosen)
-            if target == "context":
-                context[slots] = self.agent.context_rows(obs, act, rew, nxt)
-            else:
-                batch["obs"][slots], batch["action"][slots] = obs, act
-                batch[self.critic_key][slots], batch["next_obs"][slots] = rew, nxt
-                batch["terminal"][slots] = pool["terminal"][e, t]
-
     # -- evaluation -------------------------------------------------------------------
-    def evaluate(self, split: str, episodes: int | None, rng: np.random.Generator) -> dict:
+    def evaluate(
+        self, split: str, episodes: int | None, rng: np.random.Generator
+    ) -> dict[str, Any]:
         """oyster's `_do_eval` on every task of `split` ("train": as many as test tasks)."""
         c = self.c
         fam = self.family
@@ -436,7 +280,7 @@ class Pearl:
             )
         else:
             raise ValueError(f"unknown task split {split!r}; valid splits: train, test.")
-        repeats = int(c.num_evals) if episodes is None else int(episodes)
+        repeats = self.num_evals if episodes is None else int(episodes)
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
         phases = [Phase(int(c.num_steps_per_eval), ONLINE, to_encoder=False)]
         finals = np.zeros((repeats, len(task_ids)))
@@ -491,11 +335,9 @@ class Pearl:
                     "encoder_buffer": self.encoder_buffer.state_dict(),
                     "rng": self.rng.bit_generator.state,
                     "gen": self.gen.get_state(),
+                    "transfer": self.transfer.state_dict(),
                 }
             )
-            if self.dynamics is not None:
-                state["dynamics"] = self.dynamics.state_dict()
-                state["dynamics_optim"] = self.dynamics.optimizer.state_dict()
         return state
 
     def load_state_dict(self, state: dict[str, Any], weights_only: bool = False) -> None:
@@ -508,6 +350,4 @@ class Pearl:
         self.encoder_buffer.load_state_dict(state["encoder_buffer"])
         self.rng.bit_generator.state = state["rng"]
         self.gen.set_state(state["gen"])
-        if self.dynamics is not None:
-            self.dynamics.load_state_dict(state["dynamics"])
-            self.dynamics.optimizer.load_state_dict(state["dynamics_optim"])
+        self.transfer.load_state_dict(state["transfer"])

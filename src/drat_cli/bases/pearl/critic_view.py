@@ -1,51 +1,128 @@
-"""PEARL's critic as relabelers see it (the CriticView protocol of api.py): utilities of
-trajectories under tasks, start states and own-task context, all without gradient."""
+"""PEARL's critic as the transfer component and the relabelers see it (api.WindowCritic):
+values of windows under given latents, utilities of trajectories under tasks, start states
+and own-task context, all without gradient. It holds the networks, the buffers and the
+random streams it needs, never the base."""
 
 from __future__ import annotations
-
-from typing import Any
 
 import numpy as np
 import torch
 
+from drat_cli.api import WindowValues
+from drat_cli.bases.pearl.agent import PearlAgent
+from drat_cli.bases.pearl.networks import tanh_gaussian_log_prob
+from drat_cli.buffers import TaskBuffers
 
-class PearlCriticView:
-    def __init__(self, base: Any) -> None:
-        self.base = base
+CONTEXT_FIELDS = ("obs", "action", "reward", "next_obs")
+
+
+class PearlCritic:
+    def __init__(
+        self,
+        agent: PearlAgent,
+        replay: TaskBuffers,
+        encoder_buffer: TaskBuffers,
+        rng: np.random.Generator,
+        generator: torch.Generator,
+        *,
+        discount: float,
+        reward_scale: float,
+        reward_field: str,
+        embedding_batch_size: int,
+    ) -> None:
+        self.agent = agent
+        self.replay = replay
+        self.encoder_buffer = encoder_buffer
+        self.rng = rng
+        self.gen = generator
+        self.discount = float(discount)
+        self.reward_scale = float(reward_scale)
+        self.reward_field = reward_field
+        self.embedding_batch_size = int(embedding_batch_size)
+
+    # -- for the transfer component -------------------------------------------------------
+    @torch.no_grad()
+    def window_values(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        pre_tanh_action: torch.Tensor,
+        next_obs: torch.Tensor,
+        z: torch.Tensor,
+        needs_critic: bool,
+    ) -> WindowValues:
+        """V, min Q, V̄(s') and log π of `[B, H]` windows, window b under latent `z[b]`."""
+        agent = self.agent
+        B, H = obs.shape[:2]
+        zz = z[:, None, :].expand(B, H, z.shape[-1]).reshape(B * H, -1)
+        o = obs.reshape(B * H, -1)
+        nxt = next_obs.reshape(B * H, -1)
+        v_target_next = agent.target_vf(torch.cat([nxt, zz], -1)).view(B, H)
+        if needs_critic:
+            v_both = agent.vf(torch.cat([torch.cat([o, nxt]), torch.cat([zz, zz])], -1))
+            v_both = v_both.view(2, B, H)
+            q = agent.qf(torch.cat([o, action.reshape(B * H, -1), zz], -1))
+            q = q.min(0).values.view(B, H)
+            mean, log_std = agent.policy.distribution(torch.cat([o, zz], -1))
+            log_pi = tanh_gaussian_log_prob(pre_tanh_action.reshape(B * H, -1), mean, log_std)
+            log_pi = log_pi.view(B, H)
+            v, v_next = v_both[0], v_both[1]
+        else:
+            v = v_next = q = log_pi = torch.zeros(B, H)
+        return WindowValues(v=v, q=q, v_next=v_next, v_target_next=v_target_next, log_pi=log_pi)
+
+    def context_fields(self, task_ids: np.ndarray, n: int) -> dict[str, torch.Tensor]:
+        """n context transitions per task from the encoder buffers (family reward)."""
+        return self.encoder_buffer.sample(task_ids, int(n), self.gen, names=CONTEXT_FIELDS)
+
+    def context(self, task_ids: np.ndarray) -> torch.Tensor:
+        """Context [k, embedding_batch_size, ctx] from the encoder buffers."""
+        b = self.context_fields(task_ids, self.embedding_batch_size)
+        return self.agent.context_rows(b["obs"], b["action"], b["reward"], b["next_obs"])
 
     @torch.no_grad()
-    def utility(self, obs, action, reward, next_obs, mask, start_obs) -> np.ndarray:
+    def infer_z(self, task_ids: np.ndarray) -> torch.Tensor:
+        return self.agent.sample_z(self.context(task_ids), None, self.gen)
+
+    # -- for relabelers (api.CriticView) ---------------------------------------------------
+    @torch.no_grad()
+    def utility(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        next_obs: np.ndarray,
+        mask: np.ndarray,
+        start_obs: np.ndarray,
+    ) -> np.ndarray:
         """mean_s0 min(Q1, Q2)(s0, a ~ π(·|s0, z), z), z ~ q(z | context), per candidate."""
-        agent = self.base.agent
-        f = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float32)  # noqa: E731
+        agent = self.agent
+
+        def f(x: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(x), dtype=torch.float32)
+
         ctx = agent.context_rows(f(obs), f(action), f(reward), f(next_obs))
-        z = agent.sample_z(ctx, torch.as_tensor(np.asarray(mask, dtype=bool)), self.base.gen)
+        z = agent.sample_z(ctx, torch.as_tensor(np.asarray(mask, dtype=bool)), self.gen)
         s0 = f(start_obs)
         k, s = s0.shape[:2]
         zz = z[:, None, :].expand(k, s, z.shape[-1]).reshape(k * s, -1)
         s0 = s0.reshape(k * s, -1)
-        a, _, _, _, _ = agent.policy(torch.cat([s0, zz], -1), self.base.gen)
+        a, _, _, _, _ = agent.policy(torch.cat([s0, zz], -1), self.gen)
         q = agent.qf(torch.cat([s0, a, zz], -1)).min(0).values
         return q.view(k, s).mean(-1).numpy().astype(np.float64)
 
-    def start_obs(self, task_ids, n: int) -> np.ndarray:
-        """n start observations (step 0 of stored trajectories) per task, with replacement."""
-        base = self.base
-        out = np.zeros((len(task_ids), n, base.family.obs_dim), dtype=np.float32)
+    def start_obs(self, task_ids: np.ndarray, n: int) -> np.ndarray:
+        """n start observations (first steps of stored trajectories) per task, with
+        replacement; a task without a whole stored trajectory uses any of its states."""
+        out = np.zeros((len(task_ids), n, self.agent.obs_dim), dtype=np.float32)
         for i, task in enumerate(np.asarray(task_ids)):
-            view = base.replay.task_view(int(task))
-            starts = view["obs"][view["step"] == 0]
+            starts = self.replay.episode_start_obs(int(task))
             if len(starts) == 0:
-                starts = view["obs"]
-            pick = base.rng.integers(0, len(starts), size=n)
+                starts = self.replay.task_view(int(task), ("obs",))["obs"]
+            pick = self.rng.integers(0, len(starts), size=n)
             out[i] = starts[torch.from_numpy(pick)].numpy()
         return out
 
-    def own_context(self, task_ids, n: int) -> dict[str, np.ndarray]:
-        b = self.base.encoder_buffer.sample(
-            np.asarray(task_ids),
-            int(n),
-            self.base.gen,
-            names=("obs", "action", "reward", "next_obs"),
-        )
+    def own_context(self, task_ids: np.ndarray, n: int) -> dict[str, np.ndarray]:
+        b = self.context_fields(np.asarray(task_ids), int(n))
         return {k: v.numpy() for k, v in b.items()}

@@ -2,33 +2,62 @@
 
 Order and losses follow the reference: encoder + twin Q step on the Q loss plus
 kl_lambda·KL, then V towards min Q(s, ã) − log π(ã) with the *updated* Q, soft target
-update, then the policy. Transferred transitions (sample transfer) join the Q loss only,
-with critic targets a ValueTarget computed.
+update, then the policy. The step is split in two so that nothing runs inside it but the
+update itself: `infer_latents` samples the meta-batch's z from the posterior, the caller
+computes whatever needs those z (the transfer component's critic rows, under z detached),
+and `update` takes the batch, the latents and the transferred rows as tensors and returns
+tensor metrics. Transferred rows join the Q loss only, with the targets they carry.
+
+Gradient norms (`grad/*`) are measured after each backward pass, before the optimiser
+step; they read the gradients and change nothing.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch.nn import functional as F
 
+from drat_cli.api import TransferRows
 from drat_cli.bases.pearl.agent import PearlAgent
 from drat_cli.bases.pearl.networks import kl_to_standard_normal
 
+METRICS = (
+    "loss/qf",
+    "loss/vf",
+    "loss/policy",
+    "loss/kl",
+    "q/mean",
+    "z/var_mean",
+    "grad/qf_norm",
+    "grad/context_norm",
+    "grad/vf_norm",
+    "grad/policy_norm",
+)
+
 
 @dataclass
-class TransferRows:
-    """Extra critic rows: transitions of task slot `slot[k]` with fixed critic `target[k]`."""
+class TaskLatents:
+    """The meta-batch's posterior q(z | c) per slot and one sample z from it (with gradient
+    to the encoder)."""
 
-    obs: torch.Tensor  # [K, obs_dim]
-    action: torch.Tensor  # [K, action_dim]
-    slot: torch.Tensor  # [K] long, index into the meta-batch
-    target: torch.Tensor  # [K]
+    mean: torch.Tensor  # [S, latent]
+    var: torch.Tensor  # [S, latent]
+    z: torch.Tensor  # [S, latent]
 
 
-def make_adam(params, lr: float) -> torch.optim.Adam:
+def grad_norm(params: Iterable[torch.nn.Parameter]) -> torch.Tensor:
+    """The 2-norm of the parameters' gradients (0 when none has one); reads, never clips."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros(())
+    return torch.nn.utils.get_total_norm(grads).detach()
+
+
+def make_adam(params: Iterable[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
     try:
         return torch.optim.Adam(params, lr=lr, fused=True)
     except (RuntimeError, TypeError):  # fused Adam unavailable for this build / device
@@ -69,6 +98,14 @@ class PearlLearner:
         self._qf_params = list(agent.qf.parameters())
         self._vf_params = list(agent.vf.parameters())
         self._target_params = list(agent.target_vf.parameters())
+        self._encoder_params = list(agent.encoder.parameters())
+        self._policy_params = list(agent.policy.parameters())
+
+    def infer_latents(self, context: torch.Tensor, generator: torch.Generator) -> TaskLatents:
+        """z ~ q(z | context) for each slot of context `[S, L, ctx]`, with gradient."""
+        mean, var = self.agent.encoder.posterior(context)
+        z = mean + var.sqrt() * torch.randn(mean.shape, generator=generator)
+        return TaskLatents(mean, var, z)
 
     def update(
         self,
@@ -77,19 +114,17 @@ class PearlLearner:
         reward: torch.Tensor,
         next_obs: torch.Tensor,
         terminal: torch.Tensor,
-        context: torch.Tensor,
+        latents: TaskLatents,
         generator: torch.Generator,
-        transfer: Callable[[torch.Tensor], TransferRows | None] | None = None,
+        transfer: TransferRows | None = None,
     ) -> dict[str, torch.Tensor]:
-        """obs etc. `[T, b, ...]` for T tasks; context `[T, L, ctx]`. Returns loss tensors.
+        """obs etc. `[S, b, ...]` for S task slots, their `latents`; returns metric tensors.
 
-        `transfer(z)` is called with the sampled latents (detached, one per task slot) and
-        returns extra critic rows whose targets it computed under those latents.
+        `transfer` holds extra critic rows of slots `transfer.slot` with fixed targets.
         """
         agent = self.agent
+        mean, var, z = latents.mean, latents.var, latents.z
         n_tasks, b = obs.shape[:2]
-        mean, var = agent.encoder.posterior(context)
-        z = mean + var.sqrt() * torch.randn(mean.shape, generator=generator)
         task_z = z.unsqueeze(1).expand(n_tasks, b, z.shape[-1]).reshape(n_tasks * b, -1)
         task_z_d = task_z.detach()
         obs = obs.reshape(n_tasks * b, -1)
@@ -105,11 +140,10 @@ class PearlLearner:
         with torch.no_grad():
             target_v = agent.target_vf(torch.cat([next_obs, task_z_d], dim=-1)).squeeze(-1)
             q_target = self.reward_scale * reward + (1.0 - terminal) * self.discount * target_v
-        rows = transfer(z.detach()) if transfer is not None else None
-        if rows is not None and len(rows.slot):
-            z_t = z[rows.slot]
-            q_in = torch.cat([q_in, torch.cat([rows.obs, rows.action, z_t], dim=-1)])
-            q_target = torch.cat([q_target, rows.target.to(q_target.dtype)])
+        if transfer is not None and len(transfer):
+            z_t = z[transfer.slot]
+            q_in = torch.cat([q_in, torch.cat([transfer.obs, transfer.action, z_t], dim=-1)])
+            q_target = torch.cat([q_target, transfer.target.to(q_target.dtype)])
         q_pred = agent.qf(q_in)
         qf_loss = F.mse_loss(q_pred[0], q_target) + F.mse_loss(q_pred[1], q_target)
         kl = kl_to_standard_normal(mean, var)
@@ -118,6 +152,7 @@ class PearlLearner:
         opt["context"].zero_grad(set_to_none=True)
         opt["qf"].zero_grad(set_to_none=True)
         (qf_loss + self.kl_lambda * kl).backward()
+        qf_norm, context_norm = grad_norm(self._qf_params), grad_norm(self._encoder_params)
         opt["qf"].step()
         opt["context"].step()
 
@@ -133,6 +168,7 @@ class PearlLearner:
         vf_loss = F.mse_loss(v_pred, v_target)
         opt["vf"].zero_grad(set_to_none=True)
         vf_loss.backward()
+        vf_norm = grad_norm(self._vf_params)
         opt["vf"].step()
         with torch.no_grad():
             torch._foreach_lerp_(self._target_params, self._vf_params, self.tau)
@@ -142,6 +178,7 @@ class PearlLearner:
         policy_loss = policy_loss + self.std_reg * (pi_log_std**2).mean()
         opt["policy"].zero_grad(set_to_none=True)
         policy_loss.backward()
+        policy_norm = grad_norm(self._policy_params)
         opt["policy"].step()
 
         return {
@@ -151,11 +188,15 @@ class PearlLearner:
             "loss/kl": kl.detach(),
             "q/mean": q_pred.detach().mean(),
             "z/var_mean": var.detach().mean(),
+            "grad/qf_norm": qf_norm,
+            "grad/context_norm": context_norm,
+            "grad/vf_norm": vf_norm,
+            "grad/policy_norm": policy_norm,
         }
 
-    def state_dict(self) -> dict:
+    def state_dict(self) -> dict[str, Any]:
         return {name: o.state_dict() for name, o in self.optimizers.items()}
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_state_dict(self, state: dict[str, Any]) -> None:
         for name, o in self.optimizers.items():
             o.load_state_dict(state[name])

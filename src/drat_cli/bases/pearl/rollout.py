@@ -97,7 +97,6 @@ def run_phases(
         "dense_reward": np.zeros((n, horizon), np.float32),
         "terminal": np.zeros((n, horizon), bool),
         "behaviour_logp": np.zeros((n, horizon), np.float32),
-        "step": np.zeros((n, horizon), np.int32),
     }
     t = np.zeros(n, dtype=np.int64)
     returns: list[list[float]] = [[] for _ in range(n)]
@@ -120,7 +119,6 @@ def run_phases(
         buf["dense_reward"][rows, ti] = out.dense_reward
         buf["terminal"][rows, ti] = out.terminated
         buf["behaviour_logp"][rows, ti] = logp.numpy()
-        buf["step"][rows, ti] = ti
         if online_ctx is not None:
             ctx_rows = agent.context_rows(
                 obs_t,

@@ -1,8 +1,7 @@
-"""Sample transfer inside PEARL: the iteration's transfer set as tensors, window sampling,
-window evaluation under the target task's latent, and HTR's hindsight slots.
+"""The iteration's transfer set as tensors, window sampling and window evaluation.
 
 Everything here is vectorised over the meta-batch: windows for all slots are drawn by one
-index computation and evaluated by one forward pass per network.
+index computation and evaluated by one call of the base's WindowCritic.
 """
 
 from __future__ import annotations
@@ -12,9 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from drat_cli.api import TransferBatch, TransferWindows
-from drat_cli.bases.pearl.agent import PearlAgent
-from drat_cli.bases.pearl.networks import tanh_gaussian_log_prob
+from drat_cli.api import TransferBatch, TransferWindows, WindowCritic
 
 FIELDS = (
     "obs",
@@ -42,7 +39,9 @@ class TransferSet:
     count: np.ndarray  # [n_tasks] rows per target task
 
     @classmethod
-    def from_batch(cls, batch: TransferBatch, n_tasks: int, w_d: torch.Tensor | None):
+    def from_batch(
+        cls, batch: TransferBatch, n_tasks: int, w_d: torch.Tensor | None
+    ) -> TransferSet:
         order = np.argsort(batch.target_task, kind="stable")
         data = batch_tensors(batch, order)
         target = np.asarray(batch.target_task)[order]
@@ -64,6 +63,19 @@ class TransferSet:
 
     def __len__(self) -> int:
         return int(self.length.shape[0])
+
+
+def batch_tensors(batch: TransferBatch, order: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+    """The fields the transfer reads from a TransferBatch as float32 / bool tensors (rows in
+    `order`)."""
+    out = {}
+    for name in FIELDS:
+        arr = np.asarray(getattr(batch, name))
+        if order is not None:
+            arr = arr[order]
+        t = torch.from_numpy(np.ascontiguousarray(arr))
+        out[name] = t.bool() if name in ("terminal", "valid") else t.float()
+    return out
 
 
 def sample_windows(
@@ -99,61 +111,28 @@ def sample_windows(
 
 @torch.no_grad()
 def evaluate_windows(
-    agent: PearlAgent,
+    critic: WindowCritic,
     win: dict[str, torch.Tensor],
     z: torch.Tensor,
-    reward_key: str,
-    reward_scale: float,
     needs_critic: bool,
     source_task: torch.Tensor,
     target_task: torch.Tensor,
 ) -> TransferWindows:
-    """The networks' values on the windows, every one under its target task's latent z."""
-    B, H = win["valid"].shape
-    zz = z[:, None, :].expand(B, H, z.shape[-1]).reshape(B * H, -1)
-    obs = win["obs"].reshape(B * H, -1)
-    nxt = win["next_obs"].reshape(B * H, -1)
-    v_target_next = agent.target_vf(torch.cat([nxt, zz], -1)).view(B, H)
-    if needs_critic:
-        v_both = agent.vf(torch.cat([torch.cat([obs, nxt]), torch.cat([zz, zz])], -1)).view(2, B, H)
-        q = agent.qf(torch.cat([obs, win["action"].reshape(B * H, -1), zz], -1))
-        q = q.min(0).values.view(B, H)
-        mean, log_std = agent.policy.distribution(torch.cat([obs, zz], -1))
-        log_pi = tanh_gaussian_log_prob(win["pre_tanh_action"].reshape(B * H, -1), mean, log_std)
-        log_pi = log_pi.view(B, H)
-        v, v_next = v_both[0], v_both[1]
-    else:
-        v = v_next = q = log_pi = torch.zeros(B, H)
+    """The base's values on the windows, every one under its target task's latent `z[B]`."""
+    values = critic.window_values(
+        win["obs"], win["action"], win["pre_tanh_action"], win["next_obs"], z, needs_critic
+    )
     return TransferWindows(
-        reward=reward_scale * win[reward_key],
+        reward=critic.reward_scale * win[critic.reward_field],
         done=win["terminal"],
         valid=win["valid"],
-        v=v,
-        q=q,
-        v_next=v_next,
-        v_target_next=v_target_next,
-        log_pi=log_pi,
+        v=values.v,
+        q=values.q,
+        v_next=values.v_next,
+        v_target_next=values.v_target_next,
+        log_pi=values.log_pi,
         behaviour_logp=win["behaviour_logp"],
         w_d=win["w_d"],
         source_task=source_task,
         target_task=target_task,
     )
-
-
-def batch_tensors(batch: TransferBatch, order: np.ndarray | None = None) -> dict[str, torch.Tensor]:
-    """The fields a base reads from a TransferBatch as float32 / bool tensors (rows in `order`)."""
-    out = {}
-    for name in FIELDS:
-        arr = np.asarray(getattr(batch, name))
-        if order is not None:
-            arr = arr[order]
-        t = torch.from_numpy(np.ascontiguousarray(arr))
-        out[name] = t.bool() if name in ("terminal", "valid") else t.float()
-    return out
-
-
-def hindsight_tensors(batch: TransferBatch) -> dict[str, torch.Tensor]:
-    """HTR's episode pool as tensors; each episode is its own task (target_task = -1)."""
-    out = batch_tensors(batch)
-    out["length"] = out["valid"].sum(-1).clamp_min(1)
-    return out

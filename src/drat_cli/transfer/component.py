@@ -1,0 +1,289 @@
+"""DRaT's sample transfer as one component any base can use (docs/design.md, data flow).
+
+Once per iteration, after collection, `prepare` fits the dynamics ensemble p_ψ on every
+train task's own data (newest 10 % held out), asks the relabeler for D_j, has the value
+target weigh the transitions (w_d) and keeps the result as the iteration's transfer set.
+Then, for every gradient step, `critic_rows` samples windows of it for the meta-batch
+slots, evaluates them with the base's WindowCritic under each slot's latent z (the target
+task's), and returns the transferred critic rows with their targets. `end_iteration`
+averages the targets' diagnostics, measures value errors on transferred trajectories and
+moves ρ_l (Alg. 1 line 13). `transform_batch` lets a hindsight relabeler (HTR) rewrite a
+freshly drawn meta-batch.
+
+The component never sees the base: it is given the one trajectory store (the replay
+buffers), the base's WindowCritic and the base's random streams, and gives back tensors.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from drat_cli.api import (
+    Batch,
+    Relabeler,
+    TaskFamily,
+    TransferMode,
+    TransferRows,
+    ValueTarget,
+    WindowCritic,
+)
+from drat_cli.buffers import TaskBuffers
+from drat_cli.dynamics import DynamicsEnsemble
+from drat_cli.targets.estimators import rho_l_update
+from drat_cli.transfer.windows import TransferSet, evaluate_windows, sample_windows
+
+
+@dataclass(frozen=True)
+class TransferSettings:
+    """The transfer's own settings (a base's config carries them: base.transfer_batch_size…)."""
+
+    transfer_batch_size: int = 64  # transferred rows per meta-batch slot (windows count H rows)
+    dynamics_hidden: tuple[int, ...] = (128, 128)  # p_ψ's hidden layers
+    dynamics_train_steps: int = 100  # Adam steps per iteration on each task's own buffer
+    dynamics_batch_size: int = 128  # transitions per task per step
+    dynamics_shared: bool = False  # one network conditioned on the task (paper Sec. 6)
+    value_error_rows: int = 64  # transferred trajectories the value errors are measured on
+
+
+class SampleTransfer:
+    """The relabeler, the value target, p_ψ and ρ_l of one run, behind four calls."""
+
+    def __init__(
+        self,
+        relabeler: Relabeler,
+        target: ValueTarget,
+        family: TaskFamily,
+        settings: TransferSettings,
+        generator: torch.Generator,
+    ) -> None:
+        self.relabeler = relabeler
+        self.target = target
+        self.family = family
+        self.settings = settings
+        self.mode = TransferMode(relabeler.mode)
+        self.horizon = max(1, min(int(target.horizon), int(family.max_path_length)))
+        self.n_tasks = len(family.tasks)
+        self.dynamics: DynamicsEnsemble | None = None
+        if self.mode is TransferMode.TRANSFER and target.needs_dynamics:
+            self.dynamics = DynamicsEnsemble(
+                n_tasks=len(family.train_ids),
+                obs_dim=family.obs_dim,
+                action_dim=family.action_dim,
+                hidden=tuple(int(h) for h in settings.dynamics_hidden),
+                shared=bool(settings.dynamics_shared),
+                generator=generator,
+            )
+        self.rho_l = 0.0
+        self.transfer_set: TransferSet | None = None
+        self._weight_diag: dict[str, float] = {}
+        self._diag_sums: dict[str, float] = {}
+        self._diag_count = 0
+        self._rho_var: list[torch.Tensor] = []  # this iteration's ρ_var terms and masks
+        self._rho_kept: list[torch.Tensor] = []
+
+    @property
+    def metrics(self) -> tuple[str, ...]:
+        """Progress keys this component can report (the live display and plots read them)."""
+        keys = ["transfer/trajectories"]
+        if self.dynamics is not None:
+            keys += ["dynamics/heldout_nll_mean", "dynamics/nll_last"]
+        keys += [f"target/{k}" for k in self.target.metrics]
+        if self.mode is TransferMode.TRANSFER:
+            keys += ["diag/value_error_v", "diag/value_error_dr"]
+        return tuple(keys)
+
+    # -- once per iteration, after collection (Alg. 1 lines 7–10) ------------------------
+    def prepare(
+        self,
+        store: TaskBuffers,
+        critic: WindowCritic,
+        rng: np.random.Generator,
+        generator: torch.Generator,
+    ) -> dict[str, float]:
+        """Fit p_ψ, select D_j for every train task, weigh it: the iteration's transfer set."""
+        self.transfer_set = None
+        if self.mode is TransferMode.NONE:
+            return {}
+        out: dict[str, float] = {}
+        if self.dynamics is not None:
+            out.update(self.fit_dynamics(store, generator))
+        family = self.family
+        batch = self.relabeler.select(family, store, family.train_ids, rng, critic)
+        if batch is None or len(batch) == 0:
+            out["transfer/trajectories"] = 0.0
+            return out
+        out["transfer/trajectories"] = float(len(batch))
+        if self.mode is TransferMode.HINDSIGHT:
+            return out  # the relabeler keeps its pool and rewrites batches when drawn
+        w_d, self._weight_diag = self.target.dynamics_weights(
+            torch.as_tensor(batch.source_task),
+            torch.as_tensor(batch.target_task),
+            torch.as_tensor(batch.obs, dtype=torch.float32),
+            torch.as_tensor(batch.action, dtype=torch.float32),
+            torch.as_tensor(batch.next_obs, dtype=torch.float32),
+            self.dynamics,
+            self.rho_l,
+        )
+        self.transfer_set = TransferSet.from_batch(batch, self.n_tasks, w_d)
+        return out
+
+    def fit_dynamics(self, store: TaskBuffers, generator: torch.Generator) -> dict[str, float]:
+        """Train p_ψ^k on task k's own replay data for every train task (one batched model).
+
+        The newest 10 % of each task's data is held out, and the held-out NLL per task
+        (normalised space, nats per transition) is reported as its mean and worst task.
+        """
+        assert self.dynamics is not None
+        s = self.settings
+        names = ("obs", "action", "next_obs")
+        views = [store.task_view(int(k), names) for k in self.family.train_ids]
+        cut = [len(v["obs"]) - max(1, len(v["obs"]) // 10) for v in views]
+        fit = {key: [v[key][:n] for v, n in zip(views, cut, strict=True)] for key in names}
+        held = {key: [v[key][n:] for v, n in zip(views, cut, strict=True)] for key in names}
+        out = self.dynamics.fit(
+            fit["obs"],
+            fit["action"],
+            fit["next_obs"],
+            steps=int(s.dynamics_train_steps),
+            batch_size=int(s.dynamics_batch_size),
+            generator=generator,
+        )
+        with torch.no_grad():
+            nll = self.dynamics.heldout_nll(held["obs"], held["action"], held["next_obs"])
+        nll = nll[torch.isfinite(nll)]
+        if nll.numel():
+            out["dynamics/heldout_nll_mean"] = float(nll.mean())
+            out["dynamics/heldout_nll_worst"] = float(nll.max())
+        return out
+
+    # -- every gradient step -------------------------------------------------------------
+    def transform_batch(
+        self, context: Batch, batch: Batch, rng: np.random.Generator, generator: torch.Generator
+    ) -> None:
+        """Let the relabeler rewrite a freshly drawn meta-batch (HTR's hindsight slots)."""
+        if self.mode is TransferMode.HINDSIGHT:
+            self.relabeler.transform_batch(context, batch, rng, generator)
+
+    def critic_rows(
+        self,
+        slot_tasks: np.ndarray,
+        z: torch.Tensor,
+        critic: WindowCritic,
+        rng: np.random.Generator,
+    ) -> TransferRows | None:
+        """Transferred critic rows for the meta-batch slots of tasks `slot_tasks[S]`, whose
+        latents are `z[S]` (detached): windows of D_j land on the slots of task j, are
+        evaluated under that slot's z, and carry the value target's targets."""
+        ts = self.transfer_set
+        if ts is None or len(ts) == 0:
+            return None
+        per_slot = max(1, int(self.settings.transfer_batch_size) // self.horizon)
+        win, slots, rows = sample_windows(ts, slot_tasks, per_slot, self.horizon, rng)
+        if len(slots) == 0:
+            return None
+        w = evaluate_windows(
+            critic,
+            win,
+            z[slots],
+            self.target.needs_critic,
+            ts.source_task[rows],
+            ts.target_task[rows],
+        )
+        out = self.target.targets(w, float(critic.discount), self.rho_l)
+        diag = {**out.diagnostics, **self._weight_diag}
+        for k, v in diag.items():
+            self._diag_sums[f"target/{k}"] = self._diag_sums.get(f"target/{k}", 0.0) + v
+        self._diag_count += 1
+        if out.rho_var is not None and out.rho_var_kept is not None:
+            self._rho_var.append(out.rho_var)
+            self._rho_kept.append(out.rho_var_kept)
+        valid = w.valid
+        return TransferRows(
+            obs=win["obs"][valid],
+            action=win["action"][valid],
+            slot=slots[:, None].expand(valid.shape)[valid],
+            target=out.targets[valid],
+        )
+
+    # -- end of the iteration (Alg. 1 line 13) -------------------------------------------
+    def end_iteration(self, critic: WindowCritic, rng: np.random.Generator) -> dict[str, float]:
+        """The iteration's diagnostics; ρ_l = mean clip(ρ_var, 0, 1) for DRaE's weights."""
+        out: dict[str, float] = {}
+        if self._diag_count:
+            out.update({k: v / self._diag_count for k, v in self._diag_sums.items()})
+        self._diag_sums, self._diag_count = {}, 0
+        if self.transfer_set is not None:
+            out.update(self.value_errors(critic, rng))
+        if self.target.needs_critic:
+            mean = rho_l_update(self._rho_var, self._rho_kept)
+            ends = {"rho_var_count": float(sum(int(m.sum()) for m in self._rho_kept))}
+            ends["rho_l"] = self.rho_l
+            if mean is not None:  # no transferred transition this iteration: nothing to report
+                ends["rho_var_mean"] = mean
+                if self.target.updates_rho_l:
+                    self.rho_l = ends["rho_l"] = mean
+            out.update({f"target/{k}": v for k, v in ends.items()})
+        self._rho_var, self._rho_kept = [], []
+        return out
+
+    def value_errors(self, critic: WindowCritic, rng: np.random.Generator) -> dict[str, float]:
+        """|mean V̂ − mean Monte-Carlo return| at trajectory starts of transferred data.
+
+        The paper's Figs. 4–5: for V_DR (the target's recursion over whole trajectories)
+        and for the plain critic V, both under the target task's latent and reward.
+        """
+        ts = self.transfer_set
+        assert ts is not None
+        m = min(int(self.settings.value_error_rows), len(ts))
+        rows = torch.from_numpy(rng.choice(len(ts), size=m, replace=False))
+        T = ts.data["valid"].shape[1]
+        win = {name: t[rows] for name, t in ts.data.items()}
+        win["w_d"] = ts.w_d[rows]
+        targets = ts.target_task[rows].numpy()
+        with torch.no_grad():
+            z = critic.infer_z(targets)
+            w = evaluate_windows(critic, win, z, True, ts.source_task[rows], ts.target_task[rows])
+        gamma = float(critic.discount)
+        disc = gamma ** torch.arange(T, dtype=torch.float32)
+        mc = (w.reward * w.valid * disc).sum(-1)
+        out = {"diag/value_error_v": float((w.v[:, 0].mean() - mc.mean()).abs())}
+        values = self.target.values(w, gamma)
+        if values is not None:
+            v_dr = values[:, 0]
+            out["diag/value_error_dr"] = float((v_dr.mean() - mc.mean()).abs())
+        return out
+
+    # -- checkpoints ---------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """The relabeler's and the target's state, ρ_l, the iteration's ρ_var terms so far and
+        p_ψ with its optimiser."""
+        state: dict[str, Any] = {
+            "relabeler": self.relabeler.state_dict(),
+            "target": self.target.state_dict(),
+            "rho_l": self.rho_l,
+            "rho_var": list(self._rho_var),
+            "rho_var_kept": list(self._rho_kept),
+        }
+        if self.dynamics is not None:
+            state["dynamics"] = self.dynamics.state_dict()
+            state["dynamics_optim"] = self.dynamics.optimizer.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.relabeler.load_state_dict(state["relabeler"])
+        self.target.load_state_dict(state["target"])
+        self.rho_l = float(state["rho_l"])
+        self._rho_var = list(_tensors(state["rho_var"]))
+        self._rho_kept = list(_tensors(state["rho_var_kept"]))
+        if self.dynamics is not None:
+            self.dynamics.load_state_dict(state["dynamics"])
+            self.dynamics.optimizer.load_state_dict(state["dynamics_optim"])
+
+
+def _tensors(x: Sequence[torch.Tensor]) -> Sequence[torch.Tensor]:
+    return [torch.as_tensor(t) for t in x]
