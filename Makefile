@@ -32,6 +32,7 @@ test-slow: install
 lint: install
 	$(VENV)/bin/ruff check src tests bench plugins registry
 	$(VENV)/bin/ruff format --check src tests bench plugins registry
+	$(VENV)/bin/mypy
 
 bench: install
 	$(PY) bench/bench_pearl.py

@@ -95,7 +95,7 @@ def _keys_of(node: Any, prefix: str = "") -> list[str]:
     out = []
     if isinstance(node, DictConfig):
         for key in node.keys():
-            full = f"{prefix}{key}"
+            full = prefix + str(key)
             out.append(full)
             out.extend(_keys_of(node._get_node(key), f"{full}."))
     return out
@@ -103,7 +103,9 @@ def _keys_of(node: Any, prefix: str = "") -> list[str]:
 
 def _merge(cfg: DictConfig, layer: dict[str, Any] | DictConfig, where: str) -> DictConfig:
     try:
-        return OmegaConf.merge(cfg, layer)
+        merged = OmegaConf.merge(cfg, layer)
+        assert isinstance(merged, DictConfig)
+        return merged
     except ConfigKeyError as exc:
         key = exc.full_key or str(exc.key)
         close = difflib.get_close_matches(key, _keys_of(cfg), n=1, cutoff=0.4)
@@ -112,7 +114,7 @@ def _merge(cfg: DictConfig, layer: dict[str, Any] | DictConfig, where: str) -> D
     except ValidationError as exc:
         key = exc.full_key or "?"
         raise ConfigError(
-            f"bad value for config key {key!r} in {where}: {exc.msg.splitlines()[0]}"
+            f"bad value for config key {key!r} in {where}: {str(exc.msg).splitlines()[0]}"
         ) from None
     except OmegaConfBaseException as exc:
         raise ConfigError(f"cannot apply {where}: {exc}") from None

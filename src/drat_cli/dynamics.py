@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -39,6 +39,11 @@ _LOG_2PI = math.log(2.0 * math.pi)
 
 class DynamicsEnsemble(nn.Module):
     """Gaussian MLP per task predicting the normalised state change; trained by NLL."""
+
+    in_mean: torch.Tensor  # buffers: the shared normalisation statistics
+    in_std: torch.Tensor
+    out_mean: torch.Tensor
+    out_std: torch.Tensor
 
     def __init__(
         self,
@@ -161,8 +166,8 @@ class DynamicsEnsemble(nn.Module):
                         out[k, : len(x)] = self._tensor(x).reshape(len(x), dim)
                 return out
 
-            o, a = pad(obs, self.obs_dim), pad(act, self.action_dim)
-            n = pad(next_obs, self.obs_dim)
+            o, a = pad(obs, self.obs_dim), pad(cast(Sequence[Any], act), self.action_dim)
+            n = pad(cast(Sequence[Any], next_obs), self.obs_dim)
             counts = torch.tensor(counts_list, dtype=torch.long, device=o.device)
         if o.shape[0] != self.n_tasks:
             raise ValueError(f"expected data for {self.n_tasks} tasks, got {o.shape[0]}")

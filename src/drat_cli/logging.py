@@ -47,6 +47,7 @@ class ProgressCSV:
         new = self.columns is None
         if new:
             self.columns = list(row)
+        assert self.columns is not None
         extra = [k for k in row if k not in self.columns]
         if extra:  # a metric that appears later: rewrite with the wider header
             with self.path.open(newline="") as fh:

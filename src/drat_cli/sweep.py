@@ -17,7 +17,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeElapsedColumn,
+)
 
 from drat_cli.config import ConfigError
 
@@ -150,7 +157,7 @@ def run_sweep(
         overall = progress.add_task(
             "[bold]sweep", total=len(specs), completed=len(specs) - len(pending)
         )
-        running: list[tuple[RunSpec, subprocess.Popen, int]] = []
+        running: list[tuple[RunSpec, subprocess.Popen, TaskID]] = []
         queue = list(pending)
         while queue or running:
             while queue and len(running) < jobs:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -88,6 +89,8 @@ class XYGoalRewards:
     tasks' goals up; `goal_from_state` reads the goal a state achieves, so hindsight
     relabelers (HTR) can make any reached position a goal.
     """
+
+    goal_of: Callable[[np.ndarray], np.ndarray]  # the family's: task ids -> their goals
 
     def reward(
         self,

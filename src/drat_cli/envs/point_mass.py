@@ -17,7 +17,7 @@ step, as oyster's point robot does.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -74,7 +74,7 @@ def _xy_distance(goals: np.ndarray, next_state: np.ndarray) -> np.ndarray:
 class PointRobotParams(XYGoalRewards, MujocoTaskFamily):
     """Dense point mass: goals uniform in [-1, 1]^2, start near the origin, horizon 50."""
 
-    Config = PointRobotParamsConfig
+    Config: ClassVar[type] = PointRobotParamsConfig
     name = "point-robot-params"
     sparse = False
     shared_reward = False

@@ -7,6 +7,7 @@ The reward is read at the new state, as in oyster: r = -||s' - g||.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -35,7 +36,7 @@ def goal_distance(goals: np.ndarray, state: np.ndarray) -> np.ndarray:
 class PointRobot(XYGoalRewards, TaskFamilyBase):
     """Dense point robot: goals and starts uniform in [-1, 1]^2, horizon 20."""
 
-    Config = PointRobotConfig
+    Config: ClassVar[type] = PointRobotConfig
     name = "point-robot"
     backends = ("analytic",)
     sparse = False

@@ -38,7 +38,7 @@ class TDTarget:
 
     def __init__(self, cfg: Any = None) -> None:
         self.cfg = cfg if cfg is not None else self.Config()
-        self.name: str = str(self.cfg.name)
+        self.name = str(self.cfg.name)
 
     def dynamics_weights(
         self,

@@ -11,6 +11,7 @@ test task at once (docs/design.md, "PEARL").
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -185,7 +186,7 @@ class Pearl:
                 self.gen,
                 self.family.max_path_length,
                 deterministic=False,
-                on_path=lambda s, p, ph, chunk=chunk: store(s, p, ph, chunk),
+                on_path=functools.partial(store, chunk=chunk),
                 sample_context=self.critic.context,
             )
         return steps

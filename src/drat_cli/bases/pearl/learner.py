@@ -49,7 +49,7 @@ class TaskLatents:
     z: torch.Tensor  # [S, latent]
 
 
-def grad_norm(params: Iterable[torch.nn.Parameter]) -> torch.Tensor:
+def grad_norm(params: Iterable[torch.Tensor]) -> torch.Tensor:
     """The 2-norm of the parameters' gradients (0 when none has one); reads, never clips."""
     grads = [p.grad for p in params if p.grad is not None]
     if not grads:
@@ -95,9 +95,9 @@ class PearlLearner:
             "vf": make_adam(agent.vf.parameters(), vf_lr),
             "context": make_adam(agent.encoder.parameters(), context_lr),
         }
-        self._qf_params = list(agent.qf.parameters())
-        self._vf_params = list(agent.vf.parameters())
-        self._target_params = list(agent.target_vf.parameters())
+        self._qf_params: list[torch.Tensor] = list(agent.qf.parameters())
+        self._vf_params: list[torch.Tensor] = list(agent.vf.parameters())
+        self._target_params: list[torch.Tensor] = list(agent.target_vf.parameters())
         self._encoder_params = list(agent.encoder.parameters())
         self._policy_params = list(agent.policy.parameters())
 

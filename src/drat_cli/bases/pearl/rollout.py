@@ -166,10 +166,12 @@ def run_phases(
                 idx = torch.as_tensor(need_prior)
                 z[idx] = torch.randn((len(need_prior), latent), generator=generator)
             if need_post:
+                assert sample_context is not None, "POSTERIOR phases need sample_context"
                 ctx = sample_context(slot_tasks[need_post])
                 with torch.no_grad():
                     z[torch.as_tensor(need_post)] = agent.sample_z(ctx, None, generator)
             if need_online:
+                assert online_ctx is not None
                 lens = online_len[need_online]
                 width = int(lens.max())
                 ctx = online_ctx[torch.as_tensor(need_online), :width]
