@@ -240,7 +240,7 @@ def test_module_entry_point(tmp_path):
 
 @pytest.mark.parametrize("method", ["drat", "hfr", "htr"])
 def test_resume_restores_transfer_state(cli, tmp_path, method):
-    """Relabeler caches, ρ_l, the dynamics model and its optimiser survive a kill."""
+    """Relabeler state, ρ_l, the dynamics model and its optimiser survive a kill."""
     args = ("--env", "point-robot", "--method", method, "--preset", "smoke", "--quiet")
     cli("train", *args, "--run-dir", tmp_path / "straight", "run.iterations=4")
     killed = tmp_path / "killed"
