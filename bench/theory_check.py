@@ -119,7 +119,7 @@ def drae_weight(m, rho_l):
 
 
 def rho_l_fixed_point(m, q_hat, v_hat, horizon=H, estimator="dr", iters=50):
-    """ρ_l as DRaT sets it (SPEC §5 stand-ins: V̂ for V_j, the estimator's own Ṽ(s') for
+    """ρ_l as DRaT sets it (docs/design.md stand-ins: V̂ for V_j, the estimator's own Ṽ(s') for
     V_DR(s')), with Ṽ(s') replaced by its exact conditional mean m_{t+1}(s'); the mean runs
     over every window step under the behaviour occupancy. Iterated like the algorithm's
     iterations from ρ_l = 0."""

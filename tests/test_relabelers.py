@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import io
-from dataclasses import fields
+from dataclasses import MISSING, fields
 from pathlib import Path
 
 import numpy as np
@@ -541,9 +541,10 @@ def test_plugin_shape_config_and_registry_yaml(name):
     family, critic = selecting(name)
     empty = TaskBuffers(4, transition_fields(2, 2, 2), 100)
     assert rel.select(family, empty, family.train_ids, np.random.default_rng(0), critic) is None
+    # one source for defaults: the Config dataclass; the registry file repeats none of them
     data = yaml.safe_load((REGISTRY / f"{name}.yaml").read_text())
-    assert list(data) == ["relabel"]
-    assert data["relabel"] == {f.name: f.default for f in fields(cls.Config)}
+    assert data == {"relabel": {"name": name}}
+    assert all(f.default is not MISSING for f in fields(cls.Config))
 
 
 def test_none_yaml_and_protocol():

@@ -249,8 +249,8 @@ def test_configs_entry_points_and_registry_yaml():
         cfg = cls.Config()
         assert cfg.name == name and cfg.horizon == 20 and cls(cfg).name == name
         data = yaml.safe_load((REGISTRY / f"{name}.yaml").read_text())
-        assert list(data) == ["target"]
-        assert data["target"] == asdict(cfg)  # the YAML repeats the defaults, key for key
+        assert data == {"target": {"name": name}}  # defaults live in the dataclass only
+        assert asdict(cfg)["name"] == name
     found = {ep.name: ep.load() for ep in metadata.entry_points(group="drat.targets")}
     assert found["td"] is TDTarget and found["is"] is ISTarget
     assert found["dr"] is DRTarget and found["drae"] is DRAETarget

@@ -1,5 +1,5 @@
-# Approximate inverse-RL relabelling, Generalized Hindsight's percentile rule (SPEC §4).
+# Approximate inverse-RL relabelling, Generalized Hindsight's percentile rule.
+# Its defaults are written once, in the plugin's Config dataclass: src/drat_cli/relabel/air.py (AIRRelabelConfig).
+# Keys set here would refine them for every run of this plugin; none do today.
 relabel:
   name: air
-  cache_size: 500             # recent trajectories over all train tasks candidates are ranked in
-  candidates_per_task: 1      # most recent trajectories of each train task that are candidates

@@ -1,8 +1,5 @@
-# Hindsight Foresight Relabeling, hfr-q: k ~ softmax_k(U(τ, k) − log Z_k) (SPEC §4).
+# Hindsight Foresight Relabeling, hfr-q: k ~ softmax_k(U(τ, k) − log Z_k).
+# Its defaults are written once, in the plugin's Config dataclass: src/drat_cli/relabel/hfr.py (HFRRelabelConfig).
+# Keys set here would refine them for every run of this plugin; none do today.
 relabel:
   name: hfr
-  cache_size: 500             # recent trajectories whose relabelling decisions make up D_j
-  utility_batch_size: 64      # start states per utility U(τ, k) (HFR's utility_batch_size)
-  log_z_samples: 20           # contexts of task k's own data averaged in log Z_k
-  original_prob: 0.5          # chance a new trajectory stays with its own task (no transfer)
-  utility_chunk_size: 512     # most rows per critic.utility call (bounds memory, not results)

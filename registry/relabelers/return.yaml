@@ -1,5 +1,5 @@
-# Highest-return trajectories of other tasks, for families whose tasks share one reward (SPEC §4).
+# Highest-return trajectories of other tasks, for families whose tasks share one reward.
+# Its defaults are written once, in the plugin's Config dataclass: src/drat_cli/relabel/returns.py (ReturnRelabelConfig).
+# Keys set here would refine them for every run of this plugin; none do today.
 relabel:
   name: return
-  cache_size: 500             # recent trajectories over all train tasks the top-k is taken from
-  top_k: 5                    # trajectories transferred to each train task per iteration

@@ -1,4 +1,4 @@
-"""Per-task Gaussian dynamics models p_ψ^k(s'|s, a) as one batched ensemble (SPEC §5).
+"""Per-task Gaussian dynamics models p_ψ^k(s'|s, a) as one batched ensemble (docs/design.md).
 
 Each task k has its own MLP mapping the normalised (s, a) to a diagonal Gaussian over the
 normalised state change `(s' − s − out_mean) / out_std`. All members live in stacked weights

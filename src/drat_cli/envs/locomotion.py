@@ -180,7 +180,7 @@ class AntGoalParamsSparse(_GoalParams):
     """Gymnasium v5 ant reaching goals on a half circle of radius 2 (HFR's sparse ant-goal).
 
     r = [1 - d/0.8 if d <= 0.8 else 0] + 0.05 - 0.005·||a||²; dense: -||xy - g||₁ instead of
-    the sparse term. The ant never terminates (SPEC), and sees its own xy.
+    the sparse term. The ant never terminates (docs/envs.md), and sees its own xy.
     """
 
     Config = AntGoalParamsSparseConfig
@@ -235,7 +235,7 @@ class HumanoidGoalParamsSparse(_GoalParams):
     """Gymnasium v5 humanoid reaching goals on a half circle of radius 2 with its torso.
 
     r = [1 - d/0.8 if d <= 0.8 else 0] + 5·healthy(s') - 0.1·||ctrl||², d = ||torso xy - g||;
-    dense: -d instead of the sparse term (our choice: the SPEC names no dense goal term).
+    dense: -d instead of the sparse term (our choice: the paper names no dense goal term).
     Observation: torso xy, then Gymnasium v5's 348 numbers (qpos[2:], qvel, cinert[1:],
     cvel[1:], qfrc_actuator[6:], cfrc_ext[1:]), computed after `mj_forward` and
     `mj_rnePostConstraint` at the new state.

@@ -29,25 +29,27 @@ from drat_cli.transfer import SampleTransfer, TransferSettings
 
 @dataclass
 class PearlConfig:
-    """oyster's `configs/default.py` values; per-family refinements live in registry/envs/."""
+    """Keys under `base:` for `pearl`: oyster's `configs/default.py` values (44e20fd), the one
+    place these defaults are written; per-family refinements live in registry/envs/<env>.yaml
+    under `bases: pearl:`, presets in registry/presets/."""
 
     name: str = "pearl"
-    latent_dim: int = 5
-    net_size: int = 300
+    latent_dim: int = 5  # z size
+    net_size: int = 300  # width of Q1, Q2, V and the policy (net_depth layers)
     net_depth: int = 3
-    encoder_hidden: list[int] = field(default_factory=lambda: [200, 200, 200])
-    meta_batch: int = 16
-    batch_size: int = 256
-    embedding_batch_size: int = 64
-    num_initial_steps: int = 2000
-    num_tasks_sample: int = 5
-    num_steps_prior: int = 400
-    num_steps_posterior: int = 0
-    num_extra_rl_steps_posterior: int = 400
+    encoder_hidden: list[int] = field(default_factory=lambda: [200, 200, 200])  # context MLP
+    meta_batch: int = 16  # tasks per gradient step
+    batch_size: int = 256  # RL transitions per task per gradient step
+    embedding_batch_size: int = 64  # context transitions per task
+    num_initial_steps: int = 2000  # per train task, z ~ prior, before training
+    num_tasks_sample: int = 5  # train tasks collected on per iteration
+    num_steps_prior: int = 400  # z ~ prior, to both buffers
+    num_steps_posterior: int = 0  # z ~ posterior, to both buffers
+    num_extra_rl_steps_posterior: int = 400  # z ~ posterior, RL buffer only
     num_train_steps_per_itr: int = 2000
-    num_evals: int = 2
-    num_steps_per_eval: int = 600
-    num_exp_traj_eval: int = 1
+    num_evals: int = 2  # evaluation repeats per task
+    num_steps_per_eval: int = 600  # steps per evaluation rollout (whole trajectories)
+    num_exp_traj_eval: int = 1  # trajectories before the posterior is first inferred
     discount: float = 0.99
     soft_target_tau: float = 0.005
     policy_lr: float = 3e-4
@@ -59,16 +61,17 @@ class PearlConfig:
     use_next_obs_in_context: bool = False
     policy_mean_reg_weight: float = 1e-3
     policy_std_reg_weight: float = 1e-3
-    replay_buffer_size: int = 1_000_000
+    replay_buffer_size: int = 1_000_000  # per task
     # "family": the family's own reward (sparse in sparse families, what DRaT is about);
     # "dense": oyster's choice of training the critic on the dense reward.
     critic_reward: str = "family"
-    # DRaT's sample transfer (transfer/): transferred transitions mixed into each task's
-    # critic batch, and the per-task dynamics ensemble p_ψ (used by the dr and drae targets)
-    transfer_batch_size: int = 64
+    # DRaT's sample transfer (transfer/, transfer.TransferSettings): transferred transitions
+    # mixed into each task's critic batch, and the per-task dynamics ensemble p_ψ (used by
+    # the dr and drae targets)
+    transfer_batch_size: int = 64  # transferred transitions per task batch
     dynamics_hidden: list[int] = field(default_factory=lambda: [128, 128])
     dynamics_train_steps: int = 100  # Adam steps per iteration on each task's own buffer
-    dynamics_batch_size: int = 128
+    dynamics_batch_size: int = 128  # transitions per task per step
     dynamics_shared: bool = False  # one network conditioned on the task (paper Sec. 6)
 
 
