@@ -22,7 +22,7 @@ from drat_cli.targets import (
 
 
 def loop_reference(rewards, values, q, rho, w, boot, gamma, dones, control_variate=True):
-    """Element-by-element Python floats: the recursion exactly as docs/design.md writes it (Eq. 5)."""
+    """Element-by-element Python floats: the recursion as docs/design.md writes it (Eq. 5)."""
     b_n, h_n = len(rewards), len(rewards[0])
     out = [[0.0] * h_n for _ in range(b_n)]
     for b in range(b_n):
