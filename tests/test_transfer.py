@@ -14,6 +14,7 @@ from drat_cli import checkpoint
 from drat_cli.api import TaskSet, TransferBatch, TransferMode, WindowValues
 from drat_cli.buffers import TaskBuffers, transition_fields
 from drat_cli.envs.point_robot import SparsePointRobot, SparsePointRobotConfig
+from drat_cli.plots import declared_diagnostics
 from drat_cli.relabel.htr import HTRRelabel
 from drat_cli.targets.importance import ISTarget
 from drat_cli.targets.td import TDTarget
@@ -334,3 +335,9 @@ def test_checkpoint_holds_the_transfer_state_and_one_copy_of_the_trajectories(cl
     replay = payload["base"]["replay"]
     assert set(replay["data"]) == set(transition_fields(1, 1, 1))
     assert len(replay["episodes"]["seq"]) == replay["n_episodes"] > 0
+    # what the components declare for plots is what the run writes (no dead keys)
+    columns = (run / "progress.csv").read_text().splitlines()[0].split(",")
+    declared = declared_diagnostics(run)
+    assert "target/v_est_std" in declared and "diag/value_error_dr" in declared
+    assert set(declared) <= set(columns), set(declared) - set(columns)
+    assert {"grad/qf_norm", "grad/policy_norm", "loss/qf"} <= set(columns)

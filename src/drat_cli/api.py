@@ -393,6 +393,7 @@ class ValueTarget(Protocol):
     needs_dynamics: bool  # whether dynamics_weights needs a fitted p_ψ
     updates_rho_l: bool  # whether ρ_l follows the mean ρ_var (DRaE's weights, Alg. 1 l. 13)
     metrics: tuple[str, ...]  # diagnostics it reports (keys of `targets`' diagnostics)
+    plots: ClassVar[dict[str, str]]  # diagnostics worth a sweep panel: key -> title
 
     def dynamics_weights(
         self,
@@ -476,7 +477,8 @@ class Base(Protocol):
     Config: ClassVar[type]
     name: str
     num_evals: int  # evaluation repeats per task when `evaluate` is given no count
-    metrics: tuple[str, ...]  # progress keys of `train_iteration` (besides the transfer's)
+    metrics: tuple[str, ...]  # progress keys `train_iteration` reports (the transfer's too)
+    display: tuple[str, ...]  # the ones the live display shows beside returns
 
     def initial_collection(self) -> dict[str, float]: ...
 

@@ -110,19 +110,25 @@ class TensorBoardLog:
             self.writer.close()
 
 
+SHOWN = ("eval/return_test", "eval/return_train")
+
+
 class LiveDisplay:
-    """Iteration, env steps, latest returns, losses and ETA, refreshed once per iteration."""
+    """Iteration, env steps, latest returns, what the base declares and ETA, refreshed once
+    per iteration."""
 
-    SHOWN = (
-        "eval/return_test",
-        "eval/return_train",
-        "loss/qf",
-        "loss/vf",
-        "loss/policy",
-        "loss/kl",
-    )
-
-    def __init__(self, console: Console, total: int, start: int, quiet: bool, title: str) -> None:
+    def __init__(
+        self,
+        console: Console,
+        total: int,
+        start: int,
+        quiet: bool,
+        title: str,
+        shown: tuple[str, ...] | None = None,
+    ) -> None:
+        """`shown`: the keys a base declares for the display (`Base.display`), shown after
+        the returns."""
+        self.shown = (*SHOWN, *(shown or ()))
         self.console = console
         self.total = total
         self.start_iter = start
@@ -174,7 +180,7 @@ class LiveDisplay:
         bar = "█" * int(frac * bar_width) + "░" * (bar_width - int(frac * bar_width))
         table.add_row("iteration", f"{bar} {done}/{self.total}  ({self.phase})")
         table.add_row("env steps", f"{int(self.last.get('env_steps', 0)):,}")
-        for key in self.SHOWN:
+        for key in self.shown:
             value = self.last.get(key)
             if isinstance(value, float) and not math.isnan(value):
                 table.add_row(key, f"{value:.4g}")

@@ -68,14 +68,25 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     return written
 
 
-DIAGNOSTICS = (
-    ("target/rho_pi_mean", "mean ρπ of transferred transitions"),
-    ("target/w_d_mean", "mean dynamics weight w_d"),
-    ("target/rho_l", "ρ_l (DRaE's lower clip)"),
-    ("diag/value_error_dr", "|mean V_DR − MC return|"),
-    ("diag/value_error_v", "|mean V − MC return|"),
-    ("target/dr_std", "std of DR estimates"),
-)
+def declared_diagnostics(run_dir: Path) -> dict[str, str]:
+    """The diagnostics a run's components declare worth plotting (key -> title): the
+    transfer component's, then its value target's (read from the run's config.yaml; a
+    target that cannot be loaded declares nothing)."""
+    import yaml
+
+    from drat_cli import registry
+    from drat_cli.transfer.component import PLOTS
+
+    out = dict(PLOTS)
+    path = Path(run_dir) / "config.yaml"
+    try:
+        name = yaml.safe_load(path.read_text())["target"]["name"]
+        target = registry.load("targets", name)
+    except (OSError, KeyError, TypeError, yaml.YAMLError, registry.PluginError):
+        return out
+    for key, title in getattr(target, "plots", {}).items():
+        out[f"target/{key}"] = title
+    return out
 
 
 def sweep_runs(sweep_dir: Path) -> dict[str, dict[str, list[list[dict[str, float]]]]]:
@@ -226,8 +237,13 @@ def plot_sweep(sweep_dir: str | Path) -> list[Path]:
         fig.savefig(path, dpi=110)
         plt.close(fig)
         written.append(path)
+        declared: dict[str, str] = {}
+        for method in sorted(methods):
+            run_dir = next((sweep_dir / env / method).glob("seed*"), None)
+            if run_dir is not None:
+                declared.update(declared_diagnostics(run_dir))
         present = [
-            (k, t) for k, t in DIAGNOSTICS if any(k in runs[0][0] for runs in methods.values())
+            (k, t) for k, t in declared.items() if any(k in runs[0][0] for runs in methods.values())
         ]
         if present:
             fig, axes = plt.subplots(1, len(present), figsize=(3.6 * len(present), 3.2))

@@ -185,7 +185,7 @@ def train(
         f"drat train · {cfg.env.name} · {cfg.base.name} · {cfg.relabel.name} · {cfg.target.name}"
     )
     row: dict[str, Any] = {}
-    with LiveDisplay(console, total, start, quiet, title) as live:
+    with LiveDisplay(console, total, start, quiet, title, comps.base.display) as live:
         if payload is None:
             live.status("initial collection")
             comps.base.initial_collection()

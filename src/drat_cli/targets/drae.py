@@ -99,6 +99,12 @@ class RecursiveTarget:
     weight_kind: str = "drae"
     needs_critic: bool = True
     metrics: tuple[str, ...] = DIAGNOSTICS
+    plots: ClassVar[dict[str, str]] = {
+        "rho_pi_mean": "mean ρπ of transferred transitions",
+        "w_d_mean": "mean dynamics weight w_d",
+        "rho_l": "ρ_l (DRaE's lower clip)",
+        "v_est_std": "std of the estimates V̂ (Fig. 1)",
+    }
 
     def __init__(self, cfg: Any = None) -> None:
         self.cfg = cfg if cfg is not None else self.Config()

@@ -35,6 +35,7 @@ class TDTarget:
     needs_critic: bool = False  # the base need not evaluate V, Q or π on transferred windows
     updates_rho_l: bool = False
     metrics: tuple[str, ...] = ("target_mean", "target_std")
+    plots: ClassVar[dict[str, str]] = {}
 
     def __init__(self, cfg: Any = None) -> None:
         self.cfg = cfg if cfg is not None else self.Config()

@@ -50,8 +50,17 @@ class TransferSettings:
     value_error_rows: int = 64  # transferred trajectories the value errors are measured on
 
 
+# the transfer's own diagnostics worth a sweep panel (the paper's Figs. 4–5): key -> title
+PLOTS = {
+    "diag/value_error_dr": "|mean V_DR − MC return|",
+    "diag/value_error_v": "|mean V − MC return|",
+}
+
+
 class SampleTransfer:
     """The relabeler, the value target, p_ψ and ρ_l of one run, behind four calls."""
+
+    plots = PLOTS
 
     def __init__(
         self,

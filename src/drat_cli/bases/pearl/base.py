@@ -76,6 +76,7 @@ class PearlConfig:
 
 
 CRITIC_REWARDS = ("family", "dense")
+DISPLAY = ("loss/qf", "loss/vf", "loss/policy", "loss/kl")  # beside the returns, live
 
 
 class Pearl:
@@ -164,6 +165,7 @@ class Pearl:
             generator=self.gen,
         )
         self.metrics = ("collect/steps", *METRICS, *self.transfer.metrics)
+        self.display = DISPLAY
 
     # -- data ---------------------------------------------------------------------------
     def collect(self, task_ids: np.ndarray, phases: list[Phase]) -> int:
