@@ -67,6 +67,7 @@ class TaskBuffers:
             name: torch.zeros((self.n_tasks, self.capacity, *shape), dtype=dtype)
             for name, (shape, dtype) in self.fields.items()
         }
+        self._views()
         self.size = np.zeros(self.n_tasks, dtype=np.int64)
         self.ptr = np.zeros(self.n_tasks, dtype=np.int64)
         self.index_episodes = bool(index_episodes)
@@ -74,6 +75,10 @@ class TaskBuffers:
         self.written = np.zeros(self.n_tasks, dtype=np.int64)
         self.n_episodes = 0  # episodes ever added: the next episode's id
         self._ep = _EpisodeIndex()
+
+    def _views(self) -> None:
+        """Numpy views of the storage: writes of whole trajectories are plain slice copies."""
+        self._np = {name: t.numpy() for name, t in self.data.items()}
 
     def _grow(self, needed: int) -> None:
         new_cap = self.capacity
@@ -87,6 +92,7 @@ class TaskBuffers:
             new[:, : self.capacity] = old
             self.data[name] = new
         self.capacity = new_cap
+        self._views()
 
     def add_path(self, task: int, path: Mapping[str, np.ndarray | torch.Tensor]) -> int:
         """Append one trajectory (arrays `[L, ...]`) to task `task`; returns its episode id
@@ -98,13 +104,15 @@ class TaskBuffers:
             raise ValueError(f"a path of {length} steps does not fit max_size {self.max_size}")
         self._grow(int(self.ptr[task]) + length)
         start = int(self.ptr[task])
-        idx = (start + np.arange(length)) % self.capacity
-        idx_t = torch.from_numpy(idx)
-        for name, tensor in self.data.items():
+        head = min(length, self.capacity - start)  # the rest wraps to the ring's start
+        for name, array in self._np.items():
             value = path[name]
-            if not isinstance(value, torch.Tensor):
-                value = torch.from_numpy(np.asarray(value))
-            tensor[task, idx_t] = value.to(tensor.dtype).reshape(length, *tensor.shape[2:])
+            if isinstance(value, torch.Tensor):
+                value = value.detach().cpu().numpy()
+            value = np.asarray(value).reshape(length, *array.shape[2:])
+            array[task, start : start + head] = value[:head]
+            if head < length:
+                array[task, : length - head] = value[head:]
         episode = -1
         if self.index_episodes:
             episode = self.n_episodes
@@ -239,6 +247,7 @@ class TaskBuffers:
         self._grow(int(state["capacity"]))
         for name, saved in state["data"].items():
             self.data[name][:, : saved.shape[1]] = saved
+        self._views()
         self.size = state["size"].numpy().copy()
         self.ptr = state["ptr"].numpy().copy()
         self.written = state["written"].numpy().copy()
