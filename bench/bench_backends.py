@@ -16,11 +16,16 @@ mode, in rotating order so slow drifts hit every mode alike:
 - `+policy` variants: the same plus one batched forward of a PEARL-sized policy (MLP 300×3
   on obs + a 5-d latent, tanh) per step, as PEARL's collection does. The policy output is
   computed but the random actions are stepped, so every mode simulates the same physics.
+- `bare+pearl-policy`: the bare loop plus PEARL's own policy call per step, exactly as its
+  collection makes it (`PearlAgent.act`: the tanh-Gaussian policy's two heads, a sample
+  and its log-probability, and the numpy conversions of the three results).
 
 Reported: environment steps per second (slot-steps), and each mode's ratio to `bare`
 (to `bare+policy` for the policy variants), from the best (minimum) time per block over
 the rounds, which rejects interference from other processes on a shared machine; the
-median-based ratio is stored as well. Torch runs on `--torch-threads` threads (1).
+median-based ratio is stored as well. PEARL's collection is reported against both
+references (`ratio` to `bare+policy`, `ratio_same_policy` to `bare+pearl-policy`).
+Torch runs on `--torch-threads` threads (1).
 """
 
 from __future__ import annotations
@@ -73,6 +78,26 @@ def time_bare(env: Any, fam: Any, ctrl: np.ndarray, policy_args: tuple | None) -
     for t in range(ctrl.shape[0]):
         if policy_args is not None:
             policy_forward(*policy_args[:1], fixed_obs, policy_args[1])
+        row = ctrl[t]
+        for i, (m, d) in enumerate(pairs):
+            d.ctrl[:] = row[i]
+            step(m, d, nstep)
+    return time.perf_counter() - start
+
+
+def time_bare_pearl_policy(env: Any, fam: Any, ctrl: np.ndarray, base: Any) -> float:
+    """The bare loop plus PEARL's policy call as `run_phases` makes it, on fixed inputs."""
+    pairs = list(zip(env.models, env.datas, strict=True))
+    step, nstep = mujoco.mj_step, fam.frame_skip
+    obs = np.zeros((N_SLOTS, fam.obs_dim))
+    z = torch.zeros(N_SLOTS, LATENT)
+    gen = torch.Generator().manual_seed(0)
+    start = time.perf_counter()
+    for t in range(ctrl.shape[0]):
+        with torch.no_grad():
+            obs_t = torch.from_numpy(obs.astype(np.float32, copy=False))
+            action, pre_tanh, logp = base.agent.act(obs_t, z, False, gen)
+        action.numpy(), pre_tanh.numpy(), logp.numpy()
         row = ctrl[t]
         for i, (m, d) in enumerate(pairs):
             d.ctrl[:] = row[i]
@@ -134,6 +159,7 @@ def bench_family(cls: type, rounds: int) -> dict[str, Any]:
         "mujoco",
         "dm-control",
         "bare+policy",
+        "bare+pearl-policy",
         "mujoco+policy",
         "dm-control+policy",
         "pearl-collect+mujoco",
@@ -147,6 +173,13 @@ def bench_family(cls: type, rounds: int) -> dict[str, Any]:
             mode = modes[(k + r) % len(modes)]
             if mode.startswith("pearl-collect"):
                 elapsed = time_pearl_collect(collectors[mode.split("+")[1]], horizon)
+                if r > 0:
+                    times[mode].append(elapsed)
+                continue
+            if mode == "bare+pearl-policy":
+                env = envs["mujoco"]
+                env.reset(np.random.default_rng(1000 + r))
+                elapsed = time_bare_pearl_policy(env, fam, ctrl, collectors["mujoco"])
                 if r > 0:
                     times[mode].append(elapsed)
                 continue
@@ -164,7 +197,7 @@ def bench_family(cls: type, rounds: int) -> dict[str, Any]:
     median = {m: statistics.median(v) for m, v in times.items()}
     out: dict[str, Any] = {"horizon": horizon, "frame_skip": fam.frame_skip, "modes": {}}
     for mode in modes:
-        ref = "bare+policy" if mode.endswith("+policy") or mode.startswith("pearl") else "bare"
+        ref = "bare+policy" if "policy" in mode or mode.startswith("pearl") else "bare"
         out["modes"][mode] = {
             "env_steps_per_s": round(N_SLOTS * horizon / best[mode], 1),
             "us_per_batched_step": round(1e6 * best[mode] / horizon, 1),
@@ -172,6 +205,10 @@ def bench_family(cls: type, rounds: int) -> dict[str, Any]:
             "ratio_median": round(median[ref] / median[mode], 3),
             "ratio_to": ref,
         }
+        if mode.startswith("pearl"):
+            same = "bare+pearl-policy"
+            out["modes"][mode]["ratio_same_policy"] = round(best[same] / best[mode], 3)
+            out["modes"][mode]["ratio_same_policy_median"] = round(median[same] / median[mode], 3)
     out["policy_forward_us"] = round(1e6 * (best["bare+policy"] - best["bare"]) / horizon, 1)
     return out
 
@@ -208,6 +245,11 @@ def main() -> None:
             print(
                 f"{cls.name:20s} {mode:18s} {row['env_steps_per_s']:>10.0f} steps/s  "
                 f"ratio {row['ratio']:.3f} (median {row['ratio_median']:.3f}) to {row['ratio_to']}"
+                + (
+                    f"; {row['ratio_same_policy']:.3f} to bare+pearl-policy"
+                    if "ratio_same_policy" in row
+                    else ""
+                )
             )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")

@@ -134,8 +134,10 @@ class VecEnv(Protocol):
         """Reset the given slots (all by default); return `(obs[n], state[n])` for all slots."""
         ...
 
-    def step(self, actions: np.ndarray) -> StepOut:
-        """Step every slot with `actions[n, action_dim]` in [-1, 1]."""
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> StepOut:
+        """Step every slot with `actions[n, action_dim]` in [-1, 1]. With `active[n]` (bool),
+        a simulator may leave the other slots where they are (their outputs are then
+        meaningless): a caller whose slots have finished need not pay for them."""
         ...
 
 

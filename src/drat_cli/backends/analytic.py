@@ -35,7 +35,8 @@ class AnalyticVecEnv:
             self.state[slots] = self.family.initial_state(self.task_ids[slots], rng)
         return self.family.observe(self.state), self.state.copy()
 
-    def step(self, actions: np.ndarray) -> StepOut:
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> StepOut:
+        """All slots: the closed-form step is one vectorised call either way."""
         actions = np.asarray(actions, dtype=np.float64)
         next_state = self.family.analytic_step(self.task_ids, self.state, actions)
         reward = self.family.reward(self.task_ids, self.state, actions, next_state)

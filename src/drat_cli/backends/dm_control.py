@@ -61,9 +61,10 @@ class DmControlVecEnv(SlotVecEnv):
         if self.family.n_obs_extra:
             self.family.obs_extra(p.model.ptr, p.data.ptr, self.extra[slot])
 
-    def _advance(self, ctrl: np.ndarray) -> None:
+    def _advance(self, ctrl: np.ndarray, slots: np.ndarray) -> None:
         nstep = int(self.family.frame_skip)
-        for i, p in enumerate(self.physics):
+        for i in slots.tolist():
+            p = self.physics[i]
             p.set_control(ctrl[i])
             with p.suppress_physics_errors():
                 p.step(nstep)
@@ -100,9 +101,10 @@ class SuiteVecEnv(SlotVecEnv):
         self.family.read_state(p, self.state[slot])
         self.family.read_observation(self.suite_tasks[slot], p, self.extra[slot])
 
-    def _advance(self, ctrl: np.ndarray) -> None:
+    def _advance(self, ctrl: np.ndarray, slots: np.ndarray) -> None:
         nstep = int(self.family.frame_skip)
-        for i, (p, task) in enumerate(zip(self.physics, self.suite_tasks, strict=True)):
+        for i in slots.tolist():
+            p, task = self.physics[i], self.suite_tasks[i]
             task.before_step(ctrl[i], p)
             with p.suppress_physics_errors():
                 p.step(nstep)

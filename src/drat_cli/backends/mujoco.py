@@ -63,17 +63,19 @@ class MujocoVecEnv(SlotVecEnv):
         if self.family.n_obs_extra:
             self.family.obs_extra(self.models[slot], d, self.extra[slot])
 
-    def _advance(self, ctrl: np.ndarray) -> None:
+    def _advance(self, ctrl: np.ndarray, slots: np.ndarray) -> None:
         step, nstep = self._mj_step, int(self.family.frame_skip)
         nq, nqv, state = self._nq, self._nqv, self.state
-        for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
+        models, datas = self.models, self.datas
+        for i in slots.tolist():
+            m, d = models[i], datas[i]
             d.ctrl[:] = ctrl[i]
             step(m, d, nstep)
             state[i, :nq] = d.qpos
             state[i, nq:nqv] = d.qvel
         if self.family.n_obs_extra:
-            for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
-                self.family.obs_extra(m, d, self.extra[i])
+            for i in slots.tolist():
+                self.family.obs_extra(models[i], datas[i], self.extra[i])
 
 
 class MujocoBackend:

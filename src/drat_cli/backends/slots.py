@@ -60,8 +60,9 @@ class SlotVecEnv:
         """Reset the slot's simulator to (qpos, qvel); refresh `state[slot]`, `extra[slot]`."""
         raise NotImplementedError
 
-    def _advance(self, ctrl: np.ndarray) -> None:
-        """Step every slot one environment step with `ctrl[n, nu]`; refresh state and extra."""
+    def _advance(self, ctrl: np.ndarray, slots: np.ndarray) -> None:
+        """Step the `slots` one environment step with `ctrl[n, nu]`; refresh their state and
+        extra (the other slots stay as they are)."""
         raise NotImplementedError
 
     def _reset_slots(self, rng: np.random.Generator, slots: np.ndarray) -> None:
@@ -92,7 +93,7 @@ class SlotVecEnv:
             self._needs_reset[slots] = False
         return self.family.observe(self.state, self.extra), self.state.copy()
 
-    def step(self, actions: np.ndarray) -> StepOut:
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> StepOut:
         actions = np.asarray(actions, dtype=np.float64)
         if actions.shape != (self.n, self.family.action_dim):
             raise ValueError(
@@ -105,7 +106,8 @@ class SlotVecEnv:
                 "never reset); reset them before stepping."
             )
         state = self.state.copy()
-        self._advance(self.family.action_to_ctrl(actions))
+        slots = np.arange(self.n) if active is None else np.flatnonzero(active)
+        self._advance(self.family.action_to_ctrl(actions), slots)
         next_state = self.state.copy()
         family = self.family
         reward = family.reward(self.task_ids, state, actions, next_state)

@@ -98,27 +98,30 @@ def run_phases(
         "terminal": np.zeros((n, horizon), bool),
         "behaviour_logp": np.zeros((n, horizon), np.float32),
     }
+    # flat views `[n * horizon, ...]`: one 1-d index per step writes every field
+    flat = {k: v.reshape(n * horizon, *v.shape[2:]) for k, v in buf.items()}
     t = np.zeros(n, dtype=np.int64)
     returns: list[list[float]] = [[] for _ in range(n)]
     rows = np.arange(n)
+    row_start = rows * horizon
 
     while active.any():
         obs_t = torch.from_numpy(obs.astype(np.float32, copy=False))
         with torch.no_grad():
             action, pre_tanh, logp = agent.act(obs_t, z, deterministic, generator)
         action_np = action.numpy()
-        out = env.step(action_np.astype(np.float64))
-        ti = t
-        buf["obs"][rows, ti] = obs
-        buf["action"][rows, ti] = action_np
-        buf["pre_tanh_action"][rows, ti] = pre_tanh.numpy()
-        buf["next_obs"][rows, ti] = out.obs
-        buf["state"][rows, ti] = state
-        buf["next_state"][rows, ti] = out.state
-        buf["reward"][rows, ti] = out.reward
-        buf["dense_reward"][rows, ti] = out.dense_reward
-        buf["terminal"][rows, ti] = out.terminated
-        buf["behaviour_logp"][rows, ti] = logp.numpy()
+        out = env.step(action_np.astype(np.float64), active)  # finished slots are not simulated
+        at = row_start + t
+        flat["obs"][at] = obs
+        flat["action"][at] = action_np
+        flat["pre_tanh_action"][at] = pre_tanh.numpy()
+        flat["next_obs"][at] = out.obs
+        flat["state"][at] = state
+        flat["next_state"][at] = out.state
+        flat["reward"][at] = out.reward
+        flat["dense_reward"][at] = out.dense_reward
+        flat["terminal"][at] = out.terminated
+        flat["behaviour_logp"][at] = logp.numpy()
         if online_ctx is not None:
             ctx_rows = agent.context_rows(
                 obs_t,
