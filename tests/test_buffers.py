@@ -135,3 +135,24 @@ def test_episodes_overwritten_by_the_ring_leave_the_index():
     assert buf.episode_start_obs(0)[:, 0].tolist() == [20.0, 30.0]
     buf.clear(0)
     assert buf.recent_episodes(10).tolist() == []
+
+
+def test_storage_only_for_the_tasks_given_and_gentle_growth():
+    import pytest
+
+    buf = TaskBuffers(5, transition_fields(2, 2, 2), 100_000, tasks=np.array([1, 3]))
+    assert buf.data["obs"].shape[0] == 2  # rows for tasks 1 and 3 only
+    buf.add_path(3, path(1500))
+    buf.add_path(1, path(4, 7.0))
+    assert buf.capacity == 2048  # 1024 · 1.25 rounded up to whole blocks, not a doubling
+    assert buf.task_view(3)["reward"][-1].item() == 1499
+    assert buf.sample(np.array([1]), 8, torch.Generator())["reward"].min().item() >= 7.0
+    with pytest.raises(KeyError, match=r"tasks \[0\]"):
+        buf.add_path(0, path(3))
+    other = TaskBuffers(5, transition_fields(2, 2, 2), 100_000, tasks=np.array([1, 3]))
+    other.load_state_dict(buf.state_dict())
+    assert other.capacity == buf.capacity
+    for name in buf.data:
+        assert torch.equal(other.task_view(3)[name], buf.task_view(3)[name])
+    with pytest.raises(ValueError, match="other tasks"):
+        make().load_state_dict(buf.state_dict())

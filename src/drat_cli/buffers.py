@@ -22,6 +22,7 @@ import torch
 from drat_cli.api import Episodes
 
 INITIAL_CAPACITY = 1024
+GROWTH = 1.25  # capacity grows by this factor (in whole INITIAL_CAPACITY blocks), not 2
 
 FieldSpec = tuple[tuple[int, ...], torch.dtype]
 
@@ -48,8 +49,10 @@ def transition_fields(obs_dim: int, state_dim: int, action_dim: int) -> dict[str
 class TaskBuffers:
     """Replay storage for `n_tasks` tasks; `size[k]` transitions are valid for task k.
 
-    With `index_episodes` (the default) every `add_path` is one episode of the index; the
-    encoder buffers, which are cleared every iteration and never read by episode, skip it.
+    Storage rows exist only for `tasks` (default: all), the tasks that are ever written (a
+    base stores train tasks only; test tasks cost nothing). With `index_episodes` (the
+    default) every `add_path` is one episode of the index; the encoder buffers, which are
+    cleared every iteration and never read by episode, skip it.
     """
 
     def __init__(
@@ -58,13 +61,18 @@ class TaskBuffers:
         fields: Mapping[str, FieldSpec],
         max_size: int,
         index_episodes: bool = True,
+        tasks: np.ndarray | None = None,
     ) -> None:
         self.n_tasks = int(n_tasks)
         self.fields = dict(fields)
         self.max_size = int(max_size)
+        stored = np.arange(self.n_tasks) if tasks is None else np.asarray(tasks, dtype=np.int64)
+        self.row = np.full(self.n_tasks, -1, dtype=np.int64)  # task id -> storage row
+        self.row[stored] = np.arange(len(stored))
+        self.n_rows = len(stored)
         self.capacity = min(INITIAL_CAPACITY, self.max_size)
         self.data = {
-            name: torch.zeros((self.n_tasks, self.capacity, *shape), dtype=dtype)
+            name: torch.zeros((self.n_rows, self.capacity, *shape), dtype=dtype)
             for name, (shape, dtype) in self.fields.items()
         }
         self._views()
@@ -80,17 +88,27 @@ class TaskBuffers:
         """Numpy views of the storage: writes of whole trajectories are plain slice copies."""
         self._np = {name: t.numpy() for name, t in self.data.items()}
 
+    def _rows(self, task_ids: np.ndarray) -> np.ndarray:
+        rows = self.row[np.asarray(task_ids, dtype=np.int64)]
+        if np.any(rows < 0):
+            bad = sorted(set(np.asarray(task_ids)[rows < 0].tolist()))
+            raise KeyError(f"tasks {bad} have no storage in these buffers")
+        return rows
+
     def _grow(self, needed: int) -> None:
+        block = INITIAL_CAPACITY
         new_cap = self.capacity
         while new_cap < needed and new_cap < self.max_size:
-            new_cap = min(2 * new_cap, self.max_size)
+            new_cap = min(-(-int(GROWTH * new_cap) // block) * block, self.max_size)
         if new_cap == self.capacity:
             return
-        for name, old in self.data.items():
+        self._np = {}  # the views would keep every old tensor alive until the last copy
+        for name in list(self.data):  # one field at a time: old and new of one field coexist
             shape, dtype = self.fields[name]
-            new = torch.zeros((self.n_tasks, new_cap, *shape), dtype=dtype)
-            new[:, : self.capacity] = old
+            new = torch.zeros((self.n_rows, new_cap, *shape), dtype=dtype)
+            new[:, : self.capacity] = self.data[name]
             self.data[name] = new
+            del new
         self.capacity = new_cap
         self._views()
 
@@ -102,6 +120,7 @@ class TaskBuffers:
             return -1
         if length > self.max_size:
             raise ValueError(f"a path of {length} steps does not fit max_size {self.max_size}")
+        row = int(self._rows(np.array([task]))[0])
         self._grow(int(self.ptr[task]) + length)
         start = int(self.ptr[task])
         head = min(length, self.capacity - start)  # the rest wraps to the ring's start
@@ -110,9 +129,9 @@ class TaskBuffers:
             if isinstance(value, torch.Tensor):
                 value = value.detach().cpu().numpy()
             value = np.asarray(value).reshape(length, *array.shape[2:])
-            array[task, start : start + head] = value[:head]
+            array[row, start : start + head] = value[:head]
             if head < length:
-                array[task, : length - head] = value[head:]
+                array[row, : length - head] = value[head:]
         episode = -1
         if self.index_episodes:
             episode = self.n_episodes
@@ -147,7 +166,7 @@ class TaskBuffers:
             raise RuntimeError(f"cannot sample from empty buffers of tasks {empty}")
         u = torch.rand((len(task_ids), batch_size), generator=generator, dtype=torch.float64)
         idx = (u * torch.from_numpy(sizes)[:, None]).long()
-        rows = torch.from_numpy(task_ids).long()[:, None]
+        rows = torch.from_numpy(self._rows(task_ids))[:, None]
         names = names or tuple(self.data)
         return {name: self.data[name][rows, idx] for name in names}
 
@@ -155,10 +174,11 @@ class TaskBuffers:
         """The valid transitions of one task, oldest first."""
         n = int(self.size[task])
         names = names or tuple(self.data)
+        row = int(self._rows(np.array([task]))[0])
         if n < self.capacity or int(self.ptr[task]) == 0:
-            return {name: self.data[name][task, :n] for name in names}
+            return {name: self.data[name][row, :n] for name in names}
         order = torch.from_numpy((int(self.ptr[task]) + np.arange(n)) % self.capacity)
-        return {name: self.data[name][task, order] for name in names}
+        return {name: self.data[name][row, order] for name in names}
 
     # -- the episode index ----------------------------------------------------------------
     def _intact(self) -> np.ndarray:
@@ -190,7 +210,7 @@ class TaskBuffers:
         ep = self._ep
         own = np.flatnonzero((ep.task == task) & self._intact())
         pos = torch.from_numpy(ep.start[own] % self.capacity)
-        return self.data["obs"][task, pos]
+        return self.data["obs"][int(self._rows(np.array([task]))[0]), pos]
 
     def episodes(
         self, ids: np.ndarray, horizon: int, names: Sequence[str] | None = None
@@ -207,7 +227,7 @@ class TaskBuffers:
         pos = (start[:, None] + np.minimum(np.arange(horizon)[None, :], length[:, None] - 1)) % (
             self.capacity
         )
-        rows, cols = torch.from_numpy(task)[:, None], torch.from_numpy(pos)
+        rows, cols = torch.from_numpy(self._rows(task))[:, None], torch.from_numpy(pos)
         valid_t = torch.from_numpy(valid)
         data = {}
         for name in names or tuple(self.data):
@@ -229,6 +249,7 @@ class TaskBuffers:
         used = min(used, self.capacity)
         return {
             "capacity": self.capacity,
+            "row": torch.from_numpy(self.row.copy()),
             "size": torch.from_numpy(self.size.copy()),
             "ptr": torch.from_numpy(self.ptr.copy()),
             "written": torch.from_numpy(self.written.copy()),
@@ -238,13 +259,13 @@ class TaskBuffers:
         }
 
     def load_state_dict(self, state: Mapping) -> None:
-        self.capacity = INITIAL_CAPACITY
-        self.capacity = min(self.capacity, self.max_size)
+        if not np.array_equal(state["row"].numpy(), self.row):
+            raise ValueError("these buffers store other tasks than the saved ones")
+        self.capacity = int(state["capacity"])
         self.data = {
-            name: torch.zeros((self.n_tasks, self.capacity, *shape), dtype=dtype)
+            name: torch.zeros((self.n_rows, self.capacity, *shape), dtype=dtype)
             for name, (shape, dtype) in self.fields.items()
         }
-        self._grow(int(state["capacity"]))
         for name, saved in state["data"].items():
             self.data[name][:, : saved.shape[1]] = saved
         self._views()

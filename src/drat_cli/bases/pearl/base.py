@@ -131,10 +131,10 @@ class Pearl:
         )
         n_tasks = len(family.tasks)
         fields = transition_fields(family.obs_dim, family.state_dim, family.action_dim)
-        self.replay = TaskBuffers(n_tasks, fields, int(c.replay_buffer_size))
-        self.encoder_buffer = TaskBuffers(
-            n_tasks, fields, int(c.replay_buffer_size), index_episodes=False
-        )
+        # storage for train tasks only: nothing is ever collected into a test task's buffer
+        size, train = int(c.replay_buffer_size), family.train_ids
+        self.replay = TaskBuffers(n_tasks, fields, size, tasks=train)
+        self.encoder_buffer = TaskBuffers(n_tasks, fields, size, index_episodes=False, tasks=train)
         n_eval = len(family.test_ids)
         self.n_slots = max(int(c.num_tasks_sample), n_eval, 1)
         self.env = backend.make(family, self.n_slots)
