@@ -11,7 +11,8 @@ train task stores (initial collection, then Binomial(iterations, num_tasks_sampl
 collections of whole trajectories, at its 1 − 0.001 / n_train quantile, so that no task
 exceeds it with probability 0.999), the capacity the buffers grow to, the transient of the
 last growth (one field's old copy), the relabeler's transient (the window of `cache_size`
-trajectories gathered, AIR's return matrix) and the networks with their optimisers.
+trajectories gathered, AIR's return matrix), the encoder buffers' episode ids (they are
+an index into the replay buffers) and the networks with their optimisers.
 """
 
 from __future__ import annotations
@@ -81,19 +82,19 @@ def short_run(env: str) -> dict[str, Any]:
         base.train_iteration(it)
     fam = base.family
     bpt = bytes_per_transition(fam.obs_dim, fam.state_dim, fam.action_dim)
-    out = {}
-    for name, buf in (("replay", base.replay), ("encoder", base.encoder_buffer)):
-        model = buf.n_rows * buf.capacity * bpt
-        real = allocated(buf)
-        assert real == model, (env, name, real, model)
-        out[name] = {
+    buf = base.replay  # the one store: the encoder buffers are episode ids into it
+    model = buf.n_rows * buf.capacity * bpt
+    real = allocated(buf)
+    assert real == model, (env, real, model)
+    return {
+        "replay": {
             "rows": buf.n_rows,
             "capacity": buf.capacity,
             "stored_max": int(buf.size.max()),
             "allocated_bytes": real,
             "model_bytes": model,
         }
-    return out
+    }
 
 
 def paper_projection(env: str) -> dict[str, Any]:
@@ -119,9 +120,8 @@ def paper_projection(env: str) -> dict[str, Any]:
     max_size = int(c.replay_buffer_size)
     stored = min(initial + visits * per_visit, max_size)
     cap, prev = capacity_for(stored, max_size)
-    enc_cap, _ = capacity_for(max(initial, to_encoder), max_size)
     replay = n_train * cap * bpt
-    encoder = n_train * enc_cap * bpt
+    encoder = 16 * n_train * -(-max(initial, to_encoder) // T)  # episode ids and lengths
     growth = n_train * prev * largest_field(fam.obs_dim, fam.state_dim, fam.action_dim)
     # the window gathered (torch gather + numpy copy + the TransferBatch's float32 tensors)
     # and AIR's return matrix [K, N + M, T] with its masked copy

@@ -156,3 +156,38 @@ def test_storage_only_for_the_tasks_given_and_gentle_growth():
         assert torch.equal(other.task_view(3)[name], buf.task_view(3)[name])
     with pytest.raises(ValueError, match="other tasks"):
         make().load_state_dict(buf.state_dict())
+
+
+def test_an_episode_subset_samples_as_a_buffer_holding_copies_would():
+    """PEARL's encoder buffers are episode ids into the replay buffers: the same random
+    numbers give the same transitions as a separate buffer with copies of those paths."""
+    from drat_cli.buffers import EpisodeSubset
+
+    store, copies = make(), make()
+    subset = EpisodeSubset(store)
+    for i, (task, n, keep) in enumerate(
+        [(0, 7, True), (2, 5, True), (0, 3, False), (0, 6, True), (2, 4, True), (1, 2, False)]
+    ):
+        p = path(n, 100.0 * i)
+        episode = store.add_path(task, p)
+        if keep:
+            subset.add(task, episode, n)
+            copies.add_path(task, p)
+    subset.clear(2)
+    copies.clear(2)
+    subset.add(2, store.add_path(2, path(3, 900.0)), 3)
+    copies.add_path(2, path(3, 900.0))
+    assert subset.size.tolist() == copies.size.tolist() == [13, 0, 3]
+    ids = np.array([0, 2, 0, 2])
+    a = subset.sample(ids, 50, torch.Generator().manual_seed(4))
+    b = copies.sample(ids, 50, torch.Generator().manual_seed(4))
+    for name in b:
+        assert torch.equal(a[name], b[name]), name
+    restored = EpisodeSubset(store)
+    restored.load_state_dict(subset.state_dict())
+    c = restored.sample(ids, 50, torch.Generator().manual_seed(4))
+    assert torch.equal(c["obs"], b["obs"])
+    import pytest
+
+    with pytest.raises(RuntimeError, match=r"empty buffers of tasks \[1\]"):
+        subset.sample(np.array([1]), 2, torch.Generator())

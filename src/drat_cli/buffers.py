@@ -325,3 +325,84 @@ class _EpisodeIndex:
         self._cols = {c: np.zeros(size, dtype=np.int64) for c in self.COLUMNS}
         for c, v in cols.items():
             self._cols[c][: self._n] = v
+
+
+class EpisodeSubset:
+    """Some of a store's episodes per task, sampled like a TaskBuffers of their own.
+
+    PEARL's encoder buffers (the recent trajectories its context is drawn from) are this:
+    a list of episode ids per task into the replay buffers, not a copy of the data. `sample`
+    draws exactly as `TaskBuffers.sample` would from a buffer holding those episodes in the
+    order they were added (the same random numbers, the same transitions).
+    """
+
+    def __init__(self, store: TaskBuffers) -> None:
+        self.store = store
+        self.episodes: dict[int, list[int]] = {}
+        self.lengths: dict[int, list[int]] = {}
+        self.size = np.zeros(store.n_tasks, dtype=np.int64)
+
+    def add(self, task: int, episode: int, length: int) -> None:
+        if episode < 0:
+            return
+        self.episodes.setdefault(int(task), []).append(int(episode))
+        self.lengths.setdefault(int(task), []).append(int(length))
+        self.size[task] += int(length)
+        if self.size[task] > self.store.max_size:
+            raise ValueError("an episode subset cannot hold more than its store's max_size")
+
+    def clear(self, task: int) -> None:
+        self.episodes.pop(int(task), None)
+        self.lengths.pop(int(task), None)
+        self.size[task] = 0
+
+    def sample(
+        self,
+        task_ids: np.ndarray,
+        batch_size: int,
+        generator: torch.Generator,
+        names: Sequence[str] | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Uniform sample with replacement: `[len(task_ids), batch_size, ...]` per field."""
+        store = self.store
+        task_ids = np.asarray(task_ids)
+        sizes = self.size[task_ids]
+        if np.any(sizes == 0):
+            empty = sorted(set(task_ids[sizes == 0].tolist()))
+            raise RuntimeError(f"cannot sample from empty buffers of tasks {empty}")
+        u = torch.rand((len(task_ids), batch_size), generator=generator, dtype=torch.float64)
+        idx = (u * torch.from_numpy(sizes)[:, None]).long().numpy()
+        pos = np.empty_like(idx)
+        ep = store._ep
+        for task in np.unique(task_ids):
+            ids = np.asarray(self.episodes[int(task)], dtype=np.int64)
+            at = np.searchsorted(ep.seq, ids)
+            if at.max() >= len(ep.seq) or not np.array_equal(ep.seq[at], ids):
+                raise KeyError(f"episodes of task {int(task)} left the store (overwritten)")
+            starts = ep.start[at]
+            ends = np.cumsum(self.lengths[int(task)])
+            mine = task_ids == task
+            k = np.searchsorted(ends, idx[mine], side="right")  # which episode
+            offset = idx[mine] - (ends[k] - np.asarray(self.lengths[int(task)])[k])
+            pos[mine] = (starts[k] + offset) % store.capacity
+        rows = torch.from_numpy(store._rows(task_ids))[:, None]
+        cols = torch.from_numpy(pos)
+        names = names or tuple(store.data)
+        return {name: store.data[name][rows, cols] for name in names}
+
+    def state_dict(self) -> dict:
+        return {
+            "tasks": torch.tensor(sorted(self.episodes), dtype=torch.int64),
+            "episodes": [torch.tensor(self.episodes[t]) for t in sorted(self.episodes)],
+            "lengths": [torch.tensor(self.lengths[t]) for t in sorted(self.episodes)],
+        }
+
+    def load_state_dict(self, state: Mapping) -> None:
+        self.episodes, self.lengths = {}, {}
+        self.size = np.zeros(self.store.n_tasks, dtype=np.int64)
+        for task, eps, lens in zip(
+            state["tasks"].tolist(), state["episodes"], state["lengths"], strict=True
+        ):
+            self.episodes[int(task)] = [int(e) for e in eps.tolist()]
+            self.lengths[int(task)] = [int(n) for n in lens.tolist()]
+            self.size[task] = sum(self.lengths[int(task)])

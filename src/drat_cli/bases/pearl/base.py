@@ -23,7 +23,7 @@ from drat_cli.bases.pearl.agent import PearlAgent
 from drat_cli.bases.pearl.critic_view import PearlCritic
 from drat_cli.bases.pearl.learner import METRICS, PearlLearner
 from drat_cli.bases.pearl.rollout import ONLINE, POSTERIOR, PRIOR, Phase, run_phases
-from drat_cli.buffers import TaskBuffers, transition_fields
+from drat_cli.buffers import EpisodeSubset, TaskBuffers, transition_fields
 from drat_cli.transfer import SampleTransfer, TransferSettings
 
 
@@ -131,10 +131,11 @@ class Pearl:
         )
         n_tasks = len(family.tasks)
         fields = transition_fields(family.obs_dim, family.state_dim, family.action_dim)
-        # storage for train tasks only: nothing is ever collected into a test task's buffer
+        # storage for train tasks only: nothing is ever collected into a test task's buffer;
+        # the encoder buffers (context) are episodes of the replay buffers, not a copy
         size, train = int(c.replay_buffer_size), family.train_ids
         self.replay = TaskBuffers(n_tasks, fields, size, tasks=train)
-        self.encoder_buffer = TaskBuffers(n_tasks, fields, size, index_episodes=False, tasks=train)
+        self.encoder_buffer = EpisodeSubset(self.replay)
         n_eval = len(family.test_ids)
         self.n_slots = max(int(c.num_tasks_sample), n_eval, 1)
         self.env = backend.make(family, self.n_slots)
@@ -176,9 +177,9 @@ class Pearl:
             nonlocal steps
             task = int(chunk[slot])
             steps += len(path["obs"])
-            self.replay.add_path(task, path)
+            episode = self.replay.add_path(task, path)
             if phase.to_encoder:
-                self.encoder_buffer.add_path(task, path)
+                self.encoder_buffer.add(task, episode, len(path["obs"]))
 
         for start in range(0, len(task_ids), self.n_slots):
             chunk = np.asarray(task_ids[start : start + self.n_slots])

@@ -11,7 +11,7 @@ import torch
 from drat_cli.api import WindowValues
 from drat_cli.bases.pearl.agent import PearlAgent
 from drat_cli.bases.pearl.networks import tanh_gaussian_log_prob
-from drat_cli.buffers import TaskBuffers
+from drat_cli.buffers import EpisodeSubset, TaskBuffers
 
 CONTEXT_FIELDS = ("obs", "action", "reward", "next_obs")
 
@@ -21,7 +21,7 @@ class PearlCritic:
         self,
         agent: PearlAgent,
         replay: TaskBuffers,
-        encoder_buffer: TaskBuffers,
+        encoder_buffer: EpisodeSubset,
         rng: np.random.Generator,
         generator: torch.Generator,
         *,
