@@ -9,15 +9,32 @@ Layers, later wins:
 The env YAML's `bases.<base>` section holds a family's settings for one base (oyster's
 per-env configs), so it must beat the base's generic YAML; that is why it is applied right
 after it. The result is in struct mode: an unknown key is an error naming the closest key.
+
+Every composed config is range-checked before anything uses it (`check_ranges`). A plugin's
+`Config` dataclass declares the valid values of its keys in a class attribute, read for the
+dataclass and every dataclass it derives from:
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "meta_batch": ">= 1",            # also > X, <= X, < X
+        "discount": "[0, 1]",            # intervals: [a, b], (a, b], [a, b), (a, b)
+        "replay_buffer_size": ">= horizon",  # horizon: the family's max_path_length
+        "critic_reward": "{family, dense}",  # one of these strings
+    }
+
+A numeric value must also be finite; a list is checked element by element and `None`
+(an optional key left unset) is not checked. NaN is refused for every float key, declared
+or not.
 """
 
 from __future__ import annotations
 
 import difflib
+import math
+import re
 from dataclasses import dataclass, fields, is_dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import yaml
 from omegaconf import DictConfig, OmegaConf
@@ -46,6 +63,14 @@ class RunConfig:
     threads: int = 2  # torch CPU threads
     tensorboard: bool = False
 
+    RANGES: ClassVar[dict[str, str]] = {
+        "seed": ">= 0",
+        "iterations": ">= 1",
+        "eval_every": ">= 1",
+        "checkpoint_every": ">= 0",  # 0: no iter_NNNNNN.pt snapshots
+        "threads": ">= 1",
+    }
+
 
 def registry_root():
     return resources.files("drat_cli.registry_yaml")
@@ -65,17 +90,60 @@ def read_registry_yaml(kind: str, name: str) -> dict[str, Any] | None:
     return _parse_yaml(path.read_text(), f"registry/{kind}/{name}.yaml")
 
 
+def read_text_file(path: Path, what: str) -> str:
+    """The text of a UTF-8 file, or a ConfigError saying why it cannot be read."""
+    try:
+        return Path(path).read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{what} {str(path)!r} is not UTF-8 text (byte {exc.start}: "
+            f"{exc.object[exc.start : exc.start + 1]!r}); save it as UTF-8 YAML."
+        ) from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read {what} {str(path)!r}: {exc.strerror or exc}.") from None
+
+
+def _find_cycle(data: Any, path: str, active: set[int]) -> str | None:
+    """The dotted path at which `data` contains itself (a self-referencing YAML alias)."""
+    if not isinstance(data, (dict, list)):
+        return None
+    if id(data) in active:
+        return path or "(top level)"
+    active.add(id(data))
+    items = data.items() if isinstance(data, dict) else enumerate(data)
+    for key, value in items:
+        found = _find_cycle(value, f"{path}.{key}" if path else str(key), active)
+        if found:
+            return found
+    active.discard(id(data))
+    return None
+
+
 def _parse_yaml(text: str, where: str) -> dict[str, Any]:
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{where} is not valid YAML: {exc}") from exc
+    except RecursionError:
+        raise ConfigError(f"{where} is nested too deeply to be a drat config.") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
         raise ConfigError(
             f"{where} must hold a mapping of config sections, not {type(data).__name__}."
         )
+    cycle = _find_cycle(data, "", set())
+    if cycle:
+        raise ConfigError(
+            f"{where} refers to itself through a YAML alias at {cycle!r}; a config must be a "
+            "tree of plain values (anchors and aliases may repeat a value, not contain it)."
+        )
+    for section, value in data.items():
+        if section in SECTIONS and value is not None and not isinstance(value, dict):
+            raise ConfigError(
+                f"{where}: `{section}` must be a mapping of keys (such as "
+                f"`{section}: {{key: value}}`), not the {type(value).__name__} {value!r}."
+            )
     return data
 
 
@@ -116,6 +184,127 @@ def _merge(cfg: DictConfig, layer: dict[str, Any] | DictConfig, where: str) -> D
         ) from None
     except OmegaConfBaseException as exc:
         raise ConfigError(f"cannot apply {where}: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"cannot apply {where}: it is nested too deeply.") from None
+
+
+# -- range checks ----------------------------------------------------------------------
+_COMPARISON = re.compile(r"^\s*(>=|>|<=|<)\s*(\S+)\s*$")
+_INTERVAL = re.compile(r"^\s*([\[(])\s*(\S+)\s*,\s*(\S+)\s*([\])])\s*$")
+_CHOICES = re.compile(r"^\s*\{(.*)\}\s*$")
+
+
+def declared_ranges(config_cls: type) -> dict[str, str]:
+    """`RANGES` of a Config dataclass merged over its bases (a subclass may narrow one)."""
+    out: dict[str, str] = {}
+    for klass in reversed(config_cls.__mro__):
+        out.update(vars(klass).get("RANGES", {}) or {})
+    return out
+
+
+def _bound(text: str, context: dict[str, Any], spec: str) -> float | None:
+    if text in context:
+        value = context[text]
+        return None if value is None else float(value)
+    try:
+        return float(text)
+    except ValueError:
+        raise ConfigError(
+            f"malformed range {spec!r}: {text!r} is neither a number nor one of "
+            f"{', '.join(context)}."
+        ) from None
+
+
+def _describe(spec: str, context: dict[str, Any]) -> str:
+    named = [f"{k} = {v}" for k, v in context.items() if re.search(rf"\b{k}\b", spec)]
+    return spec + (f" ({', '.join(named)})" if named else "")
+
+
+def range_problem(value: Any, spec: str, context: dict[str, Any]) -> str | None:
+    """Why `value` is outside `spec` (see the module docstring), or None when it is inside."""
+    if value is None:
+        return None
+    if isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            problem = range_problem(item, spec, context)
+            if problem:
+                return f"element {i} ({item!r}) {problem}"
+        return None
+    choices = _CHOICES.match(spec)
+    if choices:
+        valid = [c.strip() for c in choices.group(1).split(",")]
+        return None if str(value) in valid else f"must be one of {', '.join(valid)}"
+    where = ("" if _COMPARISON.match(spec) else "in ") + _describe(spec, context)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return f"must be a number {where}"
+    if not math.isfinite(value):
+        return f"must be a finite number {where}"
+    cmp = _COMPARISON.match(spec)
+    if cmp:
+        op, raw = cmp.groups()
+        bound = _bound(raw, context, spec)
+        if bound is None:
+            return None
+        ok = {">=": value >= bound, ">": value > bound, "<=": value <= bound, "<": value < bound}
+        return None if ok[op] else f"must be {_describe(spec, context)}"
+    interval = _INTERVAL.match(spec)
+    if interval:
+        left, lo_raw, hi_raw, right = interval.groups()
+        lo, hi = _bound(lo_raw, context, spec), _bound(hi_raw, context, spec)
+        ok_lo = lo is None or (value >= lo if left == "[" else value > lo)
+        ok_hi = hi is None or (value <= hi if right == "]" else value < hi)
+        return None if ok_lo and ok_hi else f"must lie in {_describe(spec, context)}"
+    raise ConfigError(f"malformed range {spec!r} (see drat_cli.config for the forms).")
+
+
+def _plain(node: Any) -> Any:
+    if isinstance(node, DictConfig):
+        return OmegaConf.to_container(node, resolve=True)
+    if OmegaConf.is_list(node):
+        return OmegaConf.to_container(node, resolve=True)
+    return node
+
+
+def _config_classes(cfg: DictConfig) -> dict[str, type]:
+    out: dict[str, type] = {"run": RunConfig}
+    for section, group in PLUGIN_GROUP_OF.items():
+        try:
+            plugin = registry.load(group, str(cfg[section].name))
+        except registry.PluginError as exc:
+            raise ConfigError(str(exc)) from None
+        config_cls = getattr(plugin, "Config", None)
+        if config_cls is not None and is_dataclass(config_cls):
+            out[section] = config_cls
+    return out
+
+
+def check_ranges(cfg: DictConfig, where: str = "") -> None:
+    """Refuse a config any of whose values lies outside its declared range (all at once)."""
+    classes = _config_classes(cfg)
+    family = registry.load(PLUGIN_GROUP_OF["env"], str(cfg.env.name))
+    horizon = getattr(family, "max_path_length", None)
+    context = {"horizon": horizon if isinstance(horizon, int) else None}
+    problems = []
+    for section in SECTIONS:
+        values = _plain(cfg[section])
+        ranges = declared_ranges(classes[section]) if section in classes else {}
+        for key, value in values.items():
+            full = f"{section}.{key}"
+            if key in ranges:
+                problem = range_problem(value, ranges[key], context)
+            elif isinstance(value, float) and math.isnan(value):
+                problem = "must be a number, not nan"
+            else:
+                problem = None
+            if problem:
+                problems.append(f"{full}={value!r} {problem}")
+    if problems:
+        origin = f" in {where}" if where else ""
+        raise ConfigError(
+            f"invalid config value{'s' if len(problems) > 1 else ''}{origin}: "
+            + "; ".join(problems)
+            + "."
+        )
 
 
 def parse_overrides(overrides: list[str]) -> DictConfig:
@@ -147,8 +336,10 @@ def compose(
     config_file: str | Path | None = None,
     overrides: list[str] | tuple[str, ...] = (),
     backend: str | None = None,
+    check: bool = True,
 ) -> DictConfig:
-    """The resolved run config for these plugins (see the module docstring for the order)."""
+    """The resolved run config for these plugins (see the module docstring for the order),
+    range-checked unless `check` is False."""
     chosen = {"env": env, "base": base, "relabel": relabel, "target": target}
     classes = {}
     for section, name in chosen.items():
@@ -190,7 +381,8 @@ def compose(
         path = Path(config_file)
         if not path.is_file():
             raise ConfigError(f"config file {str(path)!r} does not exist.")
-        cfg = _merge(cfg, _parse_yaml(path.read_text(), str(path)), f"config file {path}")
+        text = read_text_file(path, "config file")
+        cfg = _merge(cfg, _parse_yaml(text, str(path)), f"config file {path}")
     if backend:
         cfg = _merge(cfg, {"env": {"backend": backend}}, "--backend")
     if overrides:
@@ -201,6 +393,8 @@ def compose(
                 f"{section}.name is {cfg[section].name!r} but the {section} chosen is {name!r}; "
                 f"choose plugins with --{section} rather than by overriding {section}.name."
             )
+    if check:
+        check_ranges(cfg)
     return cfg
 
 
@@ -264,5 +458,10 @@ def load_resolved(text: str, where: str) -> DictConfig:
         raise ConfigError(
             f"{where} is not a drat run config (no env/base/relabel/target names)."
         ) from None
-    cfg = compose(names["env"], names["base"], names["relabel"], names["target"])
-    return _merge(cfg, data, where)
+    for section, name in names.items():
+        if not isinstance(name, str):
+            raise ConfigError(f"{where}: {section}.name must be a plugin name, not {name!r}.")
+    cfg = compose(names["env"], names["base"], names["relabel"], names["target"], check=False)
+    cfg = _merge(cfg, data, where)
+    check_ranges(cfg, where)
+    return cfg

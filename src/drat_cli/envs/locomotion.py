@@ -52,6 +52,8 @@ class AntGoalParamsSparseConfig(MujocoFamilyConfig):
     goal_distance: float = 2.0  # radius of the half circle the goals lie on
     goal_radius: float = 0.8  # sparse reward radius
 
+    RANGES: ClassVar[dict[str, str]] = {"goal_distance": "> 0", "goal_radius": "> 0"}
+
 
 @dataclass
 class HumanoidGoalParamsSparseConfig(MujocoFamilyConfig):
@@ -60,6 +62,8 @@ class HumanoidGoalParamsSparseConfig(MujocoFamilyConfig):
     n_test_tasks: int = 30
     goal_distance: float = 2.0
     goal_radius: float = 0.8
+
+    RANGES: ClassVar[dict[str, str]] = {"goal_distance": "> 0", "goal_radius": "> 0"}
 
 
 class _ForwardParams(MujocoTaskFamily):

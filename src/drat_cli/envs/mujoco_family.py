@@ -45,6 +45,8 @@ class MujocoFamilyConfig(FamilyConfig):
 
     log_scale_limit: float = 3.0
 
+    RANGES: ClassVar[dict[str, str]] = {"log_scale_limit": ">= 0"}
+
 
 def gymnasium_asset(filename: str) -> str:
     """MJCF text of a model shipped with the installed Gymnasium (read, never copied here).

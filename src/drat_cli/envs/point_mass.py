@@ -17,7 +17,7 @@ step, as oyster's point robot does.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -64,6 +64,8 @@ class PointRobotParamsConfig(MujocoFamilyConfig):
 class PointRobotGoalParamsSparseConfig(MujocoFamilyConfig):
     name: str = "point-robot-goal-params-sparse"
     goal_radius: float = 0.2
+
+    RANGES: ClassVar[dict[str, str]] = {"goal_radius": "> 0"}
 
 
 def _xy_distance(goals: np.ndarray, next_state: np.ndarray) -> np.ndarray:

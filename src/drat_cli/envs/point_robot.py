@@ -7,6 +7,7 @@ The reward is read at the new state, as in oyster: r = -||s' - g||.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -25,6 +26,8 @@ class PointRobotConfig(FamilyConfig):
 class SparsePointRobotConfig(FamilyConfig):
     name: str = "sparse-point-robot"
     goal_radius: float = 0.2
+
+    RANGES: ClassVar[dict[str, str]] = {"goal_radius": "> 0"}
 
 
 def goal_distance(goals: np.ndarray, state: np.ndarray) -> np.ndarray:

@@ -17,7 +17,7 @@ relabelled to j; a candidate whose best task is its own is not transferred.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -36,6 +36,8 @@ class AIRRelabelConfig:
     name: str = "air"
     cache_size: int = 500  # recent trajectories (all train tasks) the candidates are ranked in
     candidates_per_task: int = 1  # most recent trajectories of each train task relabelled
+
+    RANGES: ClassVar[dict[str, str]] = {"cache_size": ">= 1", "candidates_per_task": ">= 1"}
 
 
 def percentile_scores(candidate_returns: np.ndarray, cache_returns: np.ndarray) -> np.ndarray:

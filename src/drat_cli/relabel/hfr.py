@@ -17,7 +17,7 @@ kept trajectories cost no critic calls.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -44,6 +44,13 @@ class HFRRelabelConfig:
     log_z_samples: int = 20  # contexts of each task's own data for log Z_k
     original_prob: float = 0.5  # chance a new trajectory stays with its own task only
     utility_chunk_size: int = 512  # most rows per critic.utility call (memory bound)
+
+    RANGES: ClassVar[dict[str, str]] = {
+        **dict.fromkeys(
+            ("cache_size", "utility_batch_size", "log_z_samples", "utility_chunk_size"), ">= 1"
+        ),
+        "original_prob": "[0, 1]",
+    }
 
 
 def log_softmax(x: np.ndarray, axis: int = -1) -> np.ndarray:

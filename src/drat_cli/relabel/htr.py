@@ -14,7 +14,7 @@ on-policy-ish. Needs a goal family (`goal_from_state` and `reward_for_goals`).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -31,6 +31,13 @@ class HTRRelabelConfig:
     relabel_prob: float = 0.5  # read by the base: chance a meta-batch slot is a hindsight task
     pool_size: int = 64  # hindsight episodes built per iteration
     goal_from: str = "final"  # final: goal of the last reached state; random: of any reached
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "cache_size": ">= 1",
+        "relabel_prob": "[0, 1]",
+        "pool_size": ">= 1",
+        "goal_from": "{final, random}",
+    }
 
 
 def check_goal_family(family: Any) -> None:

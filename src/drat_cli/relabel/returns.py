@@ -9,7 +9,7 @@ so it runs on any family; there it ranks by return under the target task.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -27,6 +27,8 @@ class ReturnRelabelConfig:
     name: str = "return"
     cache_size: int = 500  # recent trajectories (all train tasks) the top-k is taken from
     top_k: int = 5  # trajectories per target task
+
+    RANGES: ClassVar[dict[str, str]] = {"cache_size": ">= 1", "top_k": ">= 1"}
 
 
 def top_k_by_return(returns: np.ndarray, source: np.ndarray, targets: np.ndarray, k: int):

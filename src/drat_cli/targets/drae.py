@@ -51,6 +51,14 @@ class DRConfig:
     max_log_w_d: float = 10.0  # numerical guard only: |log w_d| ≤ this (w_d ≤ 2.2e4)
     max_abs_value: float = 1e6  # numerical guard: estimates and targets clamped to ±this
 
+    RANGES: ClassVar[dict[str, str]] = {
+        "horizon": ">= 1",
+        "log_ratio": "{joint, per_dim}",
+        "max_log_rho_pi": ">= 0",
+        "max_log_w_d": ">= 0",
+        "max_abs_value": "> 0",
+    }
+
 
 @dataclass
 class DRAEConfig:
@@ -63,6 +71,15 @@ class DRAEConfig:
     log_ratio: str = "joint"  # joint | per_dim (geometric mean over state dims)
     max_log_rho_pi: float = 3.0  # ρπ = exp(min(log π − log μ, this)) keeps ρπ ≤ e^3 ≈ 20
     max_abs_value: float = 1e6  # numerical guard: estimates and targets clamped to ±this
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "horizon": ">= 1",
+        "sigma": "> 0",
+        "rho_max": "> 0",
+        "log_ratio": "{joint, per_dim}",
+        "max_log_rho_pi": ">= 0",
+        "max_abs_value": "> 0",
+    }
 
 
 class RecursiveTarget:

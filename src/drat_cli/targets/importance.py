@@ -35,6 +35,17 @@ class ISConfig:
     max_log_w_d: float = 10.0  # direct weights: numerical guard |log w_d| ≤ this
     max_abs_value: float = 1e6  # numerical guard: estimates and targets clamped to ±this
 
+    RANGES: ClassVar[dict[str, str]] = {
+        "horizon": ">= 1",
+        "dynamics_weight": "{drae, direct, none}",
+        "sigma": "> 0",
+        "rho_max": "> 0",
+        "log_ratio": "{joint, per_dim}",
+        "max_log_rho_pi": ">= 0",
+        "max_log_w_d": ">= 0",
+        "max_abs_value": "> 0",
+    }
+
 
 class ISTarget(RecursiveTarget):
     """Importance-sampling transfer target (the paper's IST baseline)."""

@@ -21,6 +21,8 @@ class TDConfig:
     name: str = "td"
     horizon: int = 20  # window length H the base samples; td reads each step on its own
 
+    RANGES: ClassVar[dict[str, str]] = {"horizon": ">= 1"}
+
 
 class TDTarget:
     """One-step relabelled TD target; stateless."""

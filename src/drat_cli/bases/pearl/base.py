@@ -9,7 +9,7 @@ prior / posterior / extra-posterior data for all of them together, then take
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -70,6 +70,48 @@ class PearlConfig:
     dynamics_train_steps: int = 100  # Adam steps per iteration on each task's own buffer
     dynamics_batch_size: int = 128
     dynamics_shared: bool = False  # one network conditioned on the task (paper Sec. 6)
+
+    # valid values, checked by drat_cli.config.check_ranges before anything is built
+    RANGES: ClassVar[dict[str, str]] = {
+        **dict.fromkeys(
+            (
+                "latent_dim",
+                "net_size",
+                "net_depth",
+                "encoder_hidden",
+                "meta_batch",
+                "batch_size",
+                "embedding_batch_size",
+                "num_initial_steps",
+                "num_tasks_sample",
+                "num_evals",
+                "num_steps_per_eval",
+                "dynamics_hidden",
+                "dynamics_batch_size",
+            ),
+            ">= 1",
+        ),
+        **dict.fromkeys(
+            (
+                "num_steps_prior",
+                "num_steps_posterior",
+                "num_extra_rl_steps_posterior",
+                "num_train_steps_per_itr",
+                "num_exp_traj_eval",
+                "transfer_batch_size",
+                "dynamics_train_steps",
+                "kl_lambda",
+                "policy_mean_reg_weight",
+                "policy_std_reg_weight",
+            ),
+            ">= 0",
+        ),
+        **dict.fromkeys(("policy_lr", "qf_lr", "vf_lr", "context_lr", "reward_scale"), "> 0"),
+        "discount": "[0, 1]",
+        "soft_target_tau": "(0, 1]",
+        "replay_buffer_size": ">= horizon",
+        "critic_reward": "{family, dense}",
+    }
 
 
 CRITIC_REWARDS = ("family", "dense")
