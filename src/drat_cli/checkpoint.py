@@ -7,8 +7,12 @@ unpickling arbitrary objects. It embeds the resolved config as YAML text, which 
 
 from __future__ import annotations
 
+import math
 import os
+import pickle
 import tempfile
+import warnings
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -18,8 +22,21 @@ FORMAT = "drat-checkpoint"
 FORMAT_VERSION = 1
 
 
+# what every checkpoint holds besides the format marker (`spec` is optional: older files)
+REQUIRED = ("config", "iteration", "base", "relabeler", "target")
+
+
 class CheckpointError(Exception):
-    """A file that is not a readable drat checkpoint of a supported version."""
+    """A file that is not a readable drat checkpoint of a supported version, or one that
+    does not fit the run it is used for."""
+
+
+def _unreadable(path: Path, exc: BaseException) -> str:
+    first = str(exc).splitlines()[0] if str(exc) else ""
+    return (
+        f"{str(path)!r} is not a readable drat checkpoint (truncated or a different kind of "
+        f"file): {type(exc).__name__}: {first}"
+    )
 
 
 def save(path: str | Path, payload: dict[str, Any]) -> None:
@@ -51,12 +68,22 @@ def load(path: str | Path) -> dict[str, Any]:
             f"{str(path / 'checkpoints' / 'latest.pt')!r}."
         )
     try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns about pickle protocols of foreign files
+            warnings.simplefilter("ignore")
+            data = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "weights only load failed" in str(exc).lower():
+            # torch's own text advises weights_only=False: wrong advice for a file of
+            # unknown origin, so it is not repeated
+            raise CheckpointError(
+                f"{str(path)!r} is not a drat checkpoint: it is a pickle that needs Python "
+                "objects other than tensors and plain values to load. drat never unpickles "
+                "such files, since unpickling an untrusted file can run arbitrary code; pass "
+                "a checkpoint written by `drat train` (RUN_DIR/checkpoints/latest.pt)."
+            ) from None
+        raise CheckpointError(_unreadable(path, exc)) from None
     except Exception as exc:  # torch raises many types for a bad file; all mean the same here
-        raise CheckpointError(
-            f"{str(path)!r} is not a readable drat checkpoint (truncated or a different kind of "
-            f"file): {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-        ) from None
+        raise CheckpointError(_unreadable(path, exc)) from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CheckpointError(
             f"{str(path)!r} is a torch file but not a drat checkpoint (no '{FORMAT}' marker)."
@@ -68,3 +95,103 @@ def load(path: str | Path) -> dict[str, Any]:
             f"{FORMAT_VERSION}."
         )
     return data
+
+
+# -- validation ----------------------------------------------------------------------------
+def require_entries(data: Mapping[str, Any], path: str | Path) -> None:
+    """The top-level entries every checkpoint has, with the types they must have."""
+    missing = [k for k in REQUIRED if k not in data]
+    if missing:
+        raise CheckpointError(
+            f"{str(path)!r} is a damaged drat checkpoint: it lacks "
+            f"{', '.join(repr(k) for k in missing)} (every checkpoint holds "
+            f"{', '.join(REQUIRED)}); use another checkpoint of the run, such as an "
+            "iter_NNNNNN.pt snapshot beside it for evaluation."
+        )
+    it = data["iteration"]
+    if isinstance(it, bool) or not isinstance(it, int) or it < 0:
+        raise CheckpointError(
+            f"{str(path)!r} is a damaged drat checkpoint: its 'iteration' is {it!r}, not a "
+            "non-negative integer."
+        )
+    if not isinstance(data["config"], str):
+        raise CheckpointError(
+            f"{str(path)!r} is a damaged drat checkpoint: its 'config' is a "
+            f"{type(data['config']).__name__}, not the run's YAML text."
+        )
+    for key in ("base", "relabeler", "target"):
+        if not isinstance(data[key], Mapping):
+            raise CheckpointError(
+                f"{str(path)!r} is a damaged drat checkpoint: its {key!r} entry is a "
+                f"{type(data[key]).__name__}, not a state dict."
+            )
+
+
+def _items(tree: Any):
+    if isinstance(tree, Mapping):
+        return list(tree.items())
+    if isinstance(tree, (list, tuple)):
+        return list(enumerate(tree))
+    return []
+
+
+def nonfinite(tree: Any, prefix: str) -> list[str]:
+    """Dotted paths of the floating tensors (and floats) in `tree` holding NaN or ±inf."""
+    out: list[str] = []
+    if isinstance(tree, torch.Tensor):
+        if tree.is_floating_point() or tree.is_complex():
+            if not bool(torch.isfinite(tree).all()):
+                out.append(prefix)
+        return out
+    if isinstance(tree, float):
+        return [] if math.isfinite(tree) else [prefix]
+    for key, value in _items(tree):
+        out.extend(nonfinite(value, f"{prefix}.{key}"))
+    return out
+
+
+def mismatches(saved: Any, fresh: Any, prefix: str) -> list[str]:
+    """How `saved` (from a file) fails to have the structure of `fresh` (a freshly built
+    component's state): missing entries, and tensors of another dtype, rank or shape.
+
+    A dimension of size 0 in the fresh tensor is one that grows with data (a buffer's
+    filled length), so any saved size is accepted there. Entries only the file has, and
+    lists of another length, are left to the component's own `load_state_dict`.
+    """
+    if isinstance(fresh, torch.Tensor):
+        if not isinstance(saved, torch.Tensor):
+            return [f"{prefix} is a {type(saved).__name__}, not a tensor"]
+        if saved.dtype != fresh.dtype:
+            return [f"{prefix} has dtype {saved.dtype}, this config builds {fresh.dtype}"]
+        same = saved.dim() == fresh.dim() and all(
+            f == 0 or s == f for s, f in zip(saved.shape, fresh.shape, strict=False)
+        )
+        if not same:
+            return [
+                f"{prefix} has shape {list(saved.shape)}, this config builds {list(fresh.shape)}"
+            ]
+        return []
+    if isinstance(fresh, Mapping):
+        if not isinstance(saved, Mapping):
+            return [f"{prefix} is a {type(saved).__name__}, not a mapping"]
+        out = []
+        for key, value in fresh.items():
+            if key not in saved:
+                out.append(f"{prefix}.{key} is missing")
+            else:
+                out.extend(mismatches(saved[key], value, f"{prefix}.{key}"))
+        return out
+    if isinstance(fresh, (list, tuple)) and isinstance(saved, (list, tuple)):
+        if len(saved) != len(fresh):
+            return []
+        out = []
+        for i, (s, f) in enumerate(zip(saved, fresh, strict=True)):
+            out.extend(mismatches(s, f, f"{prefix}[{i}]"))
+        return out
+    return []
+
+
+def summarise(problems: list[str], limit: int = 4) -> str:
+    shown = "; ".join(problems[:limit])
+    more = len(problems) - limit
+    return shown + (f"; and {more} more" if more > 0 else "")

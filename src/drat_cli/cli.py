@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -25,26 +26,49 @@ class UserError(click.ClickException):
 
     exit_code = 2
 
+    def __init__(self, message: str, exit_code: int | None = None) -> None:
+        super().__init__(message)
+        if exit_code is not None:
+            self.exit_code = exit_code
+
     def show(self, file=None) -> None:
-        err_console.print(f"[bold red]error:[/] {self.message}", highlight=False, soft_wrap=True)
+        err_console.print(
+            f"[bold red]error:[/] {self.message}", highlight=False, soft_wrap=True, markup=True
+        )
 
 
 def friendly_errors(fn):
-    """Turn the library's own error types into UserError."""
+    """Turn the library's own error types (and OS errors on files) into UserError: exit 2,
+    or 3 (`drat_cli.train.DIVERGED_EXIT`) when training produced NaN or inf."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         from drat_cli.checkpoint import CheckpointError
         from drat_cli.config import ConfigError
         from drat_cli.registry import PluginError
-        from drat_cli.train import RunError
+        from drat_cli.runlock import LockError
+        from drat_cli.train import DivergedError, RunError
 
         try:
             return fn(*args, **kwargs)
-        except (ConfigError, PluginError, CheckpointError, RunError) as exc:
-            raise UserError(str(exc)) from None
+        except DivergedError as exc:
+            raise UserError(escape(str(exc)), exit_code=exc.exit_code) from None
+        except (ConfigError, PluginError, CheckpointError, RunError, LockError) as exc:
+            raise UserError(escape(str(exc))) from None
+        except OSError as exc:  # a folder or file the command cannot use
+            where = f" {exc.filename!r}" if exc.filename else ""
+            raise UserError(
+                escape(f"cannot use{where}: {exc.strerror or exc}; nothing else was changed.")
+            ) from None
 
     return wrapper
+
+
+def escape(text: str) -> str:
+    """Messages may hold [brackets] (ranges, shapes) that rich would read as markup."""
+    from rich.markup import escape as rich_escape
+
+    return rich_escape(text)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -85,13 +109,19 @@ def plugin_options(fn):
 def compose_from_options(
     env, base, relabel, target, method, preset, config_file, backend, overrides, seed=None
 ):
-    from drat_cli.config import ConfigError, compose, resolve_plugins
+    from drat_cli.config import ConfigError, compose, parse_overrides, resolve_plugins
 
     if env is None:
         from drat_cli import registry
 
         raise ConfigError(f"--env is required; valid envs: {', '.join(registry.names('envs'))}.")
     relabel, target, label = resolve_plugins(env, relabel, target, method)
+    if seed is not None:
+        given = parse_overrides(list(overrides)).get("run", {}).get("seed")
+        if given is not None and str(given) != str(seed):
+            raise ConfigError(
+                f"--seed {seed} and the override run.seed={given} disagree; give one of them."
+            )
     overrides = [f"run.method={label}", *overrides]
     if seed is not None:
         overrides.append(f"run.seed={seed}")
@@ -141,9 +171,13 @@ def train(
     quiet,
     overrides,
 ):
-    """Train an agent. OVERRIDES are key=value pairs, e.g. base.meta_batch=8 run.iterations=50."""
-    from drat_cli.config import ConfigError, _merge, parse_overrides, to_yaml
-    from drat_cli.train import load_run_config
+    """Train an agent. OVERRIDES are key=value pairs, e.g. base.meta_batch=8 run.iterations=50.
+
+    Exit codes: 0 done, 2 a clear error (nothing changed), 3 training produced NaN or inf
+    (stopped before writing that iteration; see docs/running.md).
+    """
+    from drat_cli.config import ConfigError
+    from drat_cli.train import resume_run
     from drat_cli.train import train as run_training
 
     if resume_dir:
@@ -168,18 +202,7 @@ def train(
                 f"--resume continues a run with its own config; drop {', '.join(given)} "
                 "(only run.* overrides such as run.iterations=100 may be given)."
             )
-        bad = [o for o in overrides if not o.startswith("run.")]
-        if bad:
-            raise ConfigError(
-                f"override {bad[0]!r} would change the algorithm of a run being resumed; only "
-                "run.* keys (run.iterations, run.eval_every, run.checkpoint_every, ...) may change."
-            )
-        path = Path(resume_dir)
-        cfg = load_run_config(path)
-        if overrides:
-            cfg = _merge(cfg, parse_overrides(list(overrides)), "the command-line overrides")
-            (path / "config.yaml").write_text(to_yaml(cfg))
-        last = run_training(cfg, path, resume=True, quiet=quiet, console=console)
+        last = resume_run(Path(resume_dir), list(overrides), quiet=quiet, console=console)
     else:
         cfg = compose_from_options(
             env, base, relabel, target, method, preset, config_file, backend, overrides, seed
@@ -231,8 +254,19 @@ def eval_cmd(checkpoint, split, episodes, seed, backend):
     table.add_row("mean ± std", f"{result['mean']:.4f} ± {result['std']:.4f}")
     console.print(table)
     out = path.parent / "eval.json"
-    out.write_text(json.dumps(result, indent=2) + "\n")
+    out.write_text(json.dumps(json_safe(result), indent=2, allow_nan=False) + "\n")
     console.print(f"wrote {out}")
+
+
+def json_safe(value):
+    """NaN and ±inf become null: eval.json is always valid JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
 
 
 # -- list / config / envs ------------------------------------------------------------
@@ -335,7 +369,12 @@ def plot_cmd(directory):
     required=True,
     help="method (repeatable): pearl, htr, hfr, air, ist, dr, drat",
 )
-@click.option("--seeds", type=int, default=3, show_default=True, help="seeds 0..N-1")
+@click.option(
+    "--seeds",
+    default="3",
+    show_default=True,
+    help="N (seeds 0..N-1), a range 3-5, a list 0,2,7, or a mix 0,4-6",
+)
 @click.option("--preset", default=None)
 @click.option("--jobs", type=int, default=1, show_default=True, help="runs at a time")
 @click.option(
@@ -348,8 +387,9 @@ def plot_cmd(directory):
 @friendly_errors
 def sweep_cmd(envs, methods, seeds, preset, jobs, sweep_dir, overrides):
     """Run every env × method × seed as its own process, resumably."""
-    from drat_cli.sweep import run_sweep
+    from drat_cli.sweep import parse_seeds, run_sweep
 
+    seeds = parse_seeds(seeds)
     if sweep_dir is None:
         sweep_dir = f"sweeps/{datetime.now().strftime('%Y%m%d-%H%M%S')}"
     failed = run_sweep(

@@ -133,7 +133,8 @@ class LiveDisplay:
         self.last: dict[str, Any] = {}
 
     def __enter__(self) -> LiveDisplay:
-        if not self.quiet:
+        # a live table only on a terminal; to a log file or CI, `update` prints plain lines
+        if not self.quiet and self.console.is_terminal:
             self.live = Live(
                 self._render(), console=self.console, refresh_per_second=4, transient=False
             )
@@ -143,8 +144,6 @@ class LiveDisplay:
     def __exit__(self, *exc) -> None:
         if self.live is not None:
             self.live.__exit__(*exc)
-            if not self.console.is_terminal:
-                self.console.print()
 
     def status(self, phase: str) -> None:
         self.phase = phase
@@ -156,6 +155,25 @@ class LiveDisplay:
         self.phase = "training"
         if self.live is not None:
             self.live.update(self._render())
+        elif not self.quiet:
+            self.console.print(self.plain_line(row), markup=False, highlight=False, soft_wrap=True)
+
+    def plain_line(self, row: dict[str, Any]) -> str:
+        """One line per iteration for output that is not a terminal."""
+        done = int(row.get("iteration", self.start_iter - 1)) + 1
+        elapsed = time.perf_counter() - self.t0
+        finished = done - self.start_iter
+        eta = f"{(self.total - done) * elapsed / finished:,.0f} s" if finished > 0 else "?"
+        parts = [f"iteration {done}/{self.total}", f"env steps {int(row.get('env_steps', 0)):,}"]
+        for key, label in (("eval/return_test", "test return"), ("eval/return_train", "train")):
+            value = row.get(key)
+            if isinstance(value, float) and math.isfinite(value):
+                parts.append(f"{label} {value:.4g}")
+        iteration_s = row.get("time/iteration_s")
+        if isinstance(iteration_s, float):
+            parts.append(f"{iteration_s:.1f} s")
+        parts.append(f"ETA {eta}")
+        return " · ".join(parts)
 
     def _render(self) -> Table:
         table = Table(title=self.title, show_header=False, expand=False)

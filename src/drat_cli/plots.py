@@ -86,7 +86,8 @@ def sweep_runs(sweep_dir: Path) -> dict[str, dict[str, list[list[dict[str, float
     out: dict[str, dict[str, list]] = {}
     for env in spec["envs"]:
         for method in spec["methods"]:
-            for seed in range(spec["seeds"]):
+            seeds = spec["seeds"]  # a list, or a count N (sweeps before --seeds took lists)
+            for seed in range(seeds) if isinstance(seeds, int) else seeds:
                 path = sweep_dir / env / method / f"seed{seed}" / "progress.csv"
                 if path.is_file():
                     rows = read_progress(path)

@@ -18,6 +18,12 @@ from drat_cli.api import PLUGIN_GROUPS
 SHORT_GROUPS = {g.split(".", 1)[1]: g for g in PLUGIN_GROUPS}
 
 
+# What importing a plugin may raise that makes it a failed plugin rather than the end of
+# the command: any Exception, and SystemExit (a module calling sys.exit() at import).
+# KeyboardInterrupt is left alone: Ctrl-C still stops drat.
+LOAD_ERRORS = (Exception, SystemExit)
+
+
 class PluginError(Exception):
     """A plugin cannot be found or loaded; the message says what to do instead."""
 
@@ -93,7 +99,7 @@ def load(group: str, name: str) -> Any:
     ep = entry_point(group, name)
     try:
         return ep.load()
-    except Exception as exc:  # a broken plugin must not become a traceback
+    except LOAD_ERRORS as exc:  # a broken plugin must not become a traceback
         dist, version = _dist_of(ep)
         raise PluginError(
             f"plugin {name!r} ({group}, from {dist} {version}, {ep.value}) failed to load: "
@@ -116,7 +122,7 @@ def list_plugins(group: str | None = None) -> list[PluginInfo]:
                     try:
                         ep.load()
                         status = "ok"
-                    except Exception as exc:
+                    except LOAD_ERRORS as exc:
                         status = f"error: {type(exc).__name__}: {exc}"
                 rows.append(PluginInfo(name, g, dist, version, status))
     return rows

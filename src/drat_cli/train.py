@@ -1,8 +1,12 @@
-"""The training loop around a base: run directory, logging, checkpoints, resume, evaluation."""
+"""The training loop around a base: logging, checkpoints, the NaN guard, resume, evaluation.
+
+What may be done with a run directory (new run, resume, restart) is decided in
+`drat_cli.rundir`; this module holds the directory's lock while it trains.
+"""
 
 from __future__ import annotations
 
-import json
+import math
 import os
 import platform
 import subprocess
@@ -18,14 +22,20 @@ import torch
 from omegaconf import DictConfig
 from rich.console import Console
 
-from drat_cli import __version__, checkpoint, registry
+from drat_cli import __version__, checkpoint, registry, rundir
 from drat_cli.config import ConfigError, load_resolved, to_yaml
 from drat_cli.logging import LiveDisplay, ProgressCSV, TensorBoardLog
+from drat_cli.rundir import CHECKPOINTS, LATEST, RunError
+from drat_cli.runlock import DirectoryLock
 
-LATEST = "latest.pt"
-FAULT_ENV = (
-    "DRAT_FAULT"  # test hook: "before-checkpoint:K" or "after-checkpoint:K" kills the process
-)
+__all__ = ["RunError", "DivergedError", "train", "resume_run", "build", "evaluate_checkpoint"]
+
+# test hook: "before-checkpoint:K", "after-snapshot:K" (iter_K.pt written, latest.pt not yet)
+# or "after-checkpoint:K" kills the process at that point of iteration K
+FAULT_ENV = "DRAT_FAULT"
+DIVERGED_EXIT = 3  # the exit code of `drat train` when training produced NaN or inf
+# the metrics whose non-finite values stop training (losses, and gradient norms if reported)
+GUARDED_METRICS = ("loss/", "grad/")
 
 
 def inject_fault(point: str, iteration: int) -> None:
@@ -34,8 +44,10 @@ def inject_fault(point: str, iteration: int) -> None:
         os._exit(137)
 
 
-class RunError(Exception):
-    """A run directory that cannot be used as asked (exists already, nothing to resume...)."""
+class DivergedError(RunError):
+    """Training produced NaN or inf; nothing of that iteration was written."""
+
+    exit_code = DIVERGED_EXIT
 
 
 @dataclass
@@ -45,6 +57,7 @@ class Components:
     relabeler: Any
     target: Any
     base: Any
+    cfg: Any = None  # the config they were built from
 
 
 def build(cfg: DictConfig) -> Components:
@@ -69,7 +82,7 @@ def build(cfg: DictConfig) -> Components:
         raise ConfigError(str(exc)) from None
     except ValueError as exc:  # plugins reject bad config values with ValueError
         raise ConfigError(str(exc)) from None
-    return Components(family, backend, relabeler, target, base)
+    return Components(family, backend, relabeler, target, base, cfg)
 
 
 def eval_rng(seed: int, iteration: int, split: str) -> np.random.Generator:
@@ -123,35 +136,87 @@ def checkpoint_payload(cfg: DictConfig, comps: Components, iteration: int, buffe
     return {
         "config": to_yaml(cfg),
         "iteration": int(iteration),
+        "spec": run_spec(cfg, comps),
         "base": comps.base.state_dict(buffers=buffers),
         "relabeler": comps.relabeler.state_dict(),
         "target": comps.target.state_dict(),
     }
 
 
-def restore(comps: Components, payload: dict, weights_only: bool = False) -> None:
-    comps.base.load_state_dict(payload["base"], weights_only=weights_only)
+def run_spec(cfg: DictConfig, comps: Components) -> dict[str, Any]:
+    """What a checkpoint was trained for, checked against the config that loads it."""
+    fam = comps.family
+    return {
+        "env": str(cfg.env.name),
+        "base": str(cfg.base.name),
+        "relabel": str(cfg.relabel.name),
+        "target": str(cfg.target.name),
+        "obs_dim": int(fam.obs_dim),
+        "action_dim": int(fam.action_dim),
+        "n_tasks": len(fam.tasks),
+    }
+
+
+def fresh_state(comps: Components, weights_only: bool) -> dict[str, Any]:
+    state = {"base": comps.base.state_dict(buffers=not weights_only)}
     if not weights_only:
-        comps.relabeler.load_state_dict(payload["relabeler"])
-        comps.target.load_state_dict(payload["target"])
+        state["relabeler"] = comps.relabeler.state_dict()
+        state["target"] = comps.target.state_dict()
+    return state
+
+
+def restore(comps: Components, payload: dict, weights_only: bool = False, path: Any = "") -> None:
+    """Load a checkpoint into freshly built components, after checking that it fits them;
+    every way it can fail is a CheckpointError."""
+    where = str(path)
+    checkpoint.require_entries(payload, where)
+    spec = payload.get("spec")
+    if isinstance(spec, dict):
+        expected = run_spec(comps.cfg, comps)
+        wrong = [
+            f"{k} {spec.get(k)!r} (this config: {v!r})"
+            for k, v in expected.items()
+            if k in spec and spec.get(k) != v
+        ]
+        if wrong:
+            raise checkpoint.CheckpointError(
+                f"{where!r} was written for another run: {'; '.join(wrong)}."
+            )
+    bad = checkpoint.nonfinite(payload["base"], "base")
+    if bad:
+        raise checkpoint.CheckpointError(
+            f"{where!r} holds non-finite values (NaN or inf) in {checkpoint.summarise(bad)}; "
+            "a diverged agent is never evaluated or trained on. Use an earlier checkpoint "
+            "(checkpoints/iter_NNNNNN.pt) or start a new run."
+        )
+    problems = []
+    for key, fresh in fresh_state(comps, weights_only).items():
+        problems += checkpoint.mismatches(payload[key], fresh, key)
+    if problems:
+        raise checkpoint.CheckpointError(
+            f"{where!r} does not fit the agent its config builds: {checkpoint.summarise(problems)}."
+        )
+    try:
+        comps.base.load_state_dict(payload["base"], weights_only=weights_only)
+        if not weights_only:
+            comps.relabeler.load_state_dict(payload["relabeler"])
+            comps.target.load_state_dict(payload["target"])
+    except Exception as exc:  # whatever a plugin's load_state_dict raises on a bad state
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise checkpoint.CheckpointError(
+            f"{where!r} does not fit the agent its config builds: {type(exc).__name__}: {first}"
+        ) from None
 
 
 def prepare_new_run(run_dir: Path, cfg: DictConfig) -> None:
-    if run_dir.exists() and any(run_dir.iterdir()):
-        raise RunError(
-            f"run directory {str(run_dir)!r} already exists and is not empty; choose another "
-            f"--run-dir, or continue it with `drat train --resume {run_dir}`."
-        )
-    (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.yaml").write_text(to_yaml(cfg))
-    (run_dir / "metadata.json").write_text(json.dumps(run_metadata(cfg), indent=2) + "\n")
+    """Create `run_dir` for a new run (kept for callers of the library; `train` locks)."""
+    rundir.check_new_run_dir(run_dir)
+    rundir.create_run_dir(run_dir)
+    rundir.write_new_run(run_dir, cfg, run_metadata(cfg))
 
 
 def load_run_config(run_dir: Path) -> DictConfig:
-    path = run_dir / "config.yaml"
-    if not path.is_file():
-        raise RunError(f"{str(run_dir)!r} is not a drat run directory (no config.yaml).")
-    return load_resolved(path.read_text(), str(path))
+    return rundir.load_run_config(run_dir)
 
 
 def train(
@@ -161,29 +226,113 @@ def train(
     quiet: bool = False,
     console: Console | None = None,
 ) -> dict[str, Any]:
-    """Train until `run.iterations`; returns the last progress row."""
+    """A new run of `cfg` in `run_dir` (or `resume(run_dir)` when `resume`); returns the
+    last progress row."""
+    if resume:
+        return resume_run(run_dir, [], quiet=quiet, console=console)
     console = console or Console()
     run_dir = Path(run_dir)
-    ckpt_dir = run_dir / "checkpoints"
+    rundir.check_new_run_dir(run_dir)  # refuse before building anything
     torch.set_num_threads(int(cfg.run.threads))
-    payload = None
-    if resume:
-        latest = ckpt_dir / LATEST
-        if not latest.is_file():
-            raise RunError(
-                f"{str(run_dir)!r} has no checkpoint to resume from ({latest} is missing); "
-                "the run stopped before its first iteration finished, so start it again."
-            )
-        payload = checkpoint.load(latest)
-    elif run_dir.exists() and any(run_dir.iterdir()):
-        prepare_new_run(run_dir, cfg)  # raises: never write into an existing run
     comps = build(cfg)  # bad plugin config fails here, before anything is written
-    if payload is None:
-        prepare_new_run(run_dir, cfg)
+    rundir.create_run_dir(run_dir)
+    with DirectoryLock(run_dir, "run directory"):
+        rundir.write_new_run(run_dir, cfg, run_metadata(cfg))
+        return run_loop(cfg, comps, run_dir, None, quiet, console)
+
+
+def resume_run(
+    run_dir: Path,
+    overrides: list[str] | tuple[str, ...] = (),
+    quiet: bool = False,
+    console: Console | None = None,
+) -> dict[str, Any]:
+    """Continue the run in `run_dir` (see `drat_cli.rundir` for the policy)."""
+    console = console or Console()
+    run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunError(f"--resume {str(run_dir)!r} is a file, not a run directory.")
+    if not (run_dir / "config.yaml").is_file():
+        raise RunError(f"{str(run_dir)!r} is not a drat run directory (no config.yaml).")
+    with DirectoryLock(run_dir, "run directory"):
+        plan = rundir.plan_resume(run_dir, list(overrides))
+        cfg = plan.cfg
+        if plan.finished:
+            console.print(
+                f"{run_dir} has already finished its {plan.done} iterations; nothing to do "
+                f"(give run.iterations={plan.done + 1} or more to continue it)."
+            )
+            return {}
+        torch.set_num_threads(int(cfg.run.threads))
+        comps = build(cfg)
+        latest = run_dir / CHECKPOINTS / LATEST
+        if plan.payload is not None:
+            restore(comps, plan.payload, path=latest)
+        # decided and checked: from here on the directory changes
+        rundir.remove_stale_temp_files(run_dir)
+        if plan.rewrite_config:
+            rundir.write_text_atomic(run_dir / "config.yaml", to_yaml(cfg))
+        if plan.payload is None:
+            console.print(
+                f"{run_dir} stopped before its first checkpoint: starting it again from "
+                "iteration 0 with its config.yaml."
+            )
+            rundir.reset_for_restart(run_dir, run_metadata(cfg))
+        else:
+            write_missing_snapshot(cfg, comps, run_dir, plan.done - 1)
+        return run_loop(cfg, comps, run_dir, plan.payload, quiet, console)
+
+
+def write_missing_snapshot(cfg: DictConfig, comps: Components, run_dir: Path, it: int) -> None:
+    """Runs written before snapshots came first may lack iter_K.pt of their last iteration."""
+    every = int(cfg.run.checkpoint_every)
+    path = run_dir / CHECKPOINTS / f"iter_{it:06d}.pt"
+    if every > 0 and (it + 1) % every == 0 and not path.exists():
+        checkpoint.save(path, checkpoint_payload(cfg, comps, it, buffers=False))
+
+
+def diverged(run_dir: Path, it: int, start: int, what: str) -> DivergedError:
+    latest = run_dir / CHECKPOINTS / LATEST
+    if latest.is_file() and it > 0:
+        kept = (
+            f"{latest} still holds iteration {it - 1}, the last finite state, and "
+            f"progress.csv ends there"
+        )
+    else:
+        kept = "no checkpoint had been written yet, so there is nothing to resume"
+    return DivergedError(
+        f"training stopped at iteration {it}: {what} is not finite (NaN or inf). Nothing of "
+        f"iteration {it} was written: {kept}. The usual cause is a learning rate or reward "
+        "scale too large for this family (base.policy_lr, base.qf_lr, base.vf_lr, "
+        "base.context_lr, base.reward_scale); start a new run with smaller values, since "
+        f"resuming this one would repeat the same numbers (exit code {DIVERGED_EXIT})."
+    )
+
+
+def guarded_metrics(metrics: dict[str, Any]) -> list[str]:
+    return [
+        f"{k} = {v}"
+        for k, v in metrics.items()
+        if k.startswith(GUARDED_METRICS)
+        and isinstance(v, (int, float))
+        and not math.isfinite(float(v))
+    ]
+
+
+def run_loop(
+    cfg: DictConfig,
+    comps: Components,
+    run_dir: Path,
+    payload: dict | None,
+    quiet: bool,
+    console: Console,
+) -> dict[str, Any]:
+    """Iterations from the checkpoint `payload` (restored already) or from scratch, until
+    `run.iterations`. Call with the run directory's lock held."""
+    ckpt_dir = run_dir / CHECKPOINTS
     progress = ProgressCSV(run_dir / "progress.csv")
     start = 0
     if payload is not None:
-        restore(comps, payload)
         start = int(payload["iteration"]) + 1
         progress.truncate_after(start - 1)
     tb = TensorBoardLog(run_dir / "tb", bool(cfg.run.tensorboard), console)
@@ -192,43 +341,53 @@ def train(
         f"drat train · {cfg.env.name} · {cfg.base.name} · {cfg.relabel.name} · {cfg.target.name}"
     )
     row: dict[str, Any] = {}
-    with LiveDisplay(console, total, start, quiet, title) as live:
-        if payload is None:
-            live.status("initial collection")
-            comps.base.initial_collection()
-        for it in range(start, total):
-            live.status("training")
-            t0 = time.perf_counter()
-            metrics = comps.base.train_iteration(it)
-            t_train = time.perf_counter() - t0
-            row = {"iteration": it, "env_steps": comps.base.env_steps()}
-            t1 = time.perf_counter()
-            if (it + 1) % int(cfg.run.eval_every) == 0 or it == total - 1:
-                live.status("evaluating")
-                for split in ("test", "train"):
-                    res = comps.base.evaluate(split, None, eval_rng(cfg.run.seed, it, split))
-                    row[f"eval/return_{split}"] = res["mean"]
-                    row[f"eval/return_{split}_std"] = res["std"]
-            else:
-                row["eval/return_test"] = row["eval/return_train"] = float("nan")
-                row["eval/return_test_std"] = row["eval/return_train_std"] = float("nan")
-            row.update({k: v for k, v in metrics.items()})
-            row["time/train_s"] = t_train
-            row["time/eval_s"] = time.perf_counter() - t1
-            row["time/iteration_s"] = time.perf_counter() - t0
-            progress.append(row)
-            tb.log(row, row["env_steps"])
-            inject_fault("before-checkpoint", it)
-            checkpoint.save(ckpt_dir / LATEST, checkpoint_payload(cfg, comps, it, buffers=True))
-            inject_fault("after-checkpoint", it)
-            every = int(cfg.run.checkpoint_every)
-            if every > 0 and (it + 1) % every == 0:
-                checkpoint.save(
-                    ckpt_dir / f"iter_{it:06d}.pt",
-                    checkpoint_payload(cfg, comps, it, buffers=False),
-                )
-            live.update(row)
-    tb.close()
+    try:
+        with LiveDisplay(console, total, start, quiet, title) as live:
+            if payload is None:
+                live.status("initial collection")
+                comps.base.initial_collection()
+            for it in range(start, total):
+                live.status("training")
+                t0 = time.perf_counter()
+                metrics = comps.base.train_iteration(it)
+                bad = guarded_metrics(metrics)
+                if bad:
+                    raise diverged(run_dir, it, start, ", ".join(bad))
+                t_train = time.perf_counter() - t0
+                row = {"iteration": it, "env_steps": comps.base.env_steps()}
+                t1 = time.perf_counter()
+                if (it + 1) % int(cfg.run.eval_every) == 0 or it == total - 1:
+                    live.status("evaluating")
+                    for split in ("test", "train"):
+                        res = comps.base.evaluate(split, None, eval_rng(cfg.run.seed, it, split))
+                        row[f"eval/return_{split}"] = res["mean"]
+                        row[f"eval/return_{split}_std"] = res["std"]
+                else:
+                    row["eval/return_test"] = row["eval/return_train"] = float("nan")
+                    row["eval/return_test_std"] = row["eval/return_train_std"] = float("nan")
+                row.update({k: v for k, v in metrics.items()})
+                row["time/train_s"] = t_train
+                row["time/eval_s"] = time.perf_counter() - t1
+                row["time/iteration_s"] = time.perf_counter() - t0
+                state = checkpoint_payload(cfg, comps, it, buffers=True)
+                bad = checkpoint.nonfinite(state["base"], "base")
+                if bad:  # parameters or optimiser state: checked before anything is written
+                    raise diverged(run_dir, it, start, checkpoint.summarise(bad))
+                progress.append(row)
+                tb.log(row, row["env_steps"])
+                inject_fault("before-checkpoint", it)
+                every = int(cfg.run.checkpoint_every)
+                if every > 0 and (it + 1) % every == 0:  # the snapshot first: see rundir
+                    checkpoint.save(
+                        ckpt_dir / f"iter_{it:06d}.pt",
+                        checkpoint_payload(cfg, comps, it, buffers=False),
+                    )
+                inject_fault("after-snapshot", it)
+                checkpoint.save(ckpt_dir / LATEST, state)
+                inject_fault("after-checkpoint", it)
+                live.update(row)
+    finally:
+        tb.close()
     try:
         from drat_cli.plots import plot_run
 
@@ -241,14 +400,19 @@ def train(
 def evaluate_checkpoint(
     path: Path, split: str, episodes: int | None, seed: int, backend: str | None = None
 ) -> dict[str, Any]:
-    """Rebuild the agent from the checkpoint's embedded config and run SPEC §2's evaluation."""
+    """Rebuild the agent from the checkpoint's embedded config and run the base's evaluation
+    (oyster's protocol: the returns of the last exploration trajectory on every task)."""
     payload = checkpoint.load(path)
-    cfg = load_resolved(payload["config"], f"{path} (embedded config)")
+    checkpoint.require_entries(payload, path)
+    try:
+        cfg = load_resolved(payload["config"], f"{path} (its embedded config)")
+    except ConfigError as exc:
+        raise checkpoint.CheckpointError(str(exc)) from None
     if backend:
         cfg.env.backend = backend
     torch.set_num_threads(int(cfg.run.threads))
     comps = build(cfg)
-    restore(comps, payload, weights_only=True)
+    restore(comps, payload, weights_only=True, path=path)
     rng = np.random.default_rng(int(seed))
     result = comps.base.evaluate(split, episodes, rng)
     result.update(
