@@ -213,7 +213,6 @@ def train(
                 f"runs/{cfg.env.name}-{cfg.base.name}-{cfg.run.method}-s{cfg.run.seed}-{stamp}"
             )
         path = Path(run_dir)
-        console.print(f"run directory: [bold]{path}[/]")
         last = run_training(cfg, path, resume=False, quiet=quiet, console=console)
     if last:
         console.print(

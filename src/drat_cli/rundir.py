@@ -243,11 +243,12 @@ def plan_resume(run_dir: Path, overrides: list[str]) -> ResumePlan:
         changed = [c for c in config_changes(saved, cfg) if c[0] not in RESUMABLE_KEYS]
         if changed:
             shown = "; ".join(
-                f"{k}: {_show(a)} in the checkpoint, {_show(b)}" for k, a, b in changed
+                f"{k}: {_show(a)} in the checkpoint, {_show(b)} in config.yaml"
+                for k, a, b in changed
             )
             raise RunError(
                 f"{str(run_dir / 'config.yaml')!r} no longer describes the run its checkpoint "
-                f"was trained with ({shown} in config.yaml). --resume continues a run exactly, "
+                f"was trained with ({shown}). --resume continues a run exactly, "
                 f"so only {', '.join(RESUMABLE_KEYS)} may differ; restore these values, or "
                 "start a new run with the new ones."
             )

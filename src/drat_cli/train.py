@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 from rich.console import Console
+from rich.markup import escape
 
 from drat_cli import __version__, checkpoint, registry, rundir
 from drat_cli.config import ConfigError, load_resolved, to_yaml
@@ -238,6 +239,7 @@ def train(
     rundir.create_run_dir(run_dir)
     with DirectoryLock(run_dir, "run directory"):
         rundir.write_new_run(run_dir, cfg, run_metadata(cfg))
+        console.print(f"run directory: [bold]{escape(str(run_dir))}[/]")
         return run_loop(cfg, comps, run_dir, None, quiet, console)
 
 
@@ -301,9 +303,10 @@ def diverged(run_dir: Path, it: int, start: int, what: str) -> DivergedError:
     else:
         kept = "no checkpoint had been written yet, so there is nothing to resume"
     return DivergedError(
-        f"training stopped at iteration {it}: {what} is not finite (NaN or inf). Nothing of "
-        f"iteration {it} was written: {kept}. The usual cause is a learning rate or reward "
-        "scale too large for this family (base.policy_lr, base.qf_lr, base.vf_lr, "
+        f"training stopped at iteration {it} on a number that is not finite (NaN or inf): "
+        f"{what}. Nothing of iteration {it} was written: {kept}. The usual cause is a "
+        "learning rate or reward scale too large for this family (base.policy_lr, "
+        "base.qf_lr, base.vf_lr, "
         "base.context_lr, base.reward_scale); start a new run with smaller values, since "
         f"resuming this one would repeat the same numbers (exit code {DIVERGED_EXIT})."
     )
@@ -372,7 +375,8 @@ def run_loop(
                 state = checkpoint_payload(cfg, comps, it, buffers=True)
                 bad = checkpoint.nonfinite(state["base"], "base")
                 if bad:  # parameters or optimiser state: checked before anything is written
-                    raise diverged(run_dir, it, start, checkpoint.summarise(bad))
+                    what = f"the agent's state in {checkpoint.summarise(bad)}"
+                    raise diverged(run_dir, it, start, what)
                 progress.append(row)
                 tb.log(row, row["env_steps"])
                 inject_fault("before-checkpoint", it)

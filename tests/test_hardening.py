@@ -1,0 +1,482 @@
+"""Runs that survive bad numbers, concurrent use and damaged files (one test per finding).
+
+Every refusal must be one clear paragraph with exit 2 (3 for NaN/inf), never a traceback,
+and must leave an existing run directory byte for byte as it was.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from click.testing import CliRunner
+from conftest import progress_numbers
+
+from drat_cli import checkpoint, registry
+from drat_cli import train as train_mod
+from drat_cli.cli import main
+from drat_cli.runlock import LOCK_FILE, DirectoryLock
+
+SMOKE = ("--env", "point-robot", "--method", "pearl", "--preset", "smoke", "--quiet")
+
+
+def hashes(folder: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(Path(folder).rglob("*"))
+        if p.is_file()
+    }
+
+
+def one_paragraph(out: str) -> str:
+    assert "Traceback" not in out, out
+    return " ".join(out.split())
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    """One finished smoke run (2 iterations); tests work on copies of it."""
+    run = tmp_path_factory.mktemp("trained") / "run"
+    result = CliRunner().invoke(main, ["train", *SMOKE, "--run-dir", str(run)])
+    assert result.exit_code == 0, result.output
+    return run
+
+
+@pytest.fixture
+def run_copy(trained, tmp_path) -> Path:
+    dest = tmp_path / "run"
+    shutil.copytree(trained, dest)
+    return dest
+
+
+class Killed(BaseException):
+    """Stands in for SIGKILL at a fault point, in-process."""
+
+
+def kill_at(monkeypatch, point: str, iteration: int) -> None:
+    def fault(p: str, it: int) -> None:
+        if (p, it) == (point, iteration):
+            raise Killed(f"{p}:{it}")
+
+    monkeypatch.setattr(train_mod, "inject_fault", fault)
+
+
+# -- 1. NaN and inf ------------------------------------------------------------------------
+def test_nan_stops_training_before_anything_is_overwritten(cli, tmp_path):
+    run = tmp_path / "run"
+    # on the smoke preset, seed 0, this reward scale makes loss/qf inf at iteration 2
+    out = cli(
+        "train", *SMOKE, "--run-dir", run, "base.reward_scale=1e18", "run.iterations=3", expect=3
+    ).output
+    text = one_paragraph(out)
+    assert "iteration 2" in text and "loss/qf = inf" in text and "not finite" in text
+    assert str(run / "checkpoints" / "latest.pt") in text and "iteration 1" in text
+    assert [int(r["iteration"]) for r in progress_numbers(run)] == [0, 1]  # no NaN row
+    payload = checkpoint.load(run / "checkpoints" / "latest.pt")
+    assert payload["iteration"] == 1 and checkpoint.nonfinite(payload, "") == []
+    assert not (run / "checkpoints" / "iter_000002.pt").exists()
+    cli("eval", run / "checkpoints" / "latest.pt", "--episodes", 1)  # the kept state loads
+
+
+def test_eval_and_resume_refuse_nonfinite_weights_and_eval_json_is_valid(cli, run_copy):
+    ckpt = run_copy / "checkpoints" / "latest.pt"
+    cli("eval", ckpt, "--episodes", 1)
+    text = (run_copy / "checkpoints" / "eval.json").read_text()
+    json.loads(text, parse_constant=lambda c: pytest.fail(f"bare {c} in eval.json"))
+    payload = torch.load(ckpt, weights_only=True)
+    name = next(iter(payload["base"]["agent"]))
+    tensor = payload["base"]["agent"][name]
+    tensor.view(-1)[0] = float("nan")
+    checkpoint.save(ckpt, {k: v for k, v in payload.items() if not k.startswith("format")})
+    before = hashes(run_copy)
+    for args in (("eval", ckpt), ("train", "--resume", run_copy, "--quiet", "run.iterations=3")):
+        text = one_paragraph(cli(*args, expect=2).output)
+        assert "non-finite values" in text and name.split(".")[0] in text, text
+    assert hashes(run_copy) == before
+
+
+def test_eval_json_never_holds_bare_nan():
+    from drat_cli.cli import json_safe
+
+    doc = json_safe({"mean": float("nan"), "per_task": [1.0, float("inf")], "n": 2})
+    assert json.dumps(doc, allow_nan=False) == '{"mean": null, "per_task": [1.0, null], "n": 2}'
+
+
+# -- 2. locks ------------------------------------------------------------------------------
+def test_a_run_directory_in_use_is_refused_with_the_holders_pid(cli, run_copy, tmp_path):
+    before = hashes(run_copy)
+    with DirectoryLock(run_copy, "run directory"):
+        out = cli("train", "--resume", run_copy, "--quiet", "run.iterations=3", expect=2).output
+        text = one_paragraph(out)
+        assert f"PID {os.getpid()}" in text and "in use by another drat process" in text
+    assert hashes(run_copy) == before  # the lock file is emptied again on release
+    assert (run_copy / LOCK_FILE).read_text() == ""
+    empty = tmp_path / "empty"  # a new run into a folder someone is about to use
+    empty.mkdir()
+    with DirectoryLock(empty, "run directory"):
+        out = cli("train", *SMOKE, "--run-dir", empty, expect=2).output
+        assert f"PID {os.getpid()}" in one_paragraph(out)
+    assert [p.name for p in empty.iterdir()] == [LOCK_FILE]
+
+
+def test_two_resumes_at_once_one_is_refused(run_copy):
+    """Two real processes: the second is refused while the first trains; no row doubles."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "drat_cli", "train", "--resume", str(run_copy), "--quiet"]
+    first = subprocess.Popen(
+        [*cmd, "run.iterations=40"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env
+    )
+    lock = run_copy / LOCK_FILE
+    deadline = time.monotonic() + 120
+    while not lock.read_text().strip() and first.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    second = subprocess.run(
+        [*cmd, "run.iterations=40"], capture_output=True, text=True, env=env, timeout=300
+    )
+    first_out, first_err = first.communicate(timeout=300)
+    assert first.returncode == 0, first_err.decode()
+    assert second.returncode == 2, second.stderr
+    text = one_paragraph(second.stderr)
+    assert f"PID {first.pid}" in text and "in use by another drat process" in text
+    assert [int(r["iteration"]) for r in progress_numbers(run_copy)] == list(range(40))
+
+
+def test_a_sweep_directory_in_use_is_refused_and_a_held_run_is_never_deleted(cli, tmp_path):
+    sweep = tmp_path / "sweep"
+    grid = ("--env", "point-robot", "--method", "pearl", "--seeds", "1", "--preset", "smoke")
+    sweep.mkdir()
+    with DirectoryLock(sweep, "sweep directory"):
+        text = one_paragraph(cli("sweep", *grid, "--sweep-dir", sweep, expect=2).output)
+        assert f"PID {os.getpid()}" in text and "sweep directory" in text
+    assert [p.name for p in sweep.iterdir()] == [LOCK_FILE]  # not even sweep.json
+    # a run that died before its first checkpoint, held by another trainer: the sweep
+    # used to rmtree it; now the trainer it starts is refused and the run is left alone
+    run = sweep / "point-robot" / "pearl" / "seed0"
+    run.mkdir(parents=True)
+    (run / "config.yaml").write_text(
+        cli(
+            "config", "show", "--env", "point-robot", "--method", "pearl", "--preset", "smoke"
+        ).output
+    )
+    with DirectoryLock(run, "run directory"):
+        before = hashes(run)
+        out = cli("sweep", *grid, "--sweep-dir", sweep, expect=2).output
+        assert "1 run(s) of the sweep failed" in one_paragraph(out)
+        assert hashes(run) == before
+    log = (sweep / "point-robot" / "pearl" / "seed0.log").read_text()
+    assert "in use by another drat process" in " ".join(log.split())
+
+
+# -- 3. checkpoint validation --------------------------------------------------------------
+def _damaged(payload: dict, how: str) -> dict:
+    p = {k: v for k, v in payload.items() if not k.startswith("format")}
+    if how.startswith("no "):
+        path = how[3:].split(".")
+        node = p
+        for key in path[:-1]:
+            node = node[key]
+        del node[path[-1]]
+    elif how == "mis-shaped":
+        name = next(iter(p["base"]["agent"]))
+        p["base"]["agent"][name] = torch.zeros(3, 3, 3)
+    elif how == "bigger net in config":
+        p["config"] = p["config"].replace("net_size: 32", "net_size: 64")
+    elif how == "another family":
+        p["config"] = p["config"].replace("name: point-robot\n", "name: sparse-point-robot\n")
+    return p
+
+
+@pytest.mark.parametrize(
+    "how, needle",
+    [
+        ("no config", "lacks 'config'"),
+        ("no base", "lacks 'base'"),
+        ("no iteration", "lacks 'iteration'"),
+        ("no relabeler", "lacks 'relabeler'"),
+        ("no target", "lacks 'target'"),
+        ("no base.agent", "base.agent is missing"),
+        ("mis-shaped", "has shape [3, 3, 3]"),
+        ("bigger net in config", "does not fit the agent"),
+        ("another family", "written for another run"),
+    ],
+)
+def test_damaged_checkpoints_are_refused_by_eval(cli, run_copy, how, needle):
+    ckpt = run_copy / "checkpoints" / "iter_000001.pt"
+    checkpoint.save(ckpt, _damaged(torch.load(ckpt, weights_only=True), how))
+    before = hashes(run_copy)
+    text = one_paragraph(cli("eval", ckpt, expect=2).output)
+    assert needle in text, text
+    assert hashes(run_copy) == before
+
+
+@pytest.mark.parametrize(
+    "how, needle",
+    [
+        ("no relabeler", "lacks 'relabeler'"),
+        ("no base.rng", "base.rng is missing"),
+        ("no base.replay", "base.replay is missing"),
+        ("no base.agent", "base.agent is missing"),
+        ("mis-shaped", "has shape [3, 3, 3]"),
+        ("another family", "env.name: 'sparse-point-robot' in the checkpoint"),
+    ],
+)
+def test_damaged_checkpoints_are_refused_by_resume(cli, run_copy, how, needle):
+    ckpt = run_copy / "checkpoints" / "latest.pt"
+    checkpoint.save(ckpt, _damaged(torch.load(ckpt, weights_only=True), how))
+    before = hashes(run_copy)
+    text = one_paragraph(cli("train", "--resume", run_copy, "run.iterations=3", expect=2).output)
+    assert needle in text, text
+    assert hashes(run_copy) == before
+
+
+# -- 4. config ranges ----------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "override, needle",
+    [
+        ("base.meta_batch=0", "base.meta_batch=0 must be >= 1"),
+        ("base.meta_batch=-3", "base.meta_batch=-3 must be >= 1"),
+        ("base.batch_size=0", "base.batch_size=0 must be >= 1"),
+        ("base.net_size=0", "base.net_size=0 must be >= 1"),
+        ("base.net_size=-5", "base.net_size=-5 must be >= 1"),
+        ("run.eval_every=0", "run.eval_every=0 must be >= 1"),
+        ("run.threads=0", "run.threads=0 must be >= 1"),
+        ("run.threads=-1", "run.threads=-1 must be >= 1"),
+        ("base.replay_buffer_size=1", "must be >= horizon (horizon = 20)"),
+        ("target.rho_max=-1", "target.rho_max=-1.0 must be > 0"),
+        ("base.latent_dim=0", "base.latent_dim=0 must be >= 1"),
+        ("run.iterations=0", "run.iterations=0 must be >= 1"),
+        ("run.iterations=-1", "run.iterations=-1 must be >= 1"),
+        ("run.checkpoint_every=-1", "run.checkpoint_every=-1 must be >= 0"),
+        ("base.discount=-1", "base.discount=-1.0 must lie in [0, 1]"),
+        ("base.discount=5", "base.discount=5.0 must lie in [0, 1]"),
+        ("base.soft_target_tau=2", "base.soft_target_tau=2.0 must lie in (0, 1]"),
+        ("target.horizon=0", "target.horizon=0 must be >= 1"),
+        ("base.transfer_batch_size=-1", "base.transfer_batch_size=-1 must be >= 0"),
+        ("base.policy_lr=inf", "base.policy_lr=inf must be a finite number > 0"),
+        ("base.qf_lr=0", "base.qf_lr=0.0 must be > 0"),
+        ("base.reward_scale=-inf", "base.reward_scale=-inf must be a finite number > 0"),
+        ("base.kl_lambda=nan", "base.kl_lambda=nan must be a finite number >= 0"),
+        ("base.encoder_hidden=[32,0]", "element 1 (0) must be >= 1"),
+    ],
+)
+def test_config_values_are_range_checked_before_the_run_directory_exists(
+    cli, tmp_path, override, needle
+):
+    run = tmp_path / "run"
+    args = ("--env", "point-robot", "--method", "drat", "--preset", "smoke", "--quiet")
+    text = one_paragraph(cli("train", *args, "--run-dir", run, override, expect=2).output)
+    assert "invalid config value" in text and needle in text, text
+    assert not run.exists()
+
+
+@pytest.mark.parametrize(
+    "content, needle",
+    [
+        (b"base: 5\n", "`base` must be a mapping"),
+        (b"base:\n  net_size: \xff\xfe\n", "is not UTF-8 text"),
+        (b"base: &x {encoder_hidden: [*x]}\n", "refers to itself through a YAML alias"),
+    ],
+)
+def test_bad_config_files_are_clear_errors(cli, tmp_path, content, needle):
+    f = tmp_path / "mine.yaml"
+    f.write_bytes(content)
+    run = tmp_path / "run"
+    text = one_paragraph(cli("train", *SMOKE, "--config", f, "--run-dir", run, expect=2).output)
+    assert needle in text and str(f) in text, text
+    assert not run.exists()
+
+
+def test_a_plugin_config_gets_the_same_range_checks():
+    from drat_cli.config import declared_ranges
+    from drat_cli.envs.locomotion import HopperParamsConfig
+
+    ranges = declared_ranges(HopperParamsConfig)  # inherited from two base dataclasses
+    assert ranges["n_train_tasks"] == ">= 1" and ranges["log_scale_limit"] == ">= 0"
+
+
+# -- 5. a run that died before its first checkpoint ----------------------------------------
+def test_a_run_that_died_before_its_first_checkpoint_restarts_in_place(
+    cli, tmp_path, monkeypatch, trained
+):
+    run = tmp_path / "run"
+    kill_at(monkeypatch, "before-checkpoint", 0)
+    with pytest.raises(Killed):
+        CliRunner().invoke(main, ["train", *SMOKE, "--run-dir", str(run)], catch_exceptions=False)
+    monkeypatch.undo()
+    assert (run / "config.yaml").is_file() and not (run / "checkpoints" / "latest.pt").exists()
+    assert len(progress_numbers(run)) == 1  # row 0 was written before the kill
+    before = hashes(run)
+    text = one_paragraph(cli("train", *SMOKE, "--run-dir", run, expect=2).output)
+    assert f"drat train --resume {run}" in text and "starts again from iteration 0" in text
+    assert hashes(run) == before
+    out = cli("train", "--resume", run, "--quiet").output
+    assert "starting it again from iteration 0" in one_paragraph(out)
+    assert progress_numbers(run) == progress_numbers(trained)
+
+
+# -- 6. snapshots and temporary files ------------------------------------------------------
+def test_a_kill_after_the_checkpoint_never_loses_a_snapshot(cli, tmp_path, monkeypatch, trained):
+    run = tmp_path / "run"
+    kill_at(monkeypatch, "after-checkpoint", 1)
+    with pytest.raises(Killed):
+        CliRunner().invoke(
+            main,
+            ["train", *SMOKE, "--run-dir", str(run), "run.iterations=3"],
+            catch_exceptions=False,
+        )
+    monkeypatch.undo()
+    ckpts = run / "checkpoints"
+    assert (ckpts / "iter_000001.pt").is_file()  # written before latest.pt of iteration 1
+    stale = ckpts / ".latest.pt.abc123.tmp"
+    stale.write_bytes(b"half a checkpoint")
+    cli("train", "--resume", run, "--quiet")
+    assert not stale.exists()
+    assert sorted(p.name for p in ckpts.iterdir()) == [
+        "iter_000000.pt",
+        "iter_000001.pt",
+        "iter_000002.pt",
+        "latest.pt",
+    ]
+    assert progress_numbers(run)[:2] == progress_numbers(trained)
+
+
+# -- 7. --resume and an edited config.yaml -------------------------------------------------
+@pytest.mark.parametrize(
+    "old, new, keys",
+    [
+        ("policy_lr: 0.0003", "policy_lr: 0.001", ["base.policy_lr"]),
+        ("discount: 0.99", "discount: 0.9", ["base.discount"]),
+        ("seed: 0", "seed: 7", ["run.seed"]),
+        ("net_size: 32", "net_size: 64", ["base.net_size"]),
+        ("threads: 1", "threads: 2", ["run.threads"]),
+        ("name: point-robot\n", "name: sparse-point-robot\n", ["env.name", "env.goal_radius"]),
+    ],
+)
+def test_resume_refuses_an_edited_config(cli, run_copy, old, new, keys):
+    cfg = run_copy / "config.yaml"
+    assert old in cfg.read_text()
+    cfg.write_text(cfg.read_text().replace(old, new, 1))
+    before = hashes(run_copy)
+    text = one_paragraph(cli("train", "--resume", run_copy, "run.iterations=3", expect=2).output)
+    assert "no longer describes the run" in text
+    for key in keys:
+        assert f"{key}:" in text, (key, text)
+    assert hashes(run_copy) == before
+
+
+def test_resume_overrides_and_iteration_counts(cli, run_copy):
+    before = hashes(run_copy)
+    text = one_paragraph(cli("train", "--resume", run_copy, "run.seed=7", expect=2).output)
+    assert "'run.seed=7'" in text and "run.iterations" in text
+    text = one_paragraph(cli("train", "--resume", run_copy, "run.iterations=1", expect=2).output)
+    assert "already done 2 iterations" in text and "run.iterations=3" in text
+    out = one_paragraph(cli("train", "--resume", run_copy, "--quiet").output)
+    assert "already finished its 2 iterations" in out
+    assert hashes(run_copy) == before  # config.yaml not rewritten by any of these
+    cli("train", "--resume", run_copy, "--quiet", "run.iterations=3", "run.eval_every=2")
+    cfg = yaml.safe_load((run_copy / "config.yaml").read_text())
+    assert cfg["run"]["iterations"] == 3 and cfg["run"]["eval_every"] == 2
+
+
+def test_seed_option_and_override_must_agree(cli):
+    show = ("config", "show", "--env", "point-robot", "--preset", "smoke")
+    text = one_paragraph(cli(*show, "--seed", "3", "run.seed=4", expect=2).output)
+    assert "--seed 3" in text and "run.seed=4" in text
+    assert yaml.safe_load(cli(*show, "--seed", "3", "run.seed=3").output)["run"]["seed"] == 3
+
+
+# -- 8. unusable run directories ----------------------------------------------------------
+def test_unusable_run_directories_are_clear_errors(cli, tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder")
+    text = one_paragraph(cli("train", *SMOKE, "--run-dir", afile / "sub", expect=2).output)
+    assert "is a file, not a directory" in text and str(afile) in text
+    assert afile.read_text() == "not a folder"
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def test_read_only_parent_is_a_clear_error(cli, tmp_path):
+    parent = tmp_path / "ro"
+    parent.mkdir()
+    parent.chmod(0o555)
+    try:
+        text = one_paragraph(cli("train", *SMOKE, "--run-dir", parent / "run", expect=2).output)
+        assert "is not writable" in text
+    finally:
+        parent.chmod(0o755)
+
+
+def test_a_folder_that_cannot_be_created_is_a_clear_error(cli, tmp_path, monkeypatch):
+    def refuse(self, *args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "mkdir", refuse)
+    text = one_paragraph(cli("train", *SMOKE, "--run-dir", tmp_path / "run", expect=2).output)
+    assert "cannot create run directory" in text and "Permission denied" in text
+
+
+# -- 9. plugins that exit, pickles ---------------------------------------------------------
+def test_a_plugin_calling_sys_exit_is_listed_as_failed(cli, tmp_path, monkeypatch):
+    from importlib.metadata import EntryPoint
+
+    (tmp_path / "exiting_plugin.py").write_text("import sys\nsys.exit(3)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    real = registry._entry_points
+
+    def with_bad(group):
+        found = dict(real(group))
+        if group == "drat.envs":
+            found["exiting"] = (EntryPoint("exiting", "exiting_plugin:Family", group),)
+        return found
+
+    monkeypatch.setattr(registry, "_entry_points", with_bad)
+    out = cli("list", "envs").output
+    text = " ".join(out.split())
+    assert "exiting" in text and "SystemExit" in text and "point-robot" in text
+    with pytest.raises(registry.PluginError, match="SystemExit"):
+        registry.load("envs", "exiting")
+
+
+def test_a_plain_pickle_is_not_loaded_and_torchs_advice_is_not_repeated(cli, tmp_path):
+    f = tmp_path / "model.pt"
+    f.write_bytes(pickle.dumps({"weights": [1.0, 2.0]}))
+    text = one_paragraph(cli("eval", f, expect=2).output)
+    assert "not a drat checkpoint" in text and "never unpickles" in text
+    assert "weights_only" not in text
+
+
+# -- 10. small things ----------------------------------------------------------------------
+def test_training_prints_one_plain_line_per_iteration_off_a_terminal(cli, tmp_path):
+    args = ("--env", "point-robot", "--method", "pearl", "--preset", "smoke")
+    out = cli("train", *args, "--run-dir", tmp_path / "r").output
+    lines = [line for line in out.splitlines() if line.startswith("iteration ")]
+    assert [line.split(" · ")[0] for line in lines] == ["iteration 1/2", "iteration 2/2"]
+    assert "env steps" in lines[0] and "ETA" in lines[0]
+
+
+def test_sweep_seeds_take_counts_ranges_and_lists(tmp_path):
+    from drat_cli.config import ConfigError
+    from drat_cli.sweep import parse_seeds, write_spec
+
+    assert parse_seeds("3") == [0, 1, 2]
+    assert parse_seeds("3-5") == [3, 4, 5]
+    assert parse_seeds("0,2,7") == [0, 2, 7]
+    assert parse_seeds("0,4-6") == [0, 4, 5, 6]
+    for bad in ("0", "5-3", "a", "1,,2", "-1"):
+        with pytest.raises(ConfigError, match="--seeds"):
+            parse_seeds(bad)
+    spec = {"envs": ["e"], "methods": ["m"], "seeds": 2, "preset": None, "overrides": []}
+    (tmp_path / "sweep.json").write_text(json.dumps(spec))  # a sweep of older drat
+    grown = write_spec(tmp_path, {**spec, "seeds": [3, 4]})
+    assert grown["seeds"] == [0, 1, 3, 4]
+    assert json.loads((tmp_path / "sweep.json").read_text())["seeds"] == [0, 1, 3, 4]
