@@ -165,7 +165,10 @@ class LiveDisplay:
         finished = done - self.start_iter
         eta = f"{(self.total - done) * elapsed / finished:,.0f} s" if finished > 0 else "?"
         parts = [f"iteration {done}/{self.total}", f"env steps {int(row.get('env_steps', 0)):,}"]
-        for key, label in (("eval/return_test", "test return"), ("eval/return_train", "train")):
+        for key, label in (
+            ("eval/return_test", "test return"),
+            ("eval/return_train", "train return"),
+        ):
             value = row.get(key)
             if isinstance(value, float) and math.isfinite(value):
                 parts.append(f"{label} {value:.4g}")
