@@ -130,25 +130,45 @@ def test_a_run_directory_in_use_is_refused_with_the_holders_pid(cli, run_copy, t
 
 
 def test_two_resumes_at_once_one_is_refused(run_copy):
-    """Two real processes: the second is refused while the first trains; no row doubles."""
+    """Two real processes: the second is refused while the first trains; no row doubles.
+
+    The second process imports drat while the first starts, then waits for a line on its
+    stdin, sent once the first holds the lock, so that the test needs no long run."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    cmd = [sys.executable, "-m", "drat_cli", "train", "--resume", str(run_copy), "--quiet"]
+    args = ["train", "--resume", str(run_copy), "--quiet", "run.iterations=8"]
+    waiting = (
+        "import sys\n"
+        "from drat_cli.cli import main\n"
+        "sys.stdin.readline()\n"
+        f"main({args!r}, prog_name='drat')\n"
+    )
+    second = subprocess.Popen(
+        [sys.executable, "-c", waiting],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     first = subprocess.Popen(
-        [*cmd, "run.iterations=40"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env
+        [sys.executable, "-m", "drat_cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
     )
     lock = run_copy / LOCK_FILE
     deadline = time.monotonic() + 120
     while not lock.read_text().strip() and first.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.02)
-    second = subprocess.run(
-        [*cmd, "run.iterations=40"], capture_output=True, text=True, env=env, timeout=300
-    )
-    first_out, first_err = first.communicate(timeout=300)
-    assert first.returncode == 0, first_err.decode()
-    assert second.returncode == 2, second.stderr
-    text = one_paragraph(second.stderr)
+        time.sleep(0.01)
+    assert first.poll() is None, first.communicate()
+    _, second_err = second.communicate("go\n", timeout=300)
+    _, first_err = first.communicate(timeout=300)
+    assert first.returncode == 0, first_err
+    assert second.returncode == 2, second_err
+    text = one_paragraph(second_err)
     assert f"PID {first.pid}" in text and "in use by another drat process" in text
-    assert [int(r["iteration"]) for r in progress_numbers(run_copy)] == list(range(40))
+    assert [int(r["iteration"]) for r in progress_numbers(run_copy)] == list(range(8))
 
 
 def test_a_sweep_directory_in_use_is_refused_and_a_held_run_is_never_deleted(cli, tmp_path):

@@ -209,17 +209,6 @@ def restore(comps: Components, payload: dict, weights_only: bool = False, path: 
         ) from None
 
 
-def prepare_new_run(run_dir: Path, cfg: DictConfig) -> None:
-    """Create `run_dir` for a new run (kept for callers of the library; `train` locks)."""
-    rundir.check_new_run_dir(run_dir)
-    rundir.create_run_dir(run_dir)
-    rundir.write_new_run(run_dir, cfg, run_metadata(cfg))
-
-
-def load_run_config(run_dir: Path) -> DictConfig:
-    return rundir.load_run_config(run_dir)
-
-
 def train(
     cfg: DictConfig,
     run_dir: Path,
