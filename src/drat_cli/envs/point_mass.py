@@ -65,6 +65,8 @@ class PointRobotGoalParamsSparseConfig(MujocoFamilyConfig):
     name: str = "point-robot-goal-params-sparse"
     goal_radius: float = 0.2
 
+    RANGES: ClassVar[dict[str, str]] = {"goal_radius": "> 0"}
+
 
 def _xy_distance(goals: np.ndarray, next_state: np.ndarray) -> np.ndarray:
     diff = next_state[..., :2] - goals

@@ -27,6 +27,8 @@ class SparsePointRobotConfig(FamilyConfig):
     name: str = "sparse-point-robot"
     goal_radius: float = 0.2
 
+    RANGES: ClassVar[dict[str, str]] = {"goal_radius": "> 0"}
+
 
 def goal_distance(goals: np.ndarray, state: np.ndarray) -> np.ndarray:
     diff = state[..., :2] - goals

@@ -16,7 +16,7 @@ recent `cache_size` trajectories, which keeps the pool on-policy-ish. Needs a go
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any, ClassVar, cast
 
 import numpy as np
 import torch
@@ -55,6 +55,13 @@ class HTRRelabelConfig:
     relabel_prob: float = 0.5  # chance a meta-batch slot becomes a hindsight task
     pool_size: int = 64  # hindsight episodes built per iteration
     goal_from: str = "final"  # final: goal of the last reached state; random: of any reached
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "cache_size": ">= 1",
+        "relabel_prob": "[0, 1]",
+        "pool_size": ">= 1",
+        "goal_from": "{final, random}",
+    }
 
 
 def check_goal_family(family: Any) -> GoalFamily:

@@ -24,6 +24,8 @@ class TDConfig:
     # on its own, so its windows are single steps whatever this says
     horizon: int = 20
 
+    RANGES: ClassVar[dict[str, str]] = {"horizon": ">= 1"}
+
 
 class TDTarget:
     """One-step relabelled TD target; stateless."""
