@@ -26,15 +26,16 @@ class UserError(click.ClickException):
 
     exit_code = 2
 
-    def __init__(self, message: str, exit_code: int | None = None) -> None:
-        super().__init__(message)
-        if exit_code is not None:
-            self.exit_code = exit_code
-
     def show(self, file=None) -> None:
         err_console.print(
             f"[bold red]error:[/] {self.message}", highlight=False, soft_wrap=True, markup=True
         )
+
+
+class DivergedUserError(UserError):
+    """Training stopped on a non-finite number: its own exit code (DIVERGED_EXIT)."""
+
+    exit_code = 3  # train.DIVERGED_EXIT (not imported here: train imports torch)
 
 
 def friendly_errors(fn):
@@ -52,7 +53,7 @@ def friendly_errors(fn):
         try:
             return fn(*args, **kwargs)
         except DivergedError as exc:
-            raise UserError(escape(str(exc)), exit_code=exc.exit_code) from None
+            raise DivergedUserError(escape(str(exc))) from None
         except (ConfigError, PluginError, CheckpointError, RunError, LockError) as exc:
             raise UserError(escape(str(exc))) from None
         except OSError as exc:  # a folder or file the command cannot use

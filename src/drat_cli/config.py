@@ -275,7 +275,7 @@ def _config_classes(cfg: DictConfig) -> dict[str, type]:
         except registry.PluginError as exc:
             raise ConfigError(str(exc)) from None
         config_cls = getattr(plugin, "Config", None)
-        if config_cls is not None and is_dataclass(config_cls):
+        if isinstance(config_cls, type) and is_dataclass(config_cls):
             out[section] = config_cls
     return out
 
