@@ -1,4 +1,4 @@
-"""Shared helpers: run the CLI in-process and read run directories."""
+"""Shared helpers: run the CLI in-process, crash a run in-process, read run directories."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from click.testing import CliRunner
 
 from drat_cli.cli import main
 from drat_cli.logging import TIMING_PREFIX
+from drat_cli.train import FAULT_ENV, SimulatedCrash
 
 
 @pytest.fixture
@@ -21,6 +22,20 @@ def cli():
         if expect is not None:
             assert result.exit_code == expect, result.output
         return result
+
+    return run
+
+
+@pytest.fixture
+def crash(monkeypatch):
+    """`crash(point, K, *args)`: run `drat *args` in-process and crash it at the fault point
+    `point` of iteration K (drat_cli.train.inject_fault), as a kill of the process would."""
+
+    def run(point: str, iteration: int, *args: str) -> None:
+        with monkeypatch.context() as m:
+            m.setenv(FAULT_ENV, f"raise:{point}:{iteration}")
+            with pytest.raises(SimulatedCrash):
+                CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
 
     return run
 

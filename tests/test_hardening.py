@@ -23,7 +23,6 @@ from click.testing import CliRunner
 from conftest import progress_numbers
 
 from drat_cli import checkpoint, registry
-from drat_cli import train as train_mod
 from drat_cli.cli import main
 from drat_cli.runlock import LOCK_FILE, DirectoryLock
 
@@ -57,18 +56,6 @@ def run_copy(trained, tmp_path) -> Path:
     dest = tmp_path / "run"
     shutil.copytree(trained, dest)
     return dest
-
-
-class Killed(BaseException):
-    """Stands in for SIGKILL at a fault point, in-process."""
-
-
-def kill_at(monkeypatch, point: str, iteration: int) -> None:
-    def fault(p: str, it: int) -> None:
-        if (p, it) == (point, iteration):
-            raise Killed(f"{p}:{it}")
-
-    monkeypatch.setattr(train_mod, "inject_fault", fault)
 
 
 # -- 1. NaN and inf ------------------------------------------------------------------------
@@ -326,13 +313,10 @@ def test_a_plugin_config_gets_the_same_range_checks():
 
 # -- 5. a run that died before its first checkpoint ----------------------------------------
 def test_a_run_that_died_before_its_first_checkpoint_restarts_in_place(
-    cli, tmp_path, monkeypatch, trained
+    cli, crash, tmp_path, trained
 ):
     run = tmp_path / "run"
-    kill_at(monkeypatch, "before-checkpoint", 0)
-    with pytest.raises(Killed):
-        CliRunner().invoke(main, ["train", *SMOKE, "--run-dir", str(run)], catch_exceptions=False)
-    monkeypatch.undo()
+    crash("before-checkpoint", 0, "train", *SMOKE, "--run-dir", run)
     assert (run / "config.yaml").is_file() and not (run / "checkpoints" / "latest.pt").exists()
     assert len(progress_numbers(run)) == 1  # row 0 was written before the kill
     before = hashes(run)
@@ -345,16 +329,9 @@ def test_a_run_that_died_before_its_first_checkpoint_restarts_in_place(
 
 
 # -- 6. snapshots and temporary files ------------------------------------------------------
-def test_a_kill_after_the_checkpoint_never_loses_a_snapshot(cli, tmp_path, monkeypatch, trained):
+def test_a_kill_after_the_checkpoint_never_loses_a_snapshot(cli, crash, tmp_path, trained):
     run = tmp_path / "run"
-    kill_at(monkeypatch, "after-checkpoint", 1)
-    with pytest.raises(Killed):
-        CliRunner().invoke(
-            main,
-            ["train", *SMOKE, "--run-dir", str(run), "run.iterations=3"],
-            catch_exceptions=False,
-        )
-    monkeypatch.undo()
+    crash("after-checkpoint", 1, "train", *SMOKE, "--run-dir", run, "run.iterations=3")
     ckpts = run / "checkpoints"
     assert (ckpts / "iter_000001.pt").is_file()  # written before latest.pt of iteration 1
     stale = ckpts / ".latest.pt.abc123.tmp"

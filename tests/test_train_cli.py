@@ -13,6 +13,8 @@ import torch
 import yaml
 from conftest import progress_numbers
 
+from drat_cli.train import FAULT_POINTS
+
 SMOKE = ("--env", "point-robot", "--method", "pearl", "--preset", "smoke", "--quiet")
 
 
@@ -56,23 +58,50 @@ def test_same_seed_same_numbers_and_other_seed_differs(cli, tmp_path):
     assert a != c
 
 
-def test_resume_after_kill_matches_uninterrupted_run(cli, tmp_path):
+def test_resume_after_kill_matches_uninterrupted_run(cli, crash, tmp_path):
+    """The one real kill of a training process (os._exit(137) at a fault point; the other
+    kill tests crash in-process): its run directory is the one a simulated crash at the
+    same point leaves, and resuming it gives the uninterrupted run's numbers."""
     straight = tmp_path / "straight"
     cli("train", *SMOKE, "--run-dir", straight, "run.iterations=4")
-    for point in ("after-checkpoint", "before-checkpoint"):
-        killed = tmp_path / point
-        proc = drat_subprocess(
-            "train",
-            *SMOKE,
-            "--run-dir",
-            killed,
-            "run.iterations=4",
-            env={"DRAT_FAULT": f"{point}:1"},
-        )
-        assert proc.returncode == 137, proc.stderr
-        assert len(progress_numbers(killed)) == 2  # rows 0 and 1 were written before the kill
-        cli("train", "--resume", killed, "--quiet")
-        assert progress_numbers(killed) == progress_numbers(straight), point
+    killed, simulated = tmp_path / "killed", tmp_path / "simulated"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "drat_cli", "train", *SMOKE, "--run-dir", killed]
+        + ["run.iterations=4"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "DRAT_FAULT": "before-checkpoint:1"},
+    )
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 137, err
+    crash("before-checkpoint", 1, "train", *SMOKE, "--run-dir", simulated, "run.iterations=4")
+    files = sorted(str(p.relative_to(killed)) for p in killed.rglob("*"))
+    assert files == sorted(str(p.relative_to(simulated)) for p in simulated.rglob("*"))
+    assert "plots" not in files and "checkpoints/iter_000001.pt" not in files, files
+    for run, pid in ((killed, proc.pid), (simulated, os.getpid())):
+        assert (run / ".drat.lock").read_text() == f"{pid}\n"  # a kill never empties it
+    for name in ("checkpoints/latest.pt", "checkpoints/iter_000000.pt", "config.yaml"):
+        assert (killed / name).read_bytes() == (simulated / name).read_bytes(), name
+    assert len(progress_numbers(killed)) == 2  # rows 0 and 1 were written before the kill
+    assert progress_numbers(killed) == progress_numbers(simulated)
+    cli("train", "--resume", killed, "--quiet")
+    assert progress_numbers(killed) == progress_numbers(straight)
+
+
+def test_resume_after_a_crash_at_each_fault_point_matches_uninterrupted_run(cli, crash, tmp_path):
+    straight = tmp_path / "straight"
+    cli("train", *SMOKE, "--run-dir", straight, "run.iterations=4")
+    for point in FAULT_POINTS:
+        crashed = tmp_path / point
+        crash(point, 1, "train", *SMOKE, "--run-dir", crashed, "run.iterations=4")
+        assert len(progress_numbers(crashed)) == 2  # rows 0 and 1 were written before
+        snapshot = (crashed / "checkpoints" / "iter_000001.pt").exists()
+        assert snapshot == (point != "before-checkpoint"), point
+        latest = torch.load(crashed / "checkpoints" / "latest.pt", weights_only=True)
+        assert latest["iteration"] == (1 if point == "after-checkpoint" else 0), point
+        cli("train", "--resume", crashed, "--quiet")
+        assert progress_numbers(crashed) == progress_numbers(straight), point
 
 
 def test_resume_with_more_iterations_equals_longer_run(cli, tmp_path):
@@ -239,20 +268,13 @@ def test_module_entry_point(tmp_path):
 
 
 @pytest.mark.parametrize("method", ["drat", "hfr", "htr"])
-def test_resume_restores_transfer_state(cli, tmp_path, method):
+def test_resume_restores_transfer_state(cli, crash, tmp_path, method):
     """Relabeler caches, ρ_l, the dynamics model and its optimiser survive a kill."""
     args = ("--env", "point-robot", "--method", method, "--preset", "smoke", "--quiet")
     cli("train", *args, "--run-dir", tmp_path / "straight", "run.iterations=4")
     killed = tmp_path / "killed"
-    proc = drat_subprocess(
-        "train",
-        *args,
-        "--run-dir",
-        killed,
-        "run.iterations=4",
-        env={"DRAT_FAULT": "after-checkpoint:1"},
-    )
-    assert proc.returncode == 137, proc.stderr
+    crash("after-checkpoint", 1, "train", *args, "--run-dir", killed, "run.iterations=4")
+    assert len(progress_numbers(killed)) == 2
     cli("train", "--resume", killed, "--quiet")
     straight = progress_numbers(tmp_path / "straight")
     assert progress_numbers(killed) == straight

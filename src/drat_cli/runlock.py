@@ -79,5 +79,11 @@ class DirectoryLock:
     def __enter__(self) -> DirectoryLock:
         return self.acquire()
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if getattr(exc_type, "simulates_kill", False) and self.fd is not None:
+            # drat_cli.train.SimulatedCrash: drop the lock as the kernel does when the process
+            # is killed (closing the descriptor), leaving the PID in the file
+            os.close(self.fd)
+            self.fd = None
+            return
         self.release()

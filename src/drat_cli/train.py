@@ -31,18 +31,38 @@ from drat_cli.runlock import DirectoryLock
 
 __all__ = ["RunError", "DivergedError", "train", "resume_run", "build", "evaluate_checkpoint"]
 
-# test hook: "before-checkpoint:K", "after-snapshot:K" (iter_K.pt written, latest.pt not yet)
-# or "after-checkpoint:K" kills the process at that point of iteration K
+# test hook: DRAT_FAULT="POINT:K" kills the process (os._exit(137), as SIGKILL would leave
+# it) at POINT of iteration K, where POINT is "before-checkpoint", "after-snapshot" (iter_K.pt
+# written, latest.pt not yet) or "after-checkpoint"; "raise:POINT:K" raises SimulatedCrash
+# there instead, so that tests can crash and resume a run without starting a process
 FAULT_ENV = "DRAT_FAULT"
+FAULT_POINTS = ("before-checkpoint", "after-snapshot", "after-checkpoint")
 DIVERGED_EXIT = 3  # the exit code of `drat train` when training produced NaN or inf
 # the metrics whose non-finite values stop training (losses, and gradient norms if reported)
 GUARDED_METRICS = ("loss/", "grad/")
 
 
+class SimulatedCrash(BaseException):
+    """A kill at a fault point, simulated in-process (DRAT_FAULT=raise:POINT:K; tests only).
+
+    A BaseException, so that no `except Exception` handler catches it. On the way out the
+    run directory is left as a kill leaves it: the lock is dropped the way the kernel drops
+    it, with the PID still in the lock file (`DirectoryLock.__exit__`); no plots are drawn;
+    the only cleanup that runs closes the TensorBoard writer, which is flushed after every
+    row anyway. progress.csv and checkpoints are closed files at every fault point."""
+
+    simulates_kill = True  # read by DirectoryLock.__exit__
+
+
 def inject_fault(point: str, iteration: int) -> None:
     """Die like a killed process at `point` of iteration K when DRAT_FAULT asks (tests only)."""
-    if os.environ.get(FAULT_ENV) == f"{point}:{iteration}":
+    fault = os.environ.get(FAULT_ENV)
+    if not fault:
+        return
+    if fault == f"{point}:{iteration}":
         os._exit(137)
+    if fault == f"raise:{point}:{iteration}":
+        raise SimulatedCrash(f"{FAULT_ENV}={fault}")
 
 
 class DivergedError(RunError):
