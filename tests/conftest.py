@@ -13,6 +13,15 @@ from drat_cli.logging import TIMING_PREFIX
 from drat_cli.train import FAULT_ENV, SimulatedCrash
 
 
+@pytest.fixture(autouse=True)
+def _no_run_plots(request, monkeypatch):
+    """Drawing a run's two PNGs takes longer than a whole smoke run of point-robot; tests
+    that do not look at them (all but those marked `plots`) skip drawing. `drat plot` and
+    the runs a sweep starts as processes still draw."""
+    if request.node.get_closest_marker("plots") is None:
+        monkeypatch.setattr("drat_cli.plots.plot_run", lambda run_dir: [])
+
+
 @pytest.fixture
 def cli():
     runner = CliRunner()

@@ -28,6 +28,7 @@ def drat_subprocess(*args: str, env: dict | None = None) -> subprocess.Completed
     )
 
 
+@pytest.mark.plots
 def test_run_directory_contents(cli, tmp_path):
     run = tmp_path / "run"
     cli("train", *SMOKE, "--run-dir", run)
