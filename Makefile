@@ -4,6 +4,10 @@ PY     := $(VENV)/bin/python
 DRAT   := $(VENV)/bin/drat
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 DEMO_DIR ?= runs/demo
+# pytest-xdist workers for `make test` (PYTEST_WORKERS=auto: one per core; 0: no workers);
+# --dist loadgroup keeps the tests of one xdist_group (an installed plugin) in one worker
+PYTEST_WORKERS ?= 2
+PYTEST := $(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup
 
 .PHONY: install demo test test-slow lint bench clean
 
@@ -24,10 +28,10 @@ demo: install
 	$(DRAT) eval $(DEMO_DIR)/checkpoints/latest.pt --tasks test
 
 test: install
-	$(PY) -m pytest -q
+	$(PYTEST)
 
 test-slow: install
-	$(PY) -m pytest -q -m slow
+	$(PYTEST) -m slow
 
 lint: install
 	$(VENV)/bin/ruff check src tests bench plugins registry

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -61,6 +62,14 @@ def test_presets_exist():
 
 
 def test_wheel_ships_registry_yaml(tmp_path):
+    # pip builds in the source tree (build/, src/*.egg-info): build a copy of what the wheel
+    # is made from, never the repository
+    source = tmp_path / "source"
+    leftovers = shutil.ignore_patterns("build", "dist", "*.egg-info", "__pycache__")
+    for part in ("src", "registry"):
+        shutil.copytree(ROOT / part, source / part, ignore=leftovers)
+    for part in ("pyproject.toml", "README.md"):
+        shutil.copy2(ROOT / part, source / part)
     subprocess.run(
         [
             sys.executable,
@@ -72,7 +81,7 @@ def test_wheel_ships_registry_yaml(tmp_path):
             "-q",
             "-w",
             str(tmp_path),
-            str(ROOT),
+            str(source),
         ],
         check=True,
         capture_output=True,

@@ -3,17 +3,30 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from drat_cli import registry
+
 ROOT = Path(__file__).resolve().parents[1]
+
+# one install per worker under pytest-xdist: the tests of this file run in one worker
+pytestmark = pytest.mark.xdist_group("drat-example")
 
 
 @pytest.fixture(scope="module")
 def plugin_site(tmp_path_factory):
+    # pip builds in the source tree (build/, *.egg-info): build a copy, never the repository
+    source = tmp_path_factory.mktemp("src") / "drat-example"
+    shutil.copytree(
+        ROOT / "plugins" / "drat-example",
+        source,
+        ignore=shutil.ignore_patterns("build", "dist", "*.egg-info", "__pycache__"),
+    )
     site = tmp_path_factory.mktemp("site")
     subprocess.run(
         [
@@ -26,13 +39,25 @@ def plugin_site(tmp_path_factory):
             "--no-build-isolation",
             "--target",
             str(site),
-            str(ROOT / "plugins" / "drat-example"),
+            str(source),
         ],
         check=True,
         capture_output=True,
         timeout=300,
     )
     return site
+
+
+@pytest.fixture
+def plugin_in_process(plugin_site, monkeypatch):
+    """The installed plugin seen by this process, as PYTHONPATH shows it to a new one."""
+    monkeypatch.syspath_prepend(str(plugin_site))
+    registry._entry_points.cache_clear()
+    yield plugin_site
+    monkeypatch.undo()
+    registry._entry_points.cache_clear()
+    for name in [m for m in sys.modules if m.split(".")[0] == "drat_example"]:
+        del sys.modules[name]
 
 
 def drat(site: Path, *args: str) -> subprocess.CompletedProcess:
@@ -57,10 +82,9 @@ def test_list_sees_the_plugins(plugin_site):
         assert "ok" in row[0]
 
 
-def test_train_uses_the_plugin_family_and_relabeler(plugin_site, tmp_path):
+def test_train_uses_the_plugin_family_and_relabeler(cli, plugin_in_process, tmp_path):
     run = tmp_path / "run"
-    out = drat(
-        plugin_site,
+    cli(
         "train",
         "--env",
         "example-line",
@@ -72,14 +96,13 @@ def test_train_uses_the_plugin_family_and_relabeler(plugin_site, tmp_path):
         "smoke",
         "--quiet",
         "--run-dir",
-        str(run),
+        run,
     )
-    assert out.returncode == 0, out.stderr + out.stdout
     text = (run / "progress.csv").read_text()
     header = text.splitlines()[0].split(",")
     last = dict(zip(header, text.splitlines()[-1].split(","), strict=True))
     assert float(last["transfer/trajectories"]) > 0  # the relabeler's batch reached the base
     meta = (run / "metadata.json").read_text()
     assert "drat-example" in meta
-    out = drat(plugin_site, "envs", "show", "example-line")
-    assert "-|s' - g|" in out.stdout
+    out = cli("envs", "show", "example-line").output
+    assert "-|s' - g|" in out
