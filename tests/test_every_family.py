@@ -14,6 +14,12 @@ from drat_cli.config import registry_names
 FAMILIES = [n for n in registry.names("envs")]
 PAIRS = [(f, b) for f in FAMILIES for b in registry.load("envs", f).backends]
 METHODS = registry_names("methods")
+# the smoke preset made smaller where these tests look only at whether a family (or method)
+# runs: fewer tasks and gradient steps, one evaluation at the end; every phase of
+# collection, training and evaluation still runs, and every diagnostic is still written
+FEWER_TASKS = ("env.n_train_tasks=2", "env.n_test_tasks=1", "base.meta_batch=2")
+SMALLER = ("base.num_tasks_sample=1", "base.num_train_steps_per_itr=1", "run.eval_every=2")
+ONE_TEST_TASK = ("env.n_test_tasks=1", "base.num_train_steps_per_itr=1", "run.eval_every=3")
 
 
 def last_row(run_dir) -> dict[str, str]:
@@ -43,6 +49,8 @@ def test_pearl_smoke_on_every_family_and_backend(cli, tmp_path, family, backend)
         "--quiet",
         "--run-dir",
         run,
+        *FEWER_TASKS,
+        *SMALLER,
     )
     row = last_row(run)
     assert int(row["iteration"]) == 1 and int(row["env_steps"]) > 0
@@ -60,7 +68,7 @@ def run_method(cli, tmp_path, family, method):
         out = cli(*args, "--run-dir", run, expect=2).output
         assert "goal" in out  # HTR needs goals; a clear error, not a traceback
         return
-    cli(*args, "--run-dir", run, "run.iterations=3")
+    cli(*args, "--run-dir", run, "run.iterations=3", *ONE_TEST_TASK)
     assert_finite_diagnostics(last_row(run))
 
 
