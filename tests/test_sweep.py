@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 
+import pytest
 from conftest import progress_numbers
 
 GRID = (
@@ -23,6 +24,7 @@ GRID = (
 )
 
 
+@pytest.mark.processes
 def test_sweep_runs_resumes_and_plots(cli, tmp_path, monkeypatch):
     sweep = tmp_path / "sweep"
     # every run is killed right after its first checkpoint: the sweep reports the failures
@@ -31,7 +33,12 @@ def test_sweep_runs_resumes_and_plots(cli, tmp_path, monkeypatch):
     assert "2 run(s) of the sweep failed" in out
     assert len(progress_numbers(sweep / "point-robot" / "pearl" / "seed0")) == 1
     monkeypatch.delenv("DRAT_FAULT")
-    cli("sweep", *GRID, "--sweep-dir", sweep)  # resumes both from their checkpoints
+    air = sweep / "point-robot" / "air" / "seed0"
+    cli("train", "--resume", air, "--quiet")  # one run finished outside the sweep
+    before = os.stat(air / "progress.csv").st_mtime_ns
+    out = cli("sweep", *GRID, "--sweep-dir", sweep).output  # resumes pearl from its checkpoint
+    assert "2/2 runs finished" in " ".join(out.split())
+    assert os.stat(air / "progress.csv").st_mtime_ns == before  # finished: skipped
     cli(
         "train",
         "--env",
@@ -47,12 +54,12 @@ def test_sweep_runs_resumes_and_plots(cli, tmp_path, monkeypatch):
         tmp_path / "alone",
         "run.threads=1",
     )
-    resumed = progress_numbers(sweep / "point-robot" / "pearl" / "seed0")
-    assert resumed == progress_numbers(tmp_path / "alone")
-    before = os.stat(sweep / "point-robot" / "air" / "seed0" / "progress.csv").st_mtime_ns
+    pearl = sweep / "point-robot" / "pearl" / "seed0"
+    assert progress_numbers(pearl) == progress_numbers(tmp_path / "alone")
+    before = {r: os.stat(r / "progress.csv").st_mtime_ns for r in (air, pearl)}
     out = cli("sweep", *GRID, "--sweep-dir", sweep).output  # everything finished: skipped
     assert "2/2 runs finished" in " ".join(out.split())
-    assert os.stat(sweep / "point-robot" / "air" / "seed0" / "progress.csv").st_mtime_ns == before
+    assert {r: os.stat(r / "progress.csv").st_mtime_ns for r in (air, pearl)} == before
     cli("plot", sweep)
     assert (sweep / "plots" / "point-robot-returns.png").is_file()
     rows = json.loads((sweep / "summary.json").read_text())
