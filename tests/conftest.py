@@ -10,7 +10,19 @@ from click.testing import CliRunner
 
 from drat_cli.cli import main
 from drat_cli.logging import TIMING_PREFIX
-from drat_cli.train import FAULT_ENV, SimulatedCrash
+
+
+def pytest_configure(config):
+    if hasattr(config, "workerinput"):  # a pytest-xdist worker: `make test` runs one per core
+        import torch
+
+        torch.set_num_threads(1)  # as training does (run.threads): no threads fighting for cores
+
+
+def pytest_collection_modifyitems(items):
+    """Tests that start drat processes take longest: they run first, so that no pytest-xdist
+    worker is left with one of them at the end (the rest keep their order)."""
+    items.sort(key=lambda item: item.get_closest_marker("processes") is None)
 
 
 @pytest.fixture(autouse=True)
@@ -39,6 +51,8 @@ def cli():
 def crash(monkeypatch):
     """`crash(point, K, *args)`: run `drat *args` in-process and crash it at the fault point
     `point` of iteration K (drat_cli.train.inject_fault), as a kill of the process would."""
+
+    from drat_cli.train import FAULT_ENV, SimulatedCrash  # torch: not in pytest-xdist's controller
 
     def run(point: str, iteration: int, *args: str) -> None:
         with monkeypatch.context() as m:

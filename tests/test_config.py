@@ -61,6 +61,7 @@ def test_presets_exist():
     assert paper.run.iterations == 500
 
 
+@pytest.mark.processes
 def test_wheel_ships_registry_yaml(tmp_path):
     # pip builds in the source tree (build/, src/*.egg-info): build a copy of what the wheel
     # is made from, never the repository

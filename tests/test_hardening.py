@@ -116,6 +116,7 @@ def test_a_run_directory_in_use_is_refused_with_the_holders_pid(cli, run_copy, t
     assert [p.name for p in empty.iterdir()] == [LOCK_FILE]
 
 
+@pytest.mark.processes
 def test_two_resumes_at_once_one_is_refused(run_copy):
     """Two real processes: the second is refused while the first trains; no row doubles.
 
@@ -158,6 +159,7 @@ def test_two_resumes_at_once_one_is_refused(run_copy):
     assert [int(r["iteration"]) for r in progress_numbers(run_copy)] == list(range(8))
 
 
+@pytest.mark.processes
 def test_a_sweep_directory_in_use_is_refused_and_a_held_run_is_never_deleted(cli, tmp_path):
     sweep = tmp_path / "sweep"
     grid = ("--env", "point-robot", "--method", "pearl", "--seeds", "1", "--preset", "smoke")

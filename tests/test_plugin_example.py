@@ -71,6 +71,7 @@ def drat(site: Path, *args: str) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.processes
 def test_list_sees_the_plugins(plugin_site):
     out = drat(plugin_site, "list")
     assert out.returncode == 0, out.stderr

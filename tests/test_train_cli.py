@@ -59,6 +59,7 @@ def test_same_seed_same_numbers_and_other_seed_differs(cli, tmp_path):
     assert a != c
 
 
+@pytest.mark.processes
 def test_resume_after_kill_matches_uninterrupted_run(cli, crash, tmp_path):
     """The one real kill of a training process (os._exit(137) at a fault point; the other
     kill tests crash in-process): its run directory is the one a simulated crash at the
