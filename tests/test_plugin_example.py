@@ -1,8 +1,8 @@
-"""The example plugin package, installed like a third-party one, is seen by list and train."""
+"""The example plugin package, installed like a third-party one (pip install into a folder
+of its own), is seen by list and train."""
 
 from __future__ import annotations
 
-import os
 import shutil
 import subprocess
 import sys
@@ -60,25 +60,12 @@ def plugin_in_process(plugin_site, monkeypatch):
         del sys.modules[name]
 
 
-def drat(site: Path, *args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(site), "COLUMNS": "200"}
-    return subprocess.run(
-        [sys.executable, "-m", "drat_cli", *args],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=300,
-    )
-
-
-@pytest.mark.processes
-def test_list_sees_the_plugins(plugin_site):
-    out = drat(plugin_site, "list")
-    assert out.returncode == 0, out.stderr
-    lines = out.stdout.splitlines()
+def test_list_sees_the_plugins(cli, plugin_in_process):
+    out = cli("list").output
+    lines = out.splitlines()
     for name, group in (("example-line", "drat.envs"), ("random", "drat.relabelers")):
         row = [ln for ln in lines if f" {name} " in ln]
-        assert row, out.stdout
+        assert row, out
         assert group in row[0] and "drat-example" in row[0] and "0.1.0" in row[0]
         assert "ok" in row[0]
 
