@@ -1,4 +1,4 @@
-"""Shared helpers: run the CLI in-process and read run directories."""
+"""Shared helpers: run the CLI in-process, crash a run in-process, read run directories."""
 
 from __future__ import annotations
 
@@ -12,6 +12,28 @@ from drat_cli.cli import main
 from drat_cli.logging import TIMING_PREFIX
 
 
+def pytest_configure(config):
+    if hasattr(config, "workerinput"):  # a pytest-xdist worker: `make test` runs one per core
+        import torch
+
+        torch.set_num_threads(1)  # as training does (run.threads): no threads fighting for cores
+
+
+def pytest_collection_modifyitems(items):
+    """Tests that start drat processes take longest: they run first, so that no pytest-xdist
+    worker is left with one of them at the end (the rest keep their order)."""
+    items.sort(key=lambda item: item.get_closest_marker("processes") is None)
+
+
+@pytest.fixture(autouse=True)
+def _no_run_plots(request, monkeypatch):
+    """Drawing a run's two PNGs takes longer than a whole smoke run of point-robot; tests
+    that do not look at them (all but those marked `plots`) skip drawing. `drat plot` and
+    the runs a sweep starts as processes still draw."""
+    if request.node.get_closest_marker("plots") is None:
+        monkeypatch.setattr("drat_cli.plots.plot_run", lambda run_dir: [])
+
+
 @pytest.fixture
 def cli():
     runner = CliRunner()
@@ -21,6 +43,22 @@ def cli():
         if expect is not None:
             assert result.exit_code == expect, result.output
         return result
+
+    return run
+
+
+@pytest.fixture
+def crash(monkeypatch):
+    """`crash(point, K, *args)`: run `drat *args` in-process and crash it at the fault point
+    `point` of iteration K (drat_cli.train.inject_fault), as a kill of the process would."""
+
+    from drat_cli.train import FAULT_ENV, SimulatedCrash  # torch: not in pytest-xdist's controller
+
+    def run(point: str, iteration: int, *args: str) -> None:
+        with monkeypatch.context() as m:
+            m.setenv(FAULT_ENV, f"raise:{point}:{iteration}")
+            with pytest.raises(SimulatedCrash):
+                CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
 
     return run
 
