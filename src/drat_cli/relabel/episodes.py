@@ -127,7 +127,26 @@ def config_of(cfg: Any, config_cls: type) -> Any:
     return config_cls() if cfg is None else cfg
 
 
-class StoreRelabeler:
+class RelabelerDefaults:
+    """The optional members of the Relabeler protocol, as no-ops: nothing to check about the
+    family, no batch transform, no state."""
+
+    def check_family(self, family: TaskFamily) -> None:
+        del family
+
+    def transform_batch(
+        self, context: Batch, batch: Batch, rng: np.random.Generator, generator: torch.Generator
+    ) -> None:
+        del context, batch, rng, generator
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        del state
+
+
+class StoreRelabeler(RelabelerDefaults):
     """What every built-in relabeler shares: its window onto the store, no batch transform,
     nothing to check, no state. Subclasses set `Config`, `name`, `mode` and `select`."""
 
@@ -147,9 +166,6 @@ class StoreRelabeler:
             store.recent_episodes(self.window), int(family.max_path_length), TRAJ_FIELDS
         )
 
-    def check_family(self, family: TaskFamily) -> None:
-        del family
-
     def select(
         self,
         family: TaskFamily,
@@ -159,14 +175,3 @@ class StoreRelabeler:
         critic: CriticView | None,
     ) -> TransferBatch | None:
         raise NotImplementedError
-
-    def transform_batch(
-        self, context: Batch, batch: Batch, rng: np.random.Generator, generator: torch.Generator
-    ) -> None:
-        del context, batch, rng, generator
-
-    def state_dict(self) -> dict[str, Any]:
-        return {}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        del state

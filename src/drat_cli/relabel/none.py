@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
-import torch
 
-from drat_cli.api import Batch, CriticView, EpisodeStore, TaskFamily, TransferMode
+from drat_cli.api import CriticView, EpisodeStore, TaskFamily, TransferMode
+from drat_cli.relabel.episodes import RelabelerDefaults
 
 
 @dataclass
@@ -16,7 +15,7 @@ class NoRelabelConfig:
     name: str = "none"
 
 
-class NoRelabel:
+class NoRelabel(RelabelerDefaults):
     """Selects nothing: a base with this relabeler is the plain base."""
 
     Config = NoRelabelConfig
@@ -25,9 +24,6 @@ class NoRelabel:
 
     def __init__(self, cfg: NoRelabelConfig | None = None) -> None:
         self.cfg = cfg or NoRelabelConfig()
-
-    def check_family(self, family: TaskFamily) -> None:
-        del family
 
     def select(
         self,
@@ -38,14 +34,3 @@ class NoRelabel:
         critic: CriticView | None,
     ) -> None:
         return None
-
-    def transform_batch(
-        self, context: Batch, batch: Batch, rng: np.random.Generator, generator: torch.Generator
-    ) -> None:
-        del context, batch, rng, generator
-
-    def state_dict(self) -> dict[str, Any]:
-        return {}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        del state
