@@ -1,8 +1,8 @@
 """Per-task replay buffers: preallocated tensors `[n_tasks, capacity, ...]`, an episode index.
 
 One tensor per field for all tasks lets a meta-batch of `B` tasks × `b` transitions be
-drawn with a single gather. Storage grows by doubling up to `max_size` transitions per
-task, then becomes a ring. Every transition carries what sample transfer needs
+drawn with a single gather. Storage grows 1.25× (whole blocks) up to `max_size`
+transitions per task, then becomes a ring. Every transition carries what sample transfer needs
 (docs/design.md, "What is stored"): the simulator states the reward functions read and the
 behaviour policy's log-probability.
 
