@@ -39,6 +39,11 @@ class MujocoVecEnv(SlotVecEnv):
         self.datas = [mujoco.MjData(m) for m in self.models]
         self._nq = int(base.nq)
         self._nqv = int(base.nq + base.nv)
+        # per slot (model, data, ctrl, qpos, qvel): the arrays are views of the MjData's
+        # memory, fetched once (each attribute access builds a new numpy wrapper)
+        self._slots = [
+            (m, d, d.ctrl, d.qpos, d.qvel) for m, d in zip(self.models, self.datas, strict=True)
+        ]
 
     def _apply_task(self, slot: int, task_id: int) -> None:
         apply_params(
@@ -66,13 +71,14 @@ class MujocoVecEnv(SlotVecEnv):
     def _advance(self, ctrl: np.ndarray, slots: np.ndarray) -> None:
         step, nstep = self._mj_step, int(self.family.frame_skip)
         nq, nqv, state = self._nq, self._nqv, self.state
-        models, datas = self.models, self.datas
+        models, datas, views = self.models, self.datas, self._slots
         for i in slots.tolist():
-            m, d = models[i], datas[i]
-            d.ctrl[:] = ctrl[i]
+            m, d, d_ctrl, d_qpos, d_qvel = views[i]
+            d_ctrl[:] = ctrl[i]
             step(m, d, nstep)
-            state[i, :nq] = d.qpos
-            state[i, nq:nqv] = d.qvel
+            row = state[i]
+            row[:nq] = d_qpos
+            row[nq:nqv] = d_qvel
         if self.family.n_obs_extra:
             for i in slots.tolist():
                 self.family.obs_extra(models[i], datas[i], self.extra[i])

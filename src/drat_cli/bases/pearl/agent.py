@@ -6,13 +6,16 @@ import copy
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from drat_cli.bases.pearl.networks import (
+    LOG_STD_MAX,
+    LOG_STD_MIN,
     MLP,
     ContextEncoder,
     TanhGaussianPolicy,
     TwinQ,
-    tanh_gaussian_log_prob,
+    log_prob_from_parts,
 )
 
 
@@ -74,9 +77,50 @@ class PearlAgent(nn.Module):
         generator: torch.Generator | None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(action, pre-tanh action, log π(action)) for a batch of slots."""
-        x = torch.cat([obs, z], dim=-1)
+        action, pre_tanh, parts = self.act_parts(obs, z, deterministic, generator)
+        return action, pre_tanh, self.log_prob_of(pre_tanh, parts)
+
+    def act_parts(
+        self,
+        obs: torch.Tensor,
+        z: torch.Tensor,
+        deterministic: bool,
+        generator: torch.Generator | None,
+        weights: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """`act` with log π left for later: (action, pre-tanh action, parts [..., 3·A]).
+
+        `parts` holds (eps, log σ, softplus(-2u)), the per-step inputs of the log-density;
+        `log_prob_of(pre_tanh, parts)` turns any stack of them into log π, bit for bit what
+        `act` returns (the same ops as `TanhGaussianPolicy.forward` and
+        `tanh_gaussian_log_prob`, with the policy's layers called directly, not through
+        `nn.Module.__call__`, which costs as much as the small matmuls themselves).
+        """
+        *hidden, (w_mean, b_mean), (w_std, b_std) = weights or self.policy_weights()
+        h = torch.cat([obs, z], dim=-1)
+        for w, b in hidden:
+            h = F.relu(F.linear(h, w, b))
+        mean = F.linear(h, w_mean, b_mean)
+        log_std = F.linear(h, w_std, b_std).clamp(LOG_STD_MIN, LOG_STD_MAX)
         if deterministic:
-            mean, log_std = self.policy.distribution(x)
-            return torch.tanh(mean), mean, tanh_gaussian_log_prob(mean, mean, log_std)
-        action, pre_tanh, log_prob, _, _ = self.policy(x, generator)
-        return action, pre_tanh, log_prob
+            pre_tanh = mean
+            eps = (pre_tanh - mean) * torch.exp(-log_std)
+        else:
+            eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+            pre_tanh = mean + log_std.exp() * eps
+        softplus_term = F.softplus(-2.0 * pre_tanh)
+        return torch.tanh(pre_tanh), pre_tanh, torch.cat([eps, log_std, softplus_term], dim=-1)
+
+    def policy_weights(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The policy's (weight, bias) pairs: hidden layers, mean head, log σ head. A rollout
+        fetches them once and hands them to every `act_parts` call (valid while no one
+        replaces the parameters, which training only updates in place, between rollouts)."""
+        trunk = self.policy.trunk
+        layers = [*trunk.hidden, trunk.last, self.policy.log_std]
+        return [(layer.weight, layer.bias) for layer in layers]
+
+    @staticmethod
+    def log_prob_of(pre_tanh: torch.Tensor, parts: torch.Tensor) -> torch.Tensor:
+        """log π from `act_parts`' pre-tanh action and parts, over any leading dims."""
+        eps, log_std, softplus_term = parts.chunk(3, dim=-1)
+        return log_prob_from_parts(eps, log_std, pre_tanh, softplus_term)

@@ -176,3 +176,18 @@ class ContextEncoder(nn.Module):
         mu = params[..., : self.latent_dim]
         sigma_sq = F.softplus(params[..., self.latent_dim :])
         return product_of_gaussians(mu, sigma_sq, mask)
+
+
+def log_prob_from_parts(
+    eps: torch.Tensor, log_std: torch.Tensor, pre_tanh: torch.Tensor, softplus_term: torch.Tensor
+) -> torch.Tensor:
+    """`tanh_gaussian_log_prob`'s arithmetic given its one transcendental term,
+    `softplus_term = softplus(-2 pre_tanh)`, for collection (no gradients): only exactly
+    rounded elementwise ops and a sum over the last dim remain, so a rollout computes
+    `softplus_term` per step and this for whole trajectories at once, bit for bit alike.
+    (Kept separate on purpose: routing `tanh_gaussian_log_prob` through it reorders the
+    autograd graph, and so the float sums of its gradients, in training.)
+    """
+    gauss = -0.5 * eps * eps - log_std - 0.5 * LOG_2PI
+    log_det = 2.0 * (math.log(2.0) - pre_tanh - softplus_term)
+    return (gauss - log_det).sum(-1)

@@ -98,17 +98,24 @@ def run_phases(
         "terminal": np.zeros((n, horizon), bool),
         "behaviour_logp": np.zeros((n, horizon), np.float32),
     }
+    # log π's per-step inputs (`PearlAgent.act_parts`); behaviour_logp is filled from them
+    # for the slots whose trajectory ends, in one batched call
+    parts = np.zeros((n, horizon, 3 * act_dim), np.float32)
     # flat views `[n * horizon, ...]`: one 1-d index per step writes every field
     flat = {k: v.reshape(n * horizon, *v.shape[2:]) for k, v in buf.items()}
+    flat_parts = parts.reshape(n * horizon, 3 * act_dim)
     t = np.zeros(n, dtype=np.int64)
     returns: list[list[float]] = [[] for _ in range(n)]
     rows = np.arange(n)
     row_start = rows * horizon
 
+    weights = agent.policy_weights()
     while active.any():
         obs_t = torch.from_numpy(obs.astype(np.float32, copy=False))
         with torch.no_grad():
-            action, pre_tanh, logp = agent.act(obs_t, z, deterministic, generator)
+            action, pre_tanh, step_parts = agent.act_parts(
+                obs_t, z, deterministic, generator, weights
+            )
         action_np = action.numpy()
         out = env.step(action_np.astype(np.float64), active)  # finished slots are not simulated
         at = row_start + t
@@ -121,7 +128,7 @@ def run_phases(
         flat["reward"][at] = out.reward
         flat["dense_reward"][at] = out.dense_reward
         flat["terminal"][at] = out.terminated
-        flat["behaviour_logp"][at] = logp.numpy()
+        flat_parts[at] = step_parts.numpy()
         if online_ctx is not None:
             ctx_rows = agent.context_rows(
                 obs_t,
@@ -137,6 +144,13 @@ def run_phases(
         ended = active & (out.terminated | (t >= horizon))
         if ended.any():
             ended_slots = np.flatnonzero(ended)
+            width = int(t[ended_slots].max())
+            with torch.no_grad():
+                logp = agent.log_prob_of(
+                    torch.from_numpy(buf["pre_tanh_action"][ended_slots, :width]),
+                    torch.from_numpy(parts[ended_slots, :width]),
+                )
+            buf["behaviour_logp"][ended_slots, :width] = logp.numpy()
             need_prior, need_post, need_online = [], [], []
             for s in ended_slots:
                 length = int(t[s])
