@@ -376,12 +376,25 @@ class DynamicsModel(Protocol):
     """The part of p_ψ (dynamics.DynamicsEnsemble) a value target uses for w_d."""
 
     obs_dim: int
+    n_tasks: int  # K, the tasks (members) `predict_all_tasks` returns
 
     def log_prob(
         self, task_ids: Any, obs: Any, act: Any, next_obs: Any, per_dim: bool = False
     ) -> torch.Tensor: ...
 
     def min_std(self, task_ids: Any = None, obs: Any = None, act: Any = None) -> float: ...
+
+    def predict(self, task_ids: Any, obs: Any, act: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and std `[..., d]` of the normalised state change under `task_ids`."""
+        ...
+
+    def predict_all_tasks(self, obs: Any, act: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and std `[K, ..., d]` of the normalised state change under all K tasks."""
+        ...
+
+    def normalised_delta(self, obs: Any, next_obs: Any) -> torch.Tensor:
+        """The normalised state change of `obs → next_obs` `[..., d]` (the space of `predict`)."""
+        ...
 
 
 @runtime_checkable
@@ -406,9 +419,11 @@ class ValueTarget(Protocol):
         next_obs: torch.Tensor,
         dynamics: DynamicsModel | None,
         rho_l: float,
+        valid: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """w_d `[M, T]` for the transitions `[M, T, ·]` moved from source to target tasks,
-        and diagnostics of the weights; called once per transfer set."""
+        and diagnostics of the weights; called once per transfer set. `valid[M, T]` marks
+        the steps that exist (None: all); padded steps must not enter any diagnostic."""
         ...
 
     def targets(self, windows: TransferWindows, gamma: float, rho_l: float) -> TargetOutput:

@@ -255,6 +255,38 @@ class DynamicsEnsemble(nn.Module):
         return mean.reshape(*lead, -1), logstd.exp().reshape(*lead, -1)
 
     @torch.no_grad()
+    def predict_all_tasks(
+        self, obs: Any, act: Any, max_elements: int = 1 << 24
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and std of the normalised state change under every task, `[K, ..., d]` each.
+
+        One batched pass over all K members (`obs[..., d]` broadcast to every task), in row
+        chunks so that K × rows × (widest layer) stays below `max_elements`.
+        """
+        obs_t, act_t = self._tensor(obs), self._tensor(act)
+        lead = tuple(obs_t.shape[:-1])
+        x = self._inputs(obs_t.reshape(-1, self.obs_dim), act_t.reshape(-1, self.action_dim))
+        k = self.n_tasks
+        width = max(int(w.shape[-1]) for w in self.weights)
+        chunk = max(1, max_elements // max(1, k * width))
+        members = torch.arange(k, device=x.device)
+        means, stds = [], []
+        for start in range(0, max(1, x.shape[0]), chunk):
+            part = x[start : start + chunk]
+            mean, logstd = self._net(part[None].expand(k, -1, -1), members)
+            means.append(mean)
+            stds.append(logstd.exp())
+        return (
+            torch.cat(means, dim=1).reshape(k, *lead, self.obs_dim),
+            torch.cat(stds, dim=1).reshape(k, *lead, self.obs_dim),
+        )
+
+    @torch.no_grad()
+    def normalised_delta(self, obs: Any, next_obs: Any) -> torch.Tensor:
+        """The transition's normalised state change `(s' − s − out_mean) / out_std`, `[..., d]`."""
+        return self._delta(self._tensor(obs), self._tensor(next_obs))
+
+    @torch.no_grad()
     def predict_next_obs(self, task_ids: Any, obs: Any, act: Any) -> torch.Tensor:
         """Mean prediction of s' in raw units (the mean delta mapped back and added to s)."""
         mean, _ = self.predict(task_ids, obs, act)

@@ -8,15 +8,19 @@ and give the critic target `r_j(t) + γ w_d(t) V_DR(s_{t+1})` for every step. Th
 in the dynamics weight w_d computed once per transfer set by `dynamics_weights`:
 
 - `dr`:   w_d = p_ψ^j(s'|s,a) / p_ψ^i(s'|s,a), unclipped (a finite guard `max_log_w_d` only).
-- `drae`: w_d = clip(p_ψ^j(s'|s,a) / N(s'; s', σ), ρ_l, ρ_max), ρ_l from Eq. 10 (below).
+- `drae`: w_d = clip(p_ψ^j(s'|s,a) / N(s'; s', σ), ρ_l, ρ_max), ρ_l from Eq. 10 (below),
+  by default (`kernel: paper`); `kernel` picks another log-ratio from targets/kernels.py
+  (`between-task`, `smoothed-ratio`, or `one`: w_d ≡ 1), clipped the same way.
 
 Targets hold no state: ρ_l is the transfer component's (transfer/component.py). Each
 `targets` call returns ρ_var (Eq. 10 with the critic standing in for V_j, and the window's
 own V_DR(s_{t+1})) on its valid transitions; at the end of an iteration the transfer
 component sets ρ_l to the mean of clip(ρ_var, 0, 1) over them (`rho_l_update`;
 denominators below 1e-8 in magnitude left out; ρ_l unchanged when no transition was kept)
-when `updates_rho_l`. Weights of a transfer set built after that use the new ρ_l, as in
-Alg. 1 (line 10 uses the ρ_l that line 13 set in the previous iteration).
+when `updates_rho_l` (`drae`'s `rho_l: mean` takes the unclipped mean instead, clamped
+to [0, 1] only where it is the lower clip; `rho_l: zero` keeps ρ_l at 0). Weights of a
+transfer set built after that use the new ρ_l, as in Alg. 1 (line 10 uses the ρ_l that
+line 13 set in the previous iteration).
 """
 
 from __future__ import annotations
@@ -35,12 +39,25 @@ from drat_cli.targets.estimators import (
     dr_values,
     drae_log_ratio,
     drae_weights,
+    log_ratio_to_weight,
     next_values,
     rho_l_update,
     rho_var,
 )
+from drat_cli.targets.kernels import (
+    KERNELS,
+    between_task_log_weight,
+    between_task_spread,
+    masked_quantiles,
+    smoothed_ratio_log_weight,
+)
 
 WEIGHT_KINDS = ("drae", "direct", "none")
+RHO_L_MODES = ("mean", "clipped_mean", "zero")
+# w_d quantiles over the valid transferred steps, logged as target/w_d_q05 … target/w_d_q95
+W_D_QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
+# transitions per batched all-tasks prediction: K × this × d floats held at once at most
+KERNEL_CHUNK_ELEMENTS = 1 << 22
 
 # what `targets` reports for every batch of windows (the transfer component averages them
 # over an iteration and adds the weights' diagnostics; logged under `target/`)
@@ -92,9 +109,16 @@ class DRAEConfig:
     horizon: int = 20  # window length H of the recursion (full trajectories when H >= T)
     sigma: float | None = None  # reference std σ; None = the smallest std p_ψ^j predicts
     rho_max: float = 1.0  # upper clip of w_d
-    log_ratio: str = "joint"  # joint | per_dim (geometric mean over state dims)
+    log_ratio: str = "joint"  # joint | per_dim (geometric mean over state dims); every kernel
     max_log_rho_pi: float = 3.0  # ρπ = exp(min(log π − log μ, this)) keeps ρπ ≤ e^3 ≈ 20
     max_abs_value: float = 1e6  # numerical guard: estimates and targets clamped to ±this
+    # the log-ratio behind w_d (docs/design.md, "Dynamics weights"; targets/kernels.py):
+    # paper (Alg. 1 line 10 with σ) | between-task (reference std widened by the tasks'
+    # spread τ) | smoothed-ratio (p_j / p_i, both smoothed by τ; ours) | one (w_d ≡ 1)
+    kernel: str = "paper"
+    # ρ_l (Eq. 10): clipped_mean (mean of clip(ρ_var, 0, 1)) | mean (the paper's plain mean,
+    # clamped to [0, 1] only where it is w_d's lower clip) | zero (ρ_l stays 0)
+    rho_l: str = "clipped_mean"
 
     RANGES: ClassVar[dict[str, str]] = {
         "horizon": ">= 1",
@@ -103,6 +127,8 @@ class DRAEConfig:
         "log_ratio": "{joint, per_dim}",
         "max_log_rho_pi": ">= 0",
         "max_abs_value": "> 0",
+        "kernel": "{paper, between-task, smoothed-ratio, one}",
+        "rho_l": "{mean, clipped_mean, zero}",
     }
 
 
@@ -132,8 +158,17 @@ class RecursiveTarget:
         if self.weight_kind not in WEIGHT_KINDS:
             raise ValueError(f"target {self.name}: dynamics weight must be one of {WEIGHT_KINDS}")
         self.horizon: int = int(self.cfg.horizon)
-        self.needs_dynamics: bool = self.weight_kind != "none"
-        self.updates_rho_l: bool = self.weight_kind == "drae"
+        self.kernel: str = str(getattr(self.cfg, "kernel", "paper"))
+        if self.kernel not in KERNELS:
+            raise ValueError(f"target {self.name}: kernel must be one of {KERNELS}")
+        self.rho_l_mode: str = str(getattr(self.cfg, "rho_l", "clipped_mean"))
+        if self.rho_l_mode not in RHO_L_MODES:
+            raise ValueError(f"target {self.name}: rho_l must be one of {RHO_L_MODES}")
+        drae = self.weight_kind == "drae"
+        self.needs_dynamics: bool = self.weight_kind != "none" and not (
+            drae and self.kernel == "one"
+        )
+        self.updates_rho_l: bool = drae and self.rho_l_mode != "zero"
 
     # ------------------------------------------------------------ weights
     @torch.no_grad()
@@ -146,17 +181,28 @@ class RecursiveTarget:
         next_obs: torch.Tensor,
         dynamics: DynamicsModel | None = None,
         rho_l: float = 0.0,
+        valid: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """w_d `[M, T]` of transitions `obs/act/next_obs[M, T, ·]` moved from source to target,
         and diagnostics of the weights.
 
         Called once per iteration when the transfer set is built; the transfer component
-        stores the result in `TransferWindows.w_d`. Padded steps get finite (ignored)
-        weights. `rho_l` is DRaE's lower clip (Alg. 1 line 10).
+        stores the result in `TransferWindows.w_d`. Padded steps (`valid` False; None: every
+        step exists) get finite (ignored) weights. `rho_l` is DRaE's lower clip (Alg. 1
+        line 10), clamped to [0, 1] here.
         """
         shape = tuple(torch.as_tensor(obs).shape[:2])
         if self.weight_kind == "none":
             return torch.ones(shape, dtype=torch.float32), {}
+        mask = (
+            torch.ones(shape, dtype=torch.bool)
+            if valid is None
+            else torch.as_tensor(valid, dtype=torch.bool).reshape(shape)
+        )
+        if self.weight_kind == "drae" and self.kernel != "paper":
+            return self._kernel_weights(
+                source_task, target_task, obs, act, next_obs, dynamics, rho_l, mask
+            )
         if dynamics is None:
             raise ValueError(f"target {self.name} needs a dynamics model for its weights")
         mode = str(self.cfg.log_ratio)
@@ -171,8 +217,11 @@ class RecursiveTarget:
             return w, {"w_d_frac_guarded": float((log_w.abs() > bound).float().mean())}
         sigma = self.cfg.sigma
         if sigma is None:
+            # today's σ, padded steps included (their zero inputs hold the minimum on hopper,
+            # so leaving them out changes the recorded numbers: kept for `kernel: paper`)
             sigma = dynamics.min_std(target_task, obs, act)
         rho_max = float(self.cfg.rho_max)
+        rho_l = _clip_bound(rho_l)
         w = drae_weights(lp_j, float(sigma), d, rho_l, rho_max, mode)
         log_w = drae_log_ratio(lp_j, float(sigma), d, mode)
         log_lo = math.log(rho_l) if rho_l > 0 else -math.inf
@@ -181,6 +230,72 @@ class RecursiveTarget:
             "w_d_frac_clipped_low": float((~(log_w > log_lo)).float().mean()),
             "w_d_frac_clipped_high": float((log_w > math.log(rho_max)).float().mean()),
             "log_ratio_mean": float(torch.nan_to_num(log_w).clamp(-1e6, 1e6).mean()),
+            **_quantile_diag(w, mask),
+        }
+
+    def _kernel_weights(
+        self,
+        source_task: torch.Tensor,
+        target_task: torch.Tensor,
+        obs: torch.Tensor,
+        act: torch.Tensor,
+        next_obs: torch.Tensor,
+        dynamics: DynamicsModel | None,
+        rho_l: float,
+        mask: torch.Tensor,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """`drae`'s w_d under `kernel: between-task | smoothed-ratio | one` (targets/kernels.py).
+
+        All quantities live in the ensemble's normalised state-change space; the predicted
+        means of all K train tasks come from one batched call per chunk of trajectories.
+        Padded steps are zeroed before any prediction and left out of every diagnostic.
+        """
+        shape = tuple(mask.shape)
+        if self.kernel == "one":
+            w = torch.ones(shape, dtype=torch.float32)
+            return w, _quantile_diag(w, mask)
+        if dynamics is None:
+            raise ValueError(f"target {self.name} needs a dynamics model for its weights")
+        mode = str(self.cfg.log_ratio)
+        m3 = mask[..., None]
+        o = torch.where(m3, torch.as_tensor(obs), 0.0)
+        a = torch.where(m3, torch.as_tensor(act), 0.0)
+        n = torch.where(m3, torch.as_tensor(next_obs), 0.0)
+        tgt = torch.as_tensor(target_task).long().reshape(-1)
+        src = torch.as_tensor(source_task).long().reshape(-1)
+        k, d = int(dynamics.n_tasks), int(dynamics.obs_dim)
+        per = max(1, KERNEL_CHUNK_ELEMENTS // max(1, k * max(1, shape[1]) * d))
+        logs, taus = [], []
+        for start in range(0, shape[0], per):
+            sl = slice(start, start + per)
+            rows = torch.arange(o[sl].shape[0])
+            means, stds = dynamics.predict_all_tasks(o[sl], a[sl])  # [K, m, T, d]
+            y = dynamics.normalised_delta(o[sl], n[sl]).to(means)
+            tau = between_task_spread(means)
+            mean_j, std_j = means[tgt[sl], rows], stds[tgt[sl], rows]
+            if self.kernel == "between-task":
+                lw = between_task_log_weight(y, mean_j, std_j, tau, mode)
+            else:
+                mean_i, std_i = means[src[sl], rows], stds[src[sl], rows]
+                lw = smoothed_ratio_log_weight(y, mean_j, std_j, mean_i, std_i, tau, mode)
+            logs.append(lw)
+            taus.append(tau)
+        log_w = torch.cat(logs).to(torch.float32).reshape(shape)
+        tau_all = torch.cat(taus).reshape(*shape, d)
+        rho_max = float(self.cfg.rho_max)
+        lo = _clip_bound(rho_l)
+        w = log_ratio_to_weight(log_w, lo, rho_max)
+        log_lo = math.log(lo) if lo > 0 else -math.inf
+        lv = log_w[mask]
+        n_valid = max(1, int(mask.sum()))
+        return w, {
+            "w_d_frac_clipped_low": float((~(lv > log_lo)).sum()) / n_valid,
+            "w_d_frac_clipped_high": float((lv > math.log(rho_max)).sum()) / n_valid,
+            "log_ratio_mean": float(torch.nan_to_num(lv).clamp(-1e6, 1e6).mean())
+            if lv.numel()
+            else 0.0,
+            "tau_mean": float(tau_all[mask].mean()) if lv.numel() else math.nan,
+            **_quantile_diag(w, mask),
         }
 
     # ------------------------------------------------------------ targets
@@ -214,7 +329,7 @@ class RecursiveTarget:
         est_mean, est_std = p.masked_stats(est)
         y_mean, y_std = p.masked_stats(y)
         if self.weight_kind == "drae":
-            at_low = p.w_d <= rho_l * (1.0 + 1e-6)
+            at_low = p.w_d <= _clip_bound(rho_l) * (1.0 + 1e-6)
         else:
             at_low = torch.zeros_like(p.valid)
         diag = {
@@ -257,3 +372,14 @@ class DRAETarget(RecursiveTarget):
     Config: ClassVar[type] = DRAEConfig
     name = "drae"
     weight_kind = "drae"
+
+
+def _clip_bound(rho_l: float) -> float:
+    """ρ_l as w_d's lower clip: clamped to [0, 1] (`rho_l: mean` may leave that range)."""
+    return min(max(float(rho_l), 0.0), 1.0)
+
+
+def _quantile_diag(w: torch.Tensor, valid: torch.Tensor) -> dict[str, float]:
+    """`w_d_q05` … `w_d_q95`: quantiles of w_d over the valid steps only."""
+    qs = masked_quantiles(w, valid, W_D_QUANTILES)
+    return {f"w_d_q{round(q * 100):02d}": v for q, v in qs.items()}

@@ -206,17 +206,18 @@ def rho_var(
 
 
 def rho_l_update(
-    rho_var_values: Sequence[torch.Tensor], masks: Sequence[torch.Tensor]
+    rho_var_values: Sequence[torch.Tensor], masks: Sequence[torch.Tensor], clip: bool = True
 ) -> float | None:
     """ρ_l = mean of clip(ρ_var, 0, 1) over the kept transitions of all the batches given
-    (Alg. 1 line 13); None when none is kept (ρ_l then stays where it was).
+    (Alg. 1 line 13); None when none is kept (ρ_l then stays where it was). `clip=False`
+    gives the plain mean of ρ_var (Eq. 10 as the paper states it).
 
     Each batch's clipped sum is formed on its own and the sums are added in order, so an
     iteration's ρ_l does not depend on how its windows were batched beyond float rounding.
     """
     total, count = 0.0, 0
     for values, mask in zip(rho_var_values, masks, strict=True):
-        total += float(values.clamp(0.0, 1.0)[mask].sum())
+        total += float((values.clamp(0.0, 1.0) if clip else values)[mask].sum())
         count += int(mask.sum())
     return total / count if count else None
 

@@ -52,6 +52,7 @@ class TDTarget:
         next_obs: torch.Tensor,
         dynamics: DynamicsModel | None = None,
         rho_l: float = 0.0,
+        valid: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """All ones `[M, T]`: td uses no dynamics weight."""
         return torch.ones(tuple(torch.as_tensor(obs).shape[:2]), dtype=torch.float32), {}

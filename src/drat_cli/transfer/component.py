@@ -137,6 +137,7 @@ class SampleTransfer:
             torch.as_tensor(batch.next_obs, dtype=torch.float32),
             self.dynamics,
             self.rho_l,
+            valid=torch.as_tensor(batch.valid, dtype=torch.bool),
         )
         self.transfer_set = TransferSet.from_batch(batch, self.n_tasks, w_d)
         return out
@@ -235,6 +236,12 @@ class SampleTransfer:
             if mean is not None:  # no transferred transition this iteration: nothing to report
                 ends["rho_var_mean"] = mean
                 if self.target.updates_rho_l:
+                    # `target.rho_l: mean` (drae): the paper's unclipped mean of ρ_var; the
+                    # target clamps it to [0, 1] where it is used as w_d's lower clip
+                    mode = str(getattr(self.target, "rho_l_mode", "clipped_mean"))
+                    if mode == "mean":
+                        mean = rho_l_update(self._rho_var, self._rho_kept, clip=False)
+                        assert mean is not None
                     self.rho_l = ends["rho_l"] = mean
             out.update({f"target/{k}": v for k, v in ends.items()})
         self._rho_var, self._rho_kept = [], []
