@@ -146,7 +146,7 @@ def garbage(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         {"kernel": "between-task"},
         {"kernel": "smoothed-ratio", "log_ratio": "per_dim"},
         {"kernel": "one"},
-        {"kernel": "paper", "sigma": 0.05},  # σ fixed: see the σ note in drae.py
+        {"kernel": "paper", "sigma": 0.05},  # σ from p_ψ: tests/test_budget.py
     ],
 )
 def test_padding_garbage_changes_no_valid_weight_nor_diagnostic(kw):

@@ -227,8 +227,11 @@ def test_recursive_targets_see_ones_for_padding_and_the_slots_z():
     rows = transfer.critic_rows(slot_tasks, z, critic, rng)
     assert rows is not None
     obs, _, z_seen = critic.calls[-1]
-    assert obs.shape[1] == 4  # H = 4 windows, 12 // 4 = 3 per slot
-    slots_of_windows = np.repeat(np.arange(3), 3)
+    assert obs.shape[1] == 4  # H = 4 windows
+    # 12 valid rows per slot: 3 full windows on task 1's slots (trajectory of 6 steps),
+    # 4 on task 0's (its trajectory has 3 steps, padding is not a row): 3 + 3 + 3 + 3
+    assert np.bincount(rows.slot.numpy(), minlength=3).tolist() == [12, 12, 12]
+    slots_of_windows = np.repeat(np.arange(3), [4, 3, 3])
     torch.testing.assert_close(z_seen, z[slots_of_windows])
     out = transfer.end_iteration(critic, rng)
     assert out["target/rho_var_count"] >= 0 and out["target/rho_l"] == transfer.rho_l

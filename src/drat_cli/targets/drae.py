@@ -206,6 +206,12 @@ class RecursiveTarget:
         if dynamics is None:
             raise ValueError(f"target {self.name} needs a dynamics model for its weights")
         mode = str(self.cfg.log_ratio)
+        # padded steps are zeroed before any prediction and left out of σ and every
+        # diagnostic (their weights stay finite and are ignored by the recursions)
+        m3 = mask[..., None]
+        obs = torch.where(m3, torch.as_tensor(obs), 0.0)
+        act = torch.where(m3, torch.as_tensor(act), 0.0)
+        next_obs = torch.where(m3, torch.as_tensor(next_obs), 0.0)
         lp_j = dynamics.log_prob(target_task, obs, act, next_obs)
         d = int(dynamics.obs_dim)
         if self.weight_kind == "direct":
@@ -217,19 +223,27 @@ class RecursiveTarget:
             return w, {"w_d_frac_guarded": float((log_w.abs() > bound).float().mean())}
         sigma = self.cfg.sigma
         if sigma is None:
-            # today's σ, padded steps included (their zero inputs hold the minimum on hopper,
-            # so leaving them out changes the recorded numbers: kept for `kernel: paper`)
-            sigma = dynamics.min_std(target_task, obs, act)
+            # the smallest std p_ψ^j predicts on the valid transferred steps only
+            tgt = torch.as_tensor(target_task).long().reshape(-1, 1).expand(shape)
+            sigma = (
+                dynamics.min_std(tgt[mask], obs[mask], act[mask])
+                if bool(mask.any())
+                else dynamics.min_std()
+            )
         rho_max = float(self.cfg.rho_max)
         rho_l = _clip_bound(rho_l)
         w = drae_weights(lp_j, float(sigma), d, rho_l, rho_max, mode)
         log_w = drae_log_ratio(lp_j, float(sigma), d, mode)
         log_lo = math.log(rho_l) if rho_l > 0 else -math.inf
+        lv = log_w[mask]
+        n_valid = max(1, int(mask.sum()))
         return w, {
             "sigma": float(sigma),
-            "w_d_frac_clipped_low": float((~(log_w > log_lo)).float().mean()),
-            "w_d_frac_clipped_high": float((log_w > math.log(rho_max)).float().mean()),
-            "log_ratio_mean": float(torch.nan_to_num(log_w).clamp(-1e6, 1e6).mean()),
+            "w_d_frac_clipped_low": float((~(lv > log_lo)).sum()) / n_valid,
+            "w_d_frac_clipped_high": float((lv > math.log(rho_max)).sum()) / n_valid,
+            "log_ratio_mean": float(torch.nan_to_num(lv).clamp(-1e6, 1e6).mean())
+            if lv.numel()
+            else 0.0,
             **_quantile_diag(w, mask),
         }
 

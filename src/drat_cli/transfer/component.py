@@ -35,14 +35,14 @@ from drat_cli.api import (
 from drat_cli.buffers import TaskBuffers
 from drat_cli.dynamics import DynamicsEnsemble
 from drat_cli.targets.estimators import rho_l_update
-from drat_cli.transfer.windows import TransferSet, evaluate_windows, sample_windows
+from drat_cli.transfer.windows import TransferSet, evaluate_windows, sample_budget_windows
 
 
 @dataclass(frozen=True)
 class TransferSettings:
     """The transfer's own settings (a base's config carries them: base.transfer_batch_size…)."""
 
-    transfer_batch_size: int = 64  # transferred rows per meta-batch slot (windows count H rows)
+    transfer_batch_size: int = 64  # transferred (valid) rows per meta-batch slot, every target
     dynamics_hidden: tuple[int, ...] = (128, 128)  # p_ψ's hidden layers
     dynamics_train_steps: int = 100  # Adam steps per iteration on each task's own buffer
     dynamics_batch_size: int = 128  # transitions per task per step
@@ -192,8 +192,8 @@ class SampleTransfer:
         ts = self.transfer_set
         if ts is None or len(ts) == 0:
             return None
-        per_slot = max(1, int(self.settings.transfer_batch_size) // self.horizon)
-        win, slots, rows = sample_windows(ts, slot_tasks, per_slot, self.horizon, rng)
+        budget = int(self.settings.transfer_batch_size)
+        win, slots, rows = sample_budget_windows(ts, slot_tasks, budget, self.horizon, rng)
         if len(slots) == 0:
             return None
         w = evaluate_windows(

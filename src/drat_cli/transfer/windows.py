@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from drat_cli.api import TransferBatch, TransferWindows, WindowCritic
+from drat_cli.targets.kernels import windows_per_slot
 
 FIELDS = (
     "obs",
@@ -92,7 +93,64 @@ def sample_windows(
     if len(has) == 0:
         empty = torch.zeros(0, dtype=torch.long)
         return {}, empty, empty
-    slots = np.repeat(has, per_slot)
+    return _draw(ts, slot_tasks, np.repeat(has, per_slot), horizon, rng)
+
+
+def sample_budget_windows(
+    ts: TransferSet, slot_tasks: np.ndarray, budget: int, horizon: int, rng: np.random.Generator
+) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """Windows of `horizon` steps holding exactly `budget` valid steps for every meta-batch
+    slot whose task has data (the equal transferred-row budget, docs/design.md).
+
+    A slot first gets ⌈budget / H⌉ windows (`windows_per_slot`); the steps past its budget
+    are marked invalid, so the last window is cut short and its recursion bootstraps from
+    V̄ at the cut. Padded steps (a trajectory shorter than H) are not rows: a slot still
+    short of its budget draws ⌈missing / H⌉ more windows, until every slot has `budget`.
+    Windows come back grouped by slot, in the order drawn. Same returns as `sample_windows`.
+    """
+    counts = ts.count[slot_tasks]
+    need = np.where(counts > 0, int(budget), 0).astype(np.int64)
+    parts: list[tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]] = []
+    while (need > 0).any():
+        needy = np.flatnonzero(need > 0)
+        n_win = [len(windows_per_slot(int(n), horizon)) for n in need[needy]]
+        slots = np.repeat(needy, n_win)
+        win, slots_t, rows_t = _draw(ts, slot_tasks, slots, horizon, rng)
+        valid = win["valid"].numpy()
+        # valid steps counted in order over each slot's windows (contiguous after repeat)
+        flat = np.cumsum(valid.reshape(-1)).reshape(valid.shape)
+        before = np.concatenate([[0], flat[:, -1]])[:-1]  # valid steps before window b
+        first = np.concatenate([[0], np.cumsum(n_win)[:-1]])  # first window of each slot
+        base = np.repeat(before[first], n_win)
+        keep = valid & (flat - base[:, None] <= need[slots][:, None])
+        win["valid"] = torch.from_numpy(keep)
+        got = np.bincount(slots, weights=keep.sum(-1), minlength=len(need)).astype(np.int64)
+        stuck = needy[got[needy] == 0]  # no valid step at all (cannot fill): give up there
+        need -= got
+        need[stuck] = 0
+        used = keep.any(-1)
+        parts.append(
+            ({k: v[torch.from_numpy(used)] for k, v in win.items()}, slots_t[used], rows_t[used])
+        )
+    if not parts:
+        empty = torch.zeros(0, dtype=torch.long)
+        return {}, empty, empty
+    slots_all = torch.cat([p[1] for p in parts])
+    order = torch.from_numpy(np.argsort(slots_all.numpy(), kind="stable"))
+    win = {k: torch.cat([p[0][k] for p in parts])[order] for k in parts[0][0]}
+    rows_all = torch.cat([p[2] for p in parts])
+    return win, slots_all[order], rows_all[order]
+
+
+def _draw(
+    ts: TransferSet,
+    slot_tasks: np.ndarray,
+    slots: np.ndarray,
+    horizon: int,
+    rng: np.random.Generator,
+) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """One window of `horizon` steps for each entry of `slots` (slot indices with data)."""
+    counts = ts.count[slot_tasks]
     pick = np.floor(rng.random(len(slots)) * counts[slots]).astype(np.int64)
     rows = ts.offset[slot_tasks[slots]] + pick
     rows_t = torch.from_numpy(rows)
