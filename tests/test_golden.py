@@ -3,7 +3,9 @@
 The fixtures in tests/fixtures/golden/ were written by
 `drat train --env ENV --method M --preset smoke --seed 3 run.iterations=3` before the transfer
 component was pulled out of the PEARL base; every column they hold but the timings must be
-identical. Columns added since (the learner's gradient norms `grad/*`) are not compared.
+identical. Columns added since (the learner's gradient norms `grad/*`, new diagnostics) are
+not compared. Only a deliberate change of the numbers refreshes a fixture, in its own commit:
+so far the recursive targets' (`ist`, `dr`, `drat`) for equal transferred-row budgets.
 Three representative methods run in `make test`; the whole set is `slow`.
 """
 
