@@ -199,19 +199,22 @@ class RecursiveTarget:
             if valid is None
             else torch.as_tensor(valid, dtype=torch.bool).reshape(shape)
         )
-        if self.weight_kind == "drae" and self.kernel != "paper":
-            return self._kernel_weights(
-                source_task, target_task, obs, act, next_obs, dynamics, rho_l, mask
-            )
+        if self.weight_kind == "drae" and self.kernel == "one":
+            w = torch.ones(shape, dtype=torch.float32)
+            return w, _quantile_diag(w, mask)
         if dynamics is None:
             raise ValueError(f"target {self.name} needs a dynamics model for its weights")
-        mode = str(self.cfg.log_ratio)
         # padded steps are zeroed before any prediction and left out of σ and every
         # diagnostic (their weights stay finite and are ignored by the recursions)
         m3 = mask[..., None]
         obs = torch.where(m3, torch.as_tensor(obs), 0.0)
         act = torch.where(m3, torch.as_tensor(act), 0.0)
         next_obs = torch.where(m3, torch.as_tensor(next_obs), 0.0)
+        if self.weight_kind == "drae" and self.kernel != "paper":
+            return self._kernel_weights(
+                source_task, target_task, obs, act, next_obs, dynamics, rho_l, mask
+            )
+        mode = str(self.cfg.log_ratio)
         lp_j = dynamics.log_prob(target_task, obs, act, next_obs)
         d = int(dynamics.obs_dim)
         if self.weight_kind == "direct":
@@ -234,16 +237,9 @@ class RecursiveTarget:
         rho_l = _clip_bound(rho_l)
         w = drae_weights(lp_j, float(sigma), d, rho_l, rho_max, mode)
         log_w = drae_log_ratio(lp_j, float(sigma), d, mode)
-        log_lo = math.log(rho_l) if rho_l > 0 else -math.inf
-        lv = log_w[mask]
-        n_valid = max(1, int(mask.sum()))
         return w, {
             "sigma": float(sigma),
-            "w_d_frac_clipped_low": float((~(lv > log_lo)).sum()) / n_valid,
-            "w_d_frac_clipped_high": float((lv > math.log(rho_max)).sum()) / n_valid,
-            "log_ratio_mean": float(torch.nan_to_num(lv).clamp(-1e6, 1e6).mean())
-            if lv.numel()
-            else 0.0,
+            **_clip_diag(log_w, mask, rho_l, rho_max),
             **_quantile_diag(w, mask),
         }
 
@@ -254,27 +250,19 @@ class RecursiveTarget:
         obs: torch.Tensor,
         act: torch.Tensor,
         next_obs: torch.Tensor,
-        dynamics: DynamicsModel | None,
+        dynamics: DynamicsModel,
         rho_l: float,
         mask: torch.Tensor,
     ) -> tuple[torch.Tensor, dict[str, float]]:
-        """`drae`'s w_d under `kernel: between-task | smoothed-ratio | one` (targets/kernels.py).
+        """`drae`'s w_d under `kernel: between-task | smoothed-ratio` (targets/kernels.py).
 
         All quantities live in the ensemble's normalised state-change space; the predicted
         means of all K train tasks come from one batched call per chunk of trajectories.
-        Padded steps are zeroed before any prediction and left out of every diagnostic.
+        The caller has zeroed padded steps; they are left out of every diagnostic.
         """
         shape = tuple(mask.shape)
-        if self.kernel == "one":
-            w = torch.ones(shape, dtype=torch.float32)
-            return w, _quantile_diag(w, mask)
-        if dynamics is None:
-            raise ValueError(f"target {self.name} needs a dynamics model for its weights")
         mode = str(self.cfg.log_ratio)
-        m3 = mask[..., None]
-        o = torch.where(m3, torch.as_tensor(obs), 0.0)
-        a = torch.where(m3, torch.as_tensor(act), 0.0)
-        n = torch.where(m3, torch.as_tensor(next_obs), 0.0)
+        o, a, n = obs, act, next_obs
         tgt = torch.as_tensor(target_task).long().reshape(-1)
         src = torch.as_tensor(source_task).long().reshape(-1)
         k, d = int(dynamics.n_tasks), int(dynamics.obs_dim)
@@ -299,16 +287,10 @@ class RecursiveTarget:
         rho_max = float(self.cfg.rho_max)
         lo = _clip_bound(rho_l)
         w = log_ratio_to_weight(log_w, lo, rho_max)
-        log_lo = math.log(lo) if lo > 0 else -math.inf
-        lv = log_w[mask]
-        n_valid = max(1, int(mask.sum()))
+        tau_mean = float(tau_all[mask].mean()) if bool(mask.any()) else math.nan
         return w, {
-            "w_d_frac_clipped_low": float((~(lv > log_lo)).sum()) / n_valid,
-            "w_d_frac_clipped_high": float((lv > math.log(rho_max)).sum()) / n_valid,
-            "log_ratio_mean": float(torch.nan_to_num(lv).clamp(-1e6, 1e6).mean())
-            if lv.numel()
-            else 0.0,
-            "tau_mean": float(tau_all[mask].mean()) if lv.numel() else math.nan,
+            **_clip_diag(log_w, mask, lo, rho_max),
+            "tau_mean": tau_mean,
             **_quantile_diag(w, mask),
         }
 
@@ -391,6 +373,20 @@ class DRAETarget(RecursiveTarget):
 def _clip_bound(rho_l: float) -> float:
     """ρ_l as w_d's lower clip: clamped to [0, 1] (`rho_l: mean` may leave that range)."""
     return min(max(float(rho_l), 0.0), 1.0)
+
+
+def _clip_diag(log_w: torch.Tensor, valid: torch.Tensor, lo: float, hi: float) -> dict[str, float]:
+    """How often the log-weights of the valid steps hit w_d's clips [lo, hi], and their mean."""
+    lv = log_w[valid]
+    n_valid = max(1, int(valid.sum()))
+    log_lo = math.log(lo) if lo > 0 else -math.inf
+    return {
+        "w_d_frac_clipped_low": float((~(lv > log_lo)).sum()) / n_valid,
+        "w_d_frac_clipped_high": float((lv > math.log(hi)).sum()) / n_valid,
+        "log_ratio_mean": float(torch.nan_to_num(lv).clamp(-1e6, 1e6).mean())
+        if lv.numel()
+        else 0.0,
+    }
 
 
 def _quantile_diag(w: torch.Tensor, valid: torch.Tensor) -> dict[str, float]:
