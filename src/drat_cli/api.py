@@ -241,6 +241,32 @@ class TransferBatch:
     def __len__(self) -> int:
         return int(self.obs.shape[0])
 
+    def tensors(self, order: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+        """The per-step fields consumers train on (`TENSOR_FIELDS`) as float32 / bool tensors
+        `[M, T, ...]`, rows in `order` when given."""
+        out = {}
+        for name in TENSOR_FIELDS:
+            arr = np.asarray(getattr(self, name))
+            if order is not None:
+                arr = arr[order]
+            t = torch.from_numpy(np.ascontiguousarray(arr))
+            out[name] = t.bool() if name in ("terminal", "valid") else t.float()
+        return out
+
+
+# the per-step fields of a TransferBatch that windows and hindsight slots are built from
+TENSOR_FIELDS = (
+    "obs",
+    "action",
+    "pre_tanh_action",
+    "next_obs",
+    "reward",
+    "dense_reward",
+    "terminal",
+    "behaviour_logp",
+    "valid",
+)
+
 
 class CriticView(Protocol):
     """What a base lends a relabeler that scores trajectories with its critic (HFR).

@@ -32,19 +32,6 @@ from drat_cli.api import (
 )
 from drat_cli.relabel.episodes import StoreRelabeler, transfer_batch
 
-# the pool's fields as tensors: what a meta-batch slot can be rewritten with
-POOL_FIELDS = (
-    "obs",
-    "action",
-    "pre_tanh_action",
-    "next_obs",
-    "reward",
-    "dense_reward",
-    "terminal",
-    "behaviour_logp",
-    "valid",
-)
-
 GOAL_FROM = ("final", "random")
 
 
@@ -83,10 +70,7 @@ def check_goal_family(family: Any) -> GoalFamily:
 
 def pool_tensors(batch: TransferBatch) -> dict[str, torch.Tensor]:
     """The pool as float32 / bool tensors `[M, T]`, with each episode's length (at least 1)."""
-    out = {}
-    for name in POOL_FIELDS:
-        t = torch.from_numpy(np.ascontiguousarray(np.asarray(getattr(batch, name))))
-        out[name] = t.bool() if name in ("terminal", "valid") else t.float()
+    out = batch.tensors()
     out["length"] = out["valid"].sum(-1).clamp_min(1)
     return out
 

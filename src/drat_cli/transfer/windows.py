@@ -14,18 +14,6 @@ import torch
 from drat_cli.api import TransferBatch, TransferWindows, WindowCritic
 from drat_cli.targets.kernels import windows_per_slot
 
-FIELDS = (
-    "obs",
-    "action",
-    "pre_tanh_action",
-    "next_obs",
-    "reward",
-    "dense_reward",
-    "terminal",
-    "behaviour_logp",
-    "valid",
-)
-
 
 @dataclass
 class TransferSet:
@@ -44,7 +32,7 @@ class TransferSet:
         cls, batch: TransferBatch, n_tasks: int, w_d: torch.Tensor | None
     ) -> TransferSet:
         order = np.argsort(batch.target_task, kind="stable")
-        data = batch_tensors(batch, order)
+        data = batch.tensors(order)
         target = np.asarray(batch.target_task)[order]
         count = np.bincount(target, minlength=n_tasks)[:n_tasks]
         offset = np.concatenate([[0], np.cumsum(count)[:-1]])
@@ -64,19 +52,6 @@ class TransferSet:
 
     def __len__(self) -> int:
         return int(self.length.shape[0])
-
-
-def batch_tensors(batch: TransferBatch, order: np.ndarray | None = None) -> dict[str, torch.Tensor]:
-    """The fields the transfer reads from a TransferBatch as float32 / bool tensors (rows in
-    `order`)."""
-    out = {}
-    for name in FIELDS:
-        arr = np.asarray(getattr(batch, name))
-        if order is not None:
-            arr = arr[order]
-        t = torch.from_numpy(np.ascontiguousarray(arr))
-        out[name] = t.bool() if name in ("terminal", "valid") else t.float()
-    return out
 
 
 def sample_windows(
