@@ -72,6 +72,18 @@ def _os_problem(exc: OSError, path: Path) -> str:
     return f"{exc.strerror or type(exc).__name__}: {exc.filename or path}"
 
 
+def load_checkpoint(path: Path) -> tuple[dict[str, Any], DictConfig]:
+    """A checkpoint with its required entries checked, and the config embedded in it;
+    every way either can be wrong is a CheckpointError."""
+    payload = checkpoint.load(path)
+    checkpoint.require_entries(payload, path)
+    try:
+        cfg = load_resolved(payload["config"], f"{path} (its embedded config)")
+    except ConfigError as exc:
+        raise checkpoint.CheckpointError(str(exc)) from None
+    return payload, cfg
+
+
 # -- a new run -------------------------------------------------------------------------
 def check_new_run_dir(run_dir: Path) -> None:
     """Refuse, without writing, a directory a new run cannot be created in."""
@@ -234,12 +246,7 @@ def plan_resume(run_dir: Path, overrides: list[str]) -> ResumePlan:
     payload = None
     done = 0
     if latest.is_file():
-        payload = checkpoint.load(latest)
-        checkpoint.require_entries(payload, latest)
-        try:
-            saved = load_resolved(payload["config"], f"{latest} (its embedded config)")
-        except ConfigError as exc:
-            raise checkpoint.CheckpointError(str(exc)) from None
+        payload, saved = load_checkpoint(latest)
         changed = [c for c in config_changes(saved, cfg) if c[0] not in RESUMABLE_KEYS]
         if changed:
             shown = "; ".join(

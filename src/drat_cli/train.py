@@ -24,7 +24,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from drat_cli import __version__, checkpoint, registry, rundir
-from drat_cli.config import ConfigError, load_resolved, to_yaml
+from drat_cli.config import ConfigError, to_yaml
 from drat_cli.logging import LiveDisplay, ProgressCSV, TensorBoardLog
 from drat_cli.rundir import CHECKPOINTS, LATEST, RunError
 from drat_cli.runlock import DirectoryLock
@@ -404,12 +404,7 @@ def evaluate_checkpoint(
 ) -> dict[str, Any]:
     """Rebuild the agent from the checkpoint's embedded config and run the base's evaluation
     (oyster's protocol: the returns of the last exploration trajectory on every task)."""
-    payload = checkpoint.load(path)
-    checkpoint.require_entries(payload, path)
-    try:
-        cfg = load_resolved(payload["config"], f"{path} (its embedded config)")
-    except ConfigError as exc:
-        raise checkpoint.CheckpointError(str(exc)) from None
+    payload, cfg = rundir.load_checkpoint(path)
     if backend:
         cfg.env.backend = backend
     torch.set_num_threads(int(cfg.run.threads))
