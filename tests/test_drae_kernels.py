@@ -250,3 +250,22 @@ def test_smoke_run_between_task_logs_finite_w_d_columns(cli, tmp_path):
     assert seen
     last = rows[-1]
     assert all(last.get(f"target/{k}", "") != "" for k in (*QKEYS, "tau_mean"))
+
+
+def test_model_next_obs_is_each_rows_target_task_prediction_and_padding_keeps_s_prime():
+    """drae-mb's ŝ'_j: p_ψ^j's mean next state per transferred step, one batched call."""
+    from types import SimpleNamespace
+
+    dyn = ensemble()
+    src, tgt, obs, act, nxt, valid = transfer_set()
+    st = SampleTransfer.__new__(SampleTransfer)
+    st.dynamics = dyn
+    data = {"obs": obs, "action": act, "next_obs": nxt, "valid": valid}
+    got = st.model_next_obs(SimpleNamespace(data=data, target_task=tgt))  # type: ignore[arg-type]
+    for m in range(M):
+        want = dyn.predict_next_obs(torch.tensor([int(tgt[m])]), obs[m], act[m])
+        for t in range(T):
+            if valid[m, t]:
+                assert torch.allclose(got[m, t], want[t], atol=1e-6)
+            else:
+                assert torch.equal(got[m, t], nxt[m, t])

@@ -123,7 +123,7 @@ def test_two_resumes_at_once_one_is_refused(run_copy):
     The second process imports drat while the first starts, then waits for a line on its
     stdin, sent once the first holds the lock, so that the test needs no long run."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    args = ["train", "--resume", str(run_copy), "--quiet", "run.iterations=8"]
+    args = ["train", "--resume", str(run_copy), "--quiet", "run.iterations=4"]
     waiting = (
         "import sys\n"
         "from drat_cli.cli import main\n"
@@ -156,7 +156,7 @@ def test_two_resumes_at_once_one_is_refused(run_copy):
     assert second.returncode == 2, second_err
     text = one_paragraph(second_err)
     assert f"PID {first.pid}" in text and "in use by another drat process" in text
-    assert [int(r["iteration"]) for r in progress_numbers(run_copy)] == list(range(8))
+    assert [int(r["iteration"]) for r in progress_numbers(run_copy)] == list(range(4))
 
 
 @pytest.mark.processes

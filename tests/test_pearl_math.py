@@ -293,3 +293,79 @@ def test_gradient_norms_are_read_after_backward_and_change_nothing():
         assert torch.equal(a, b_)
     assert with_norms["loss/qf"] == without["loss/qf"]
     assert with_norms["grad/qf_norm"] > 0 and with_norms["grad/policy_norm"] > 0
+
+
+@pytest.mark.parametrize("losses", ["all", "critic"])
+def test_transferred_rows_join_the_losses_transfer_losses_names(losses):
+    """Transferred rows always join the Q loss with their own targets; under
+    `transfer_losses: all` their states also join the V and policy losses (slot's z)."""
+    from drat_cli.api import TransferRows
+
+    agent = small_agent()
+    learner = PearlLearner(
+        agent,
+        policy_lr=1e-3,
+        qf_lr=0.0,
+        vf_lr=1e-3,
+        context_lr=0.0,
+        discount=0.9,
+        reward_scale=5.0,
+        kl_lambda=0.1,
+        soft_target_tau=0.5,
+        policy_mean_reg_weight=1e-3,
+        policy_std_reg_weight=1e-3,
+        transfer_losses=losses,
+    )
+    torch.manual_seed(4)
+    T, b, n = 2, 5, 3
+    obs, next_obs = torch.randn(T, b, 3), torch.randn(T, b, 3)
+    action = torch.rand(T, b, 2) * 2 - 1
+    reward = torch.randn(T, b)
+    terminal = torch.zeros(T, b, dtype=torch.bool)
+    context = torch.randn(T, 6, agent.context_dim)
+    rows = TransferRows(
+        obs=torch.randn(n, 3),
+        action=torch.rand(n, 2) * 2 - 1,
+        slot=torch.tensor([1, 0, 1]),
+        target=torch.randn(n),
+    )
+    gen, ref_gen = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        mean, var = agent.encoder.posterior(context)
+        z = mean + var.sqrt() * torch.randn(mean.shape, generator=ref_gen)
+        zf = z.unsqueeze(1).expand(T, b, 4).reshape(T * b, 4)
+        o, a, o2 = obs.reshape(T * b, 3), action.reshape(T * b, 2), next_obs.reshape(T * b, 3)
+        q_target = 5.0 * reward.reshape(-1) + 0.9 * agent.target_vf(
+            torch.cat([o2, zf], -1)
+        ).squeeze(-1)
+        q_in = torch.cat(
+            [torch.cat([o, a, zf], -1), torch.cat([rows.obs, rows.action, z[rows.slot]], -1)]
+        )
+        y = torch.cat([q_target, rows.target])
+        q1, q2 = agent.qf(q_in)
+        qf_loss = ((q1 - y) ** 2).mean() + ((q2 - y) ** 2).mean()
+        so, sz = (
+            (torch.cat([o, rows.obs]), torch.cat([zf, z[rows.slot]]))
+            if losses == "all"
+            else (o, zf)
+        )
+        pi_mean, pi_log_std = agent.policy.distribution(torch.cat([so, sz], -1))
+        u = pi_mean + pi_log_std.exp() * torch.randn(pi_mean.shape, generator=ref_gen)
+        log_pi = tanh_gaussian_log_prob(u, pi_mean, pi_log_std)
+        q_new = agent.qf(torch.cat([so, torch.tanh(u), sz], -1)).min(0).values
+        v = agent.vf(torch.cat([so, sz], -1)).squeeze(-1)
+        vf_loss = ((v - (q_new - log_pi)) ** 2).mean()
+        policy_loss = (
+            (log_pi - q_new).mean() + 1e-3 * (pi_mean**2).mean() + 1e-3 * (pi_log_std**2).mean()
+        )
+    latents = learner.infer_latents(context, gen)
+    out = learner.update(obs, action, reward, next_obs, terminal, latents, gen, rows)
+    assert out["loss/qf"].item() == pytest.approx(qf_loss.item(), rel=1e-5)
+    assert out["loss/vf"].item() == pytest.approx(vf_loss.item(), rel=1e-5)
+    assert out["loss/policy"].item() == pytest.approx(policy_loss.item(), rel=1e-5)
+    with pytest.raises(ValueError, match="transfer_losses"):
+        PearlLearner(
+            agent, policy_lr=1e-3, qf_lr=1e-3, vf_lr=1e-3, context_lr=1e-3, discount=0.9,
+            reward_scale=1.0, kl_lambda=0.1, soft_target_tau=0.5, policy_mean_reg_weight=0.0,
+            policy_std_reg_weight=0.0, transfer_losses="some",
+        )  # fmt: skip

@@ -561,3 +561,64 @@ def test_air_keeps_uninformative_trajectories_home():
     for task in family.train_ids:
         rel.observe(int(task), constant_path([5.0, 5.0], family.max_path_length, rng))
     assert rel.select(family, family.train_ids, rng, None) is None
+
+
+# -- air: Generalized Hindsight's advantage tie-break ---------------------------------------
+class ValueCritic(StubCritic):
+    """A CriticView with a hand-made V(s0, z_k) = k · 10 + s0[0] (discount, reward scale set)."""
+
+    discount, reward_scale = 0.5, 2.0
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.value_calls: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def start_values(self, task_ids, start_obs):
+        self.value_calls.append((np.asarray(task_ids).copy(), np.asarray(start_obs).copy()))
+        return 10.0 * np.asarray(task_ids, float)[:, None] + np.asarray(start_obs)[None, :, 0]
+
+
+def test_air_choice_breaks_percentile_ties_by_the_tie_key_not_the_return():
+    cache = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+    candidates = np.array([[0.5, 0.2, 0.7], [5.0, 0.5, 0.7]])
+    key = np.array([[3.0, 9.0, 1.0], [0.0, 0.0, 9.0]])
+    # row 0 ties everywhere: the key picks task 1 (the return would pick task 2); row 1 is
+    # alone at the top under task 0, so the key is never asked
+    assert air_choice(candidates, cache, None, key).tolist() == [1, 0]
+    assert air_choice(candidates, cache).tolist() == [2, 0]
+
+
+def test_air_advantage_tie_break_on_a_sparse_family_with_nothing_reached():
+    """Every return is 0 under every task: the advantage is −V(s0, z_k), so each candidate
+    goes to the task of the lowest value, task 0 (V = 10 k + s0[0]); task 0's own candidate
+    stays home. With `tie_break: return` they all stay home (the earlier rule)."""
+    rng = np.random.default_rng(3)
+    family = point_robot(sparse=True, n_train=4)
+    rel = make_relabeler("air")
+    for task in family.train_ids:
+        rel.observe(int(task), constant_path([5.0, 5.0], family.max_path_length, rng))
+    critic = ValueCritic()
+    batch = rel.select(family, family.train_ids, rng, critic)
+    assert sorted(batch.source_task.tolist()) == [1, 2, 3]
+    assert batch.target_task.tolist() == [0, 0, 0]
+    ((tasks, starts),) = critic.value_calls
+    assert tasks.tolist() == sorted(family.train_ids.tolist())
+    np.testing.assert_array_equal(starts, 0.0)  # each candidate's first observation (s_0 = 0)
+    assert starts.shape == (4, 2)
+    home = make_relabeler("air", store=rel.store, tie_break="return")
+    assert home.select(family, family.train_ids, rng, critic) is None
+
+
+def test_air_advantage_is_the_scaled_discounted_return_minus_the_start_value():
+    from drat_cli.relabel.air import advantages
+
+    per_step = np.array([[[1.0, 0.0, 2.0]], [[0.0, 4.0, 0.0]]])  # [K=2, N=1, T=3]
+    start = np.array([[0.25, 0.0]])
+    got = advantages(per_step, start, np.array([0, 1]), ValueCritic())
+    # task 0: 2·(1 + 0.25·2) − 0.25 = 2.75; task 1: 2·(0.5·4) − 10.25 = −6.25
+    np.testing.assert_allclose(got, [[2.75, -6.25]])
+
+
+def test_air_refuses_an_unknown_tie_break():
+    with pytest.raises(ValueError, match="tie_break must be one of return, advantage"):
+        AIRRelabel(AIRRelabel.Config(tie_break="random"))

@@ -283,3 +283,48 @@ def test_direct_dr_targets_stay_finite_on_long_windows():
         assert torch.isfinite(target.values(w, 0.99)).all()
         assert all(math.isfinite(v) for v in diag.values())
         assert diag["target_frac_at_bound"] > 0.5
+
+
+# -- drae-mb (ours): r + γ[V̄(ŝ'_j) + w_d (V_DR(s') − V̄(s'))] -------------------------------
+V_MODEL = [[1.5, 0.1, 0.3, 0.9], [0.2, 3.0, NAN, NAN], [-0.8, 0.6, 1.1, NAN]]
+
+
+def test_drae_mb_equals_its_formula_by_hand():
+    """Each step's target from DRaE's own V_DR (hand recursion of the windows) and V̄ at ŝ'."""
+    from drat_cli.targets.drae import DRAEMBConfig, DRAEMBTarget
+
+    mb = DRAEMBTarget(DRAEMBConfig(kernel="paper"))
+    w = windows(v_target_model_next=torch.tensor(V_MODEL, dtype=torch.float64))
+    y = mb.targets(w, GAMMA, 0.0).targets
+    v_dr = DRAETarget().values(windows(), GAMMA)  # V_DR(s_t), the same recursion as drae
+    for b in range(3):
+        last = sum(VALID[b]) - 1
+        for t in range(last + 1):
+            if DONE[b][t]:
+                want = REWARD[b][t]
+            else:
+                # V_DR(s_{t+1}): the next step's estimate, or V̄(s_{t+1}) after the last step
+                nxt = float(v_dr[b, t + 1]) if t < last else V_TARGET_NEXT[b][t]
+                want = REWARD[b][t] + GAMMA * (
+                    V_MODEL[b][t] + W_D[b][t] * (nxt - V_TARGET_NEXT[b][t])
+                )
+            assert float(y[b, t]) == pytest.approx(want, rel=1e-12, abs=1e-12)
+        assert all(float(y[b, t]) == 0.0 for t in range(last + 1, 4))  # padding
+    with pytest.raises(ValueError, match="v_target_model_next"):
+        mb.targets(windows(), GAMMA, 0.0)
+
+
+def test_drae_mb_is_drae_with_unit_weights_and_an_exact_model():
+    """w_d = 1 and ŝ'_j = s' (so V̄(ŝ'_j) = V̄(s')): drae-mb's target is drae's."""
+    from drat_cli.targets.drae import DRAEMBConfig, DRAEMBTarget
+
+    ones = torch.ones(3, 4, dtype=torch.float64)
+    exact = torch.tensor(V_TARGET_NEXT, dtype=torch.float64)
+    mb = DRAEMBTarget(DRAEMBConfig()).targets(
+        windows(w_d=ones, v_target_model_next=exact), GAMMA, 0.0
+    )
+    drae = DRAETarget().targets(windows(w_d=ones), GAMMA, 0.0)
+    assert torch.allclose(mb.targets, drae.targets, rtol=0, atol=1e-12)
+    assert DRAEMBTarget().needs_model_next and DRAEMBTarget().needs_dynamics
+    assert not DRAETarget().needs_model_next and not TDTarget.needs_model_next
+    assert DRAEMBTarget().kernel == "between-task"  # its default kernel

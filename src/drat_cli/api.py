@@ -274,6 +274,9 @@ class CriticView(Protocol):
     Arrays are numpy; the base runs its networks without gradient.
     """
 
+    discount: float  # γ of the critic's values
+    reward_scale: float  # the factor between a family reward and the critic's units
+
     def utility(
         self,
         obs: np.ndarray,  # [K, L, obs_dim] context transitions of K candidates
@@ -292,6 +295,11 @@ class CriticView(Protocol):
 
     def own_context(self, task_ids: np.ndarray, n: int) -> dict[str, np.ndarray]:
         """n transitions per task from its encoder buffer: obs, action, reward, next_obs."""
+        ...
+
+    def start_values(self, task_ids: np.ndarray, start_obs: np.ndarray) -> np.ndarray:
+        """[K, N]: V(s0_n, z_k) for N start observations `[N, obs_dim]` under each of the K
+        tasks' latents z_k ~ q(z | that task's own context) (AIR's advantage baseline)."""
         ...
 
 
@@ -387,6 +395,8 @@ class TransferWindows:
     w_d: torch.Tensor  # dynamics weight
     source_task: torch.Tensor  # [B] long
     target_task: torch.Tensor  # [B] long
+    # V̄(ŝ'_j, z_j) at p_ψ^j's mean next state; only for targets with `needs_model_next`
+    v_target_model_next: torch.Tensor | None = None
 
 
 class TargetOutput(NamedTuple):
@@ -433,6 +443,7 @@ class ValueTarget(Protocol):
     needs_critic: bool  # whether windows need V, Q and log π (else zeros are passed)
     needs_dynamics: bool  # whether dynamics_weights needs a fitted p_ψ
     updates_rho_l: bool  # whether ρ_l follows the mean ρ_var (DRaE's weights, Alg. 1 l. 13)
+    needs_model_next: bool  # whether windows need V̄ at p_ψ^j's predicted next state (drae-mb)
     metrics: tuple[str, ...]  # diagnostics it reports (keys of `targets`' diagnostics)
     plots: ClassVar[dict[str, str]]  # diagnostics worth a sweep panel: key -> title
 
@@ -481,8 +492,6 @@ class WindowCritic(CriticView, Protocol):
     """The narrow view a base lends the transfer component (and, as a CriticView, the
     relabelers): its critic on given windows under given latents, nothing else of the base."""
 
-    discount: float  # γ of the critic targets
-    reward_scale: float  # applied to transferred rewards as to the base's own
     reward_field: str  # "reward" or "dense_reward": which stored reward the critic learns
 
     def window_values(

@@ -4,10 +4,13 @@ Candidates are the `candidates_per_task` most recent trajectories of every train
 candidates for one per task, as the DRaT paper does). Each is relabelled to the task under
 which it beats the largest share of the recent cache (its percentile rank there), not the
 task under which its raw return is largest: returns of different tasks live on different
-scales, ranks do not. Ties go to the higher raw return; a tie that remains goes to the
-trajectory's own task when that is among the tied (so it is not transferred: early in a
-sparse family every return is 0 and nothing is learned by moving it), else to the lowest
-task id.
+scales, ranks do not. Ties (the norm in sparse families, where most returns are 0) go, by
+default (`tie_break: advantage`), to the task of the highest advantage, Generalized
+Hindsight's rule: the trajectory's discounted, reward-scaled return under the task minus
+the critic's V(s_0, z_k) at its start state under that task's latent. `tie_break: return`
+(this project's rule before issue 11) breaks them by raw return instead, and a tie that
+remains goes to the trajectory's own task when that is among the tied (so it is not
+transferred), else to the lowest task id.
 
 Generalized Hindsight stores the relabelled copy and keeps the original. The original copy
 is already in its own task's buffer, so D_j only holds candidates of other tasks that were
@@ -32,6 +35,7 @@ from drat_cli.api import (
 from drat_cli.relabel.episodes import (
     TRAJ_FIELDS,
     StoreRelabeler,
+    as_numpy,
     dense_rewards,
     reward_matrix,
     transfer_batch,
@@ -43,8 +47,18 @@ class AIRRelabelConfig:
     name: str = "air"
     cache_size: int = 500  # recent trajectories (all train tasks) the candidates are ranked in
     candidates_per_task: int = 1  # most recent trajectories of each train task relabelled
+    # how percentile ties are broken: advantage (Generalized Hindsight: return − V(s_0, z_k),
+    # needs the critic) | return (the higher raw return)
+    tie_break: str = "advantage"
 
-    RANGES: ClassVar[dict[str, str]] = {"cache_size": ">= 1", "candidates_per_task": ">= 1"}
+    RANGES: ClassVar[dict[str, str]] = {
+        "cache_size": ">= 1",
+        "candidates_per_task": ">= 1",
+        "tie_break": "{return, advantage}",
+    }
+
+
+TIE_BREAKS = ("return", "advantage")
 
 
 def percentile_scores(candidate_returns: np.ndarray, cache_returns: np.ndarray) -> np.ndarray:
@@ -58,13 +72,16 @@ def air_choice(
     candidate_returns: np.ndarray,
     cache_returns: np.ndarray,
     own_column: np.ndarray | None = None,
+    tie_key: np.ndarray | None = None,
 ) -> np.ndarray:
     """For each candidate (row of `candidate_returns[N, K]`), the column of the task where
-    its percentile rank in `cache_returns[M, K]` is highest; ties: higher return, then the
-    candidate's own column (`own_column[N]`, -1 for none) if tied, then the lowest column."""
+    its percentile rank in `cache_returns[M, K]` is highest; ties: the higher `tie_key[N, K]`
+    (default: the return itself; AIR's advantage rule passes return − V(s_0, z_k)), then
+    the candidate's own column (`own_column[N]`, -1 for none) if tied, then the lowest."""
     score = percentile_scores(candidate_returns, cache_returns)
     best = score == score.max(axis=1, keepdims=True)
-    tied = np.where(best, candidate_returns, -np.inf)
+    key = candidate_returns if tie_key is None else tie_key
+    tied = np.where(best, key, -np.inf)
     best &= tied == tied.max(axis=1, keepdims=True)
     choice = np.argmax(best, axis=1)
     if own_column is not None:
@@ -72,6 +89,18 @@ def air_choice(
         own_ok = (own_column >= 0) & best[rows, np.clip(own_column, 0, None)]
         choice = np.where(own_ok, own_column, choice)
     return choice
+
+
+def advantages(
+    per_step: np.ndarray, start_obs: np.ndarray, task_ids: np.ndarray, critic: CriticView
+) -> np.ndarray:
+    """`[N, K]` Generalized Hindsight's advantage of each candidate under each task:
+    reward_scale · Σ_t γ^t r_k(t) − V(s_0, z_k), in the critic's units (`per_step[K, N, T]`
+    the candidates' rewards under the tasks, `start_obs[N, d]` their first observations)."""
+    disc = float(critic.discount) ** np.arange(per_step.shape[-1])
+    ret = float(critic.reward_scale) * (per_step * disc).sum(-1)  # [K, N]
+    values = critic.start_values(task_ids, as_numpy(start_obs))  # [K, N]
+    return (ret - values).T
 
 
 class AIRRelabel(StoreRelabeler):
@@ -87,6 +116,11 @@ class AIRRelabel(StoreRelabeler):
             raise ValueError(
                 f"relabel.candidates_per_task must be at least 1 "
                 f"(got {self.cfg.candidates_per_task})."
+            )
+        if str(self.cfg.tie_break) not in TIE_BREAKS:
+            raise ValueError(
+                f"relabel.tie_break must be one of {', '.join(TIE_BREAKS)} "
+                f"(got {self.cfg.tie_break!r})."
             )
 
     def select(
@@ -117,7 +151,10 @@ class AIRRelabel(StoreRelabeler):
             own,
             -1,
         )
-        choice = air_choice(returns[:n], returns[n:], own)
+        key = None
+        if str(self.cfg.tie_break) == "advantage" and critic is not None:
+            key = advantages(per_step[:, :n], candidates.data["obs"][:, 0], targets, critic)
+        choice = air_choice(returns[:n], returns[n:], own, key)
         moved = np.flatnonzero(targets[choice] != candidates.source)
         if len(moved) == 0:
             return None

@@ -49,6 +49,7 @@ from drat_cli.targets.kernels import (
     between_task_log_weight,
     between_task_spread,
     masked_quantiles,
+    model_based_targets,
     smoothed_ratio_log_weight,
 )
 
@@ -141,6 +142,7 @@ class RecursiveTarget:
     Config: ClassVar[type]
     weight_kind: str = "drae"
     needs_critic: bool = True
+    needs_model_next: bool = False
     metrics: tuple[str, ...] = DIAGNOSTICS
     plots: ClassVar[dict[str, str]] = {
         "rho_pi_mean": "mean ρπ of transferred transitions",
@@ -165,8 +167,8 @@ class RecursiveTarget:
         if self.rho_l_mode not in RHO_L_MODES:
             raise ValueError(f"target {self.name}: rho_l must be one of {RHO_L_MODES}")
         drae = self.weight_kind == "drae"
-        self.needs_dynamics: bool = self.weight_kind != "none" and not (
-            drae and self.kernel == "one"
+        self.needs_dynamics: bool = self.needs_model_next or (
+            self.weight_kind != "none" and not (drae and self.kernel == "one")
         )
         self.updates_rho_l: bool = drae and self.rho_l_mode != "zero"
 
@@ -316,7 +318,9 @@ class RecursiveTarget:
         est = self._estimate(p, gamma)
         nxt = next_values(est, p.bootstrap, p.done)
         bound = float(self.cfg.max_abs_value)
-        y = torch.where(p.valid, (p.reward + gamma * p.w_d * nxt).clamp(-bound, bound), 0.0)
+        y = torch.where(
+            p.valid, self._critic_targets(p, nxt, windows, gamma).clamp(-bound, bound), 0.0
+        )
         rv, keep = rho_var(p.rho_pi, p.v, p.v_next, nxt, gamma, RHO_VAR_EPS)
         keep = keep & p.valid
         rv_mean = rho_l_update([rv], [keep])
@@ -346,6 +350,13 @@ class RecursiveTarget:
             "target_frac_at_bound": p.frac((y.abs() >= bound) | (est.abs() >= bound)),
         }
         return TargetOutput(y, diag, rv, keep)
+
+    def _critic_targets(
+        self, p: PreparedWindows, nxt: torch.Tensor, windows: TransferWindows, gamma: float
+    ) -> torch.Tensor:
+        """`r(t) + γ w_d(t) V̂(s_{t+1})` (Eq. 5's one-step target with the window's estimate)."""
+        del windows
+        return p.reward + gamma * p.w_d * nxt
 
     def state_dict(self) -> dict[str, Any]:
         return {}
@@ -393,3 +404,35 @@ def _quantile_diag(w: torch.Tensor, valid: torch.Tensor) -> dict[str, float]:
     """`w_d_q05` … `w_d_q95`: quantiles of w_d over the valid steps only."""
     qs = masked_quantiles(w, valid, W_D_QUANTILES)
     return {f"w_d_q{round(q * 100):02d}": v for q, v in qs.items()}
+
+
+@dataclass
+class DRAEMBConfig(DRAEConfig):
+    """Keys under `target:` for `drae-mb` (ours, beyond the paper): DRaE's keys, with the
+    between-task kernel by default (the paper's kernel puts w_d at ρ_l, docs/design.md)."""
+
+    name: str = "drae-mb"
+    kernel: str = "between-task"
+
+
+class DRAEMBTarget(RecursiveTarget):
+    """`drae-mb` (ours, not the paper's): r_j + γ[V̄(ŝ'_j) + w_d (V_DR(s') − V̄(s'))].
+
+    ŝ'_j is p_ψ^j's mean next state. Where w_d → 0 (s' unlikely under task j) the target is
+    a one-step model-based target instead of DRaE's bootstrap shrunk towards 0; with w_d = 1
+    and ŝ'_j = s' it is DRaE's target. V_DR is DRaE's recursion with the same weights.
+    """
+
+    Config: ClassVar[type] = DRAEMBConfig
+    name = "drae-mb"
+    weight_kind = "drae"
+    needs_model_next = True
+
+    def _critic_targets(
+        self, p: PreparedWindows, nxt: torch.Tensor, windows: TransferWindows, gamma: float
+    ) -> torch.Tensor:
+        model_next = windows.v_target_model_next
+        if model_next is None:
+            raise ValueError("drae-mb needs V̄ at the model's next state (v_target_model_next)")
+        v_model = torch.where(p.valid, torch.as_tensor(model_next).to(p.reward), 0.0)
+        return model_based_targets(p.reward, p.w_d, nxt, p.v_target_next, v_model, gamma, p.done)

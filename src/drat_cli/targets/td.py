@@ -36,6 +36,7 @@ class TDTarget:
     needs_dynamics: bool = False
     needs_critic: bool = False  # the base need not evaluate V, Q or π on transferred windows
     updates_rho_l: bool = False
+    needs_model_next: bool = False
     metrics: tuple[str, ...] = ("target_mean", "target_std")
     plots: ClassVar[dict[str, str]] = {}
 

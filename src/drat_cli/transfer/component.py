@@ -140,7 +140,20 @@ class SampleTransfer:
             valid=torch.as_tensor(batch.valid, dtype=torch.bool),
         )
         self.transfer_set = TransferSet.from_batch(batch, self.n_tasks, w_d)
+        if self.target.needs_model_next:
+            self.transfer_set.data["model_next_obs"] = self.model_next_obs(self.transfer_set)
         return out
+
+    def model_next_obs(self, ts: TransferSet) -> torch.Tensor:
+        """ŝ'_j `[M, T, obs_dim]`: p_ψ^j's mean next state of every transferred step under its
+        target task j (drae-mb's model-based part); padded steps keep their own s'."""
+        assert self.dynamics is not None
+        data = ts.data
+        valid = data["valid"][..., None]
+        obs = torch.where(valid, data["obs"], 0.0)
+        act = torch.where(valid, data["action"], 0.0)
+        pred = self.dynamics.predict_next_obs(ts.target_task, obs, act).to(data["next_obs"])
+        return torch.where(valid, pred, data["next_obs"])
 
     def fit_dynamics(self, store: TaskBuffers, generator: torch.Generator) -> dict[str, float]:
         """Train p_ψ^k on task k's own replay data for every train task (one batched model).

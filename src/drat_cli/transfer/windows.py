@@ -155,6 +155,11 @@ def evaluate_windows(
     values = critic.window_values(
         win["obs"], win["action"], win["pre_tanh_action"], win["next_obs"], z, needs_critic
     )
+    model_next = None
+    if "model_next_obs" in win:  # drae-mb: V̄ at p_ψ^j's predicted next state, same latents
+        model_next = critic.window_values(
+            win["obs"], win["action"], win["pre_tanh_action"], win["model_next_obs"], z, False
+        ).v_target_next
     return TransferWindows(
         reward=critic.reward_scale * win[critic.reward_field],
         done=win["terminal"],
@@ -168,4 +173,5 @@ def evaluate_windows(
         w_d=win["w_d"],
         source_task=source_task,
         target_task=target_task,
+        v_target_model_next=model_next,
     )

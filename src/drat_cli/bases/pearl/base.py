@@ -65,6 +65,10 @@ class PearlConfig:
     # "family": the family's own reward (sparse in sparse families, what DRaT is about);
     # "dense": oyster's choice of training the critic on the dense reward.
     critic_reward: str = "family"
+    # which SAC losses transferred rows join: "all" (Q with the target's targets, V and the
+    # policy on their states, as Generalized Hindsight trains its relabelled copies) or
+    # "critic" (the Q loss only, this project's behaviour before issue 11)
+    transfer_losses: str = "all"
     # DRaT's sample transfer (transfer/, transfer.TransferSettings): transferred transitions
     # mixed into each task's critic batch, and the per-task dynamics ensemble p_ψ (used by
     # the dr and drae targets)
@@ -114,6 +118,7 @@ class PearlConfig:
         "soft_target_tau": "(0, 1]",
         "replay_buffer_size": ">= horizon",
         "critic_reward": "{family, dense}",
+        "transfer_losses": "{all, critic}",
     }
 
 
@@ -170,6 +175,7 @@ class Pearl:
             soft_target_tau=c.soft_target_tau,
             policy_mean_reg_weight=c.policy_mean_reg_weight,
             policy_std_reg_weight=c.policy_std_reg_weight,
+            transfer_losses=str(c.transfer_losses),
         )
         n_tasks = len(family.tasks)
         fields = transition_fields(family.obs_dim, family.state_dim, family.action_dim)

@@ -123,6 +123,16 @@ class PearlCritic:
             out[i] = starts[torch.from_numpy(pick)].numpy()
         return out
 
+    @torch.no_grad()
+    def start_values(self, task_ids: np.ndarray, start_obs: np.ndarray) -> np.ndarray:
+        """[K, N]: V(s0_n, z_k), z_k ~ q(z | task k's own context), for AIR's advantages."""
+        z = self.infer_z(np.asarray(task_ids))  # [K, latent]
+        s0 = torch.as_tensor(np.asarray(start_obs), dtype=torch.float32)  # [N, d]
+        k, n = z.shape[0], s0.shape[0]
+        zz = z[:, None, :].expand(k, n, z.shape[-1]).reshape(k * n, -1)
+        v = self.agent.vf(torch.cat([s0.repeat(k, 1), zz], -1)).view(k, n)
+        return v.numpy().astype(np.float64)
+
     def own_context(self, task_ids: np.ndarray, n: int) -> dict[str, np.ndarray]:
         b = self.context_fields(np.asarray(task_ids), int(n))
         return {k: v.numpy() for k, v in b.items()}

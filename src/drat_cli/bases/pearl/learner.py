@@ -6,7 +6,10 @@ update, then the policy. The step is split in two so that nothing runs inside it
 update itself: `infer_latents` samples the meta-batch's z from the posterior, the caller
 computes whatever needs those z (the transfer component's critic rows, under z detached),
 and `update` takes the batch, the latents and the transferred rows as tensors and returns
-tensor metrics. Transferred rows join the Q loss only, with the targets they carry.
+tensor metrics. Transferred rows join the Q loss with the targets they carry and, by
+default (`transfer_losses: all`), the V and policy losses on their states under their
+slot's z, as Generalized Hindsight trains relabelled copies on every SAC loss;
+`transfer_losses: critic` keeps them to the Q loss.
 
 Gradient norms (`grad/*`) are measured after each backward pass, before the optimiser
 step; they read the gradients and change nothing.
@@ -37,6 +40,9 @@ METRICS = (
     "grad/vf_norm",
     "grad/policy_norm",
 )
+
+
+TRANSFER_LOSSES = ("all", "critic")
 
 
 @dataclass
@@ -81,8 +87,12 @@ class PearlLearner:
         soft_target_tau: float,
         policy_mean_reg_weight: float,
         policy_std_reg_weight: float,
+        transfer_losses: str = "all",
     ) -> None:
+        if transfer_losses not in TRANSFER_LOSSES:
+            raise ValueError(f"transfer_losses must be one of {TRANSFER_LOSSES}")
         self.agent = agent
+        self.transfer_all_losses = transfer_losses == "all"
         self.discount = float(discount)
         self.reward_scale = float(reward_scale)
         self.kl_lambda = float(kl_lambda)
@@ -133,14 +143,20 @@ class PearlLearner:
         reward = reward.reshape(-1)
         terminal = terminal.reshape(-1).to(obs.dtype)
 
-        pi_in = torch.cat([obs, task_z_d], dim=-1)
+        has_transfer = transfer is not None and len(transfer) > 0
+        # the states V and the policy learn on: the batch's, plus transferred ones
+        pi_obs, pi_z = obs, task_z_d
+        if transfer is not None and has_transfer and self.transfer_all_losses:
+            pi_obs = torch.cat([obs, transfer.obs])
+            pi_z = torch.cat([task_z_d, z[transfer.slot].detach()])
+        pi_in = torch.cat([pi_obs, pi_z], dim=-1)
         new_action, _, log_pi, pi_mean, pi_log_std = agent.policy(pi_in, generator)
 
         q_in = torch.cat([obs, action, task_z], dim=-1)
         with torch.no_grad():
             target_v = agent.target_vf(torch.cat([next_obs, task_z_d], dim=-1)).squeeze(-1)
             q_target = self.reward_scale * reward + (1.0 - terminal) * self.discount * target_v
-        if transfer is not None and len(transfer):
+        if transfer is not None and has_transfer:
             z_t = z[transfer.slot]
             q_in = torch.cat([q_in, torch.cat([transfer.obs, transfer.action, z_t], dim=-1)])
             q_target = torch.cat([q_target, transfer.target.to(q_target.dtype)])
@@ -160,7 +176,7 @@ class PearlLearner:
         for p in self._qf_params:
             p.requires_grad_(False)
         try:
-            q_new = agent.qf(torch.cat([obs, new_action, task_z_d], dim=-1)).min(dim=0).values
+            q_new = agent.qf(torch.cat([pi_obs, new_action, pi_z], dim=-1)).min(dim=0).values
         finally:
             for p in self._qf_params:
                 p.requires_grad_(True)
