@@ -20,6 +20,10 @@ Design choices (documented here because the value targets depend on them):
   of one member, so the same code runs it.
 - Per-task data is given either as tensors `[n_tasks, N, dim]` or as sequences of
   `n_tasks` tensors `[N_k, dim]` (N_k may differ and may be 0: such tasks are not trained).
+- Early stopping (`fit(..., heldout=..., patience=...)`) is per member: each keeps the
+  parameters of its best NLL on its task's held-out data, copied batched along the member
+  dim; the Adam state is shared and left as it is. The generator advances as for the full
+  step count whatever the stopping point (unused draws are discarded).
 """
 
 from __future__ import annotations
@@ -200,12 +204,32 @@ class DynamicsEnsemble(nn.Module):
         batch_size: int = 256,
         generator: torch.Generator | None = None,
         update_normalizer: bool = True,
+        heldout: tuple[TaskData, TaskData, TaskData] | None = None,
+        eval_every: int = 10,
+        patience: int = 0,
     ) -> dict[str, float]:
-        """Train every task's member on its own data by Gaussian NLL for `steps` Adam steps.
+        """Train every task's member on its own data by Gaussian NLL for up to `steps` Adam steps.
 
         Each step draws `batch_size` transitions per task (uniformly, with replacement) from
         that task's data; tasks without data are left untouched. Returns the mean per-task
-        NLL (nats per transition, normalised space) of the first and the last batch.
+        NLL (nats per transition, normalised space) of the first and the last batch, and
+        `dynamics/steps` (steps taken), `dynamics/best_step_mean` and
+        `dynamics/frac_members_stopped_early` (see below; `steps`, `steps` and 0 without it).
+
+        Early stopping, when `patience > 0` and `heldout` (obs, act, next_obs per task) is
+        given: each member's NLL on its task's held-out data is measured before the first
+        step, every `eval_every` steps and after the last one (`heldout_nll`, no randomness);
+        each member keeps a copy of its parameters at its best held-out NLL so far (a masked
+        copy of the stacks along the member dim). Training stops once no member improved for
+        `patience` evaluations in a row, or after `steps`; then every member gets its best
+        parameters back (the optimiser's state is left as it is). With `shared=True` the one
+        member is judged by the mean over tasks. Members without held-out data are not
+        judged: they keep their last parameters and never hold training up. The generator
+        advances as for all `steps` steps (the draws of the steps not taken are made and
+        discarded), so where training stopped never shifts the random streams that follow.
+        `dynamics/best_step_mean` is the mean step of the judged members' kept parameters,
+        `dynamics/frac_members_stopped_early` the fraction of them kept from before the
+        last step taken.
         """
         if update_normalizer:
             self.update_normalizer(obs, act, next_obs)
@@ -218,6 +242,12 @@ class DynamicsEnsemble(nn.Module):
         n_k = counts[members].to(x_all.dtype)
         rows = torch.arange(members.numel(), device=o.device)[:, None]
         first = last = float("nan")
+        if eval_every < 1:
+            raise ValueError(f"eval_every must be >= 1, got {eval_every}")
+        best = (
+            _BestMembers(self, members, heldout) if patience > 0 and heldout is not None else None
+        )
+        taken = 0
         with torch.enable_grad():
             for step in range(steps):
                 u = torch.rand(members.numel(), batch_size, generator=generator)
@@ -230,7 +260,24 @@ class DynamicsEnsemble(nn.Module):
                 if step == 0:
                     first = float(nll.detach().mean())
                 last = float(nll.detach().mean())
-        return {"dynamics/nll_first": first, "dynamics/nll_last": last}
+                taken = step + 1
+                if best is not None and (taken % eval_every == 0 or taken == steps):
+                    if best.evaluate(taken) >= patience:
+                        break
+        out = {"dynamics/nll_first": first, "dynamics/nll_last": last}
+        if best is None:
+            out.update(
+                {
+                    "dynamics/steps": float(taken),
+                    "dynamics/best_step_mean": float(taken),
+                    "dynamics/frac_members_stopped_early": 0.0,
+                }
+            )
+            return out
+        for _ in range(steps - taken):  # the draws of the steps not taken, discarded
+            torch.rand(members.numel(), batch_size, generator=generator)
+        out.update(best.restore(taken))
+        return out
 
     # ------------------------------------------------------------ inference
     def _flat(
@@ -325,7 +372,13 @@ class DynamicsEnsemble(nn.Module):
 
         NaN for tasks without data. Nats per transition in the normalised delta space.
         """
-        o, a, n, counts = self._stack(obs, act, next_obs)
+        return self._stacked_nll(*self._stack(obs, act, next_obs))
+
+    @torch.no_grad()
+    def _stacked_nll(
+        self, o: torch.Tensor, a: torch.Tensor, n: torch.Tensor, counts: torch.Tensor
+    ) -> torch.Tensor:
+        """`heldout_nll` of data already stacked by `_stack` (early stopping's evaluations)."""
         valid = torch.arange(o.shape[1], device=o.device)[None, :] < counts[:, None]
         tid = torch.arange(self.n_tasks, device=o.device)[:, None].expand_as(valid)
         lp = self.log_prob(tid[valid], o[valid], a[valid], n[valid])
@@ -333,6 +386,71 @@ class DynamicsEnsemble(nn.Module):
             0, tid[valid], -lp
         )
         return total / counts.to(lp.dtype)  # 0 / 0 = NaN for tasks without data
+
+
+class _BestMembers:
+    """Early stopping's bookkeeping for `DynamicsEnsemble.fit`: per member its best held-out
+    NLL so far, the step it was reached at and a copy of its parameters then (batched over
+    the member dim of the stacks, no loop over tasks)."""
+
+    def __init__(
+        self,
+        ens: DynamicsEnsemble,
+        trained: torch.Tensor,
+        heldout: tuple[TaskData, TaskData, TaskData],
+    ) -> None:
+        self.ens = ens
+        self.held = ens._stack(*heldout)
+        device = self.held[0].device
+        tasks = torch.zeros(ens.n_tasks, dtype=torch.bool, device=device)
+        tasks[trained] = True
+        self.tasks = tasks & (self.held[3] > 0)  # trained tasks with held-out data
+        # the members judged: each task's own, or the one shared member if any task counts
+        self.judged = self.tasks.any()[None] if ens.shared else self.tasks
+        self.params: list[torch.Tensor] = [*ens.weights, *ens.biases]
+        if ens.shared:
+            self.params.append(ens.embedding)
+        self.kept = [p.detach().clone() for p in self.params]
+        n_members = ens.weights[0].shape[0]
+        self.best_nll = torch.full((n_members,), math.inf, device=device)
+        self.best_step = torch.zeros(n_members, dtype=torch.long, device=device)
+        self.since = 0  # evaluations in a row without any judged member improving
+        self.evaluate(0)
+
+    @torch.no_grad()
+    def evaluate(self, step: int) -> int:
+        """Measure the held-out NLL at `step`, keep the improved members' parameters; returns
+        the evaluations in a row without improvement (0 while no member is judged)."""
+        nll = self.ens._stacked_nll(*self.held)
+        if self.ens.shared:
+            value = nll[self.tasks].mean()[None] if bool(self.tasks.any()) else nll[:1]
+        else:
+            value = nll
+        improved = (value < self.best_nll) & self.judged  # NaN never improves
+        replace = improved | ~self.judged  # members not judged keep their latest parameters
+        for p, kept in zip(self.params, self.kept, strict=True):
+            mask = replace.reshape(-1, *([1] * (p.dim() - 1)))
+            kept.copy_(torch.where(mask, p.detach(), kept))
+        self.best_nll = torch.where(improved, value.to(self.best_nll), self.best_nll)
+        self.best_step = torch.where(improved, step, self.best_step)
+        self.since = 0 if bool(improved.any()) or not bool(self.judged.any()) else self.since + 1
+        return self.since
+
+    @torch.no_grad()
+    def restore(self, taken: int) -> dict[str, float]:
+        """Give every member its kept parameters; the stopping diagnostics."""
+        for p, kept in zip(self.params, self.kept, strict=True):
+            p.copy_(kept)
+        steps = self.best_step[self.judged].to(torch.float64)
+        if steps.numel() == 0:
+            mean_step, frac = float(taken), 0.0
+        else:
+            mean_step, frac = float(steps.mean()), float((steps < taken).to(steps).mean())
+        return {
+            "dynamics/steps": float(taken),
+            "dynamics/best_step_mean": mean_step,
+            "dynamics/frac_members_stopped_early": frac,
+        }
 
 
 def _gaussian_nll(y: torch.Tensor, mean: torch.Tensor, logstd: torch.Tensor) -> torch.Tensor:
