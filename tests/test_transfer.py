@@ -18,7 +18,7 @@ from drat_cli.plots import declared_diagnostics
 from drat_cli.relabel.htr import HTRRelabel
 from drat_cli.targets.importance import ISTarget
 from drat_cli.targets.td import TDTarget
-from drat_cli.transfer import SampleTransfer, TransferSettings
+from drat_cli.transfer import SampleTransfer, TransferSettings, component
 from drat_cli.transfer.windows import TransferSet, sample_windows
 
 N_TASKS, T, OBS = 4, 6, 3
@@ -344,3 +344,64 @@ def test_checkpoint_holds_the_transfer_state_and_one_copy_of_the_trajectories(cl
     assert "target/v_est_std" in declared and "diag/value_error_dr" in declared
     assert set(declared) <= set(columns), set(declared) - set(columns)
     assert {"grad/qf_norm", "grad/policy_norm", "loss/qf"} <= set(columns)
+
+
+def dynamics_store(n_steps: int = 60) -> TaskBuffers:
+    """Each task's replay data: a few trajectories of s' = s + a-dependent drift."""
+    store = TaskBuffers(N_TASKS, transition_fields(OBS, OBS, 2), 1000)
+    rng = np.random.default_rng(0)
+    for k in range(N_TASKS):
+        for _ in range(n_steps // 20):
+            obs = rng.normal(size=(20, OBS)).astype(np.float32)
+            act = rng.uniform(-1, 1, size=(20, 2)).astype(np.float32)
+            nxt = obs + 0.1 * (k + 1) * act[:, :1] + 0.01 * rng.normal(size=(20, OBS))
+            path = {
+                "obs": obs,
+                "action": act,
+                "pre_tanh_action": act,
+                "next_obs": nxt.astype(np.float32),
+                "state": obs.astype(np.float64),
+                "next_state": nxt,
+                "reward": np.zeros(20, np.float32),
+                "dense_reward": np.zeros(20, np.float32),
+                "terminal": np.zeros(20, bool),
+                "behaviour_logp": np.zeros(20, np.float32),
+            }
+            store.add_path(k, path)
+    return store
+
+
+@pytest.mark.parametrize("patience", [0, 2])
+def test_fit_dynamics_reports_both_nlls_and_honours_patience(patience):
+    settings = TransferSettings(
+        dynamics_hidden=(16,),
+        dynamics_train_steps=200,
+        dynamics_batch_size=16,
+        dynamics_eval_every=5,
+        dynamics_patience=patience,
+    )
+    transfer = SampleTransfer(
+        FixedRelabeler(coded_batch([0], [1], [6])),
+        ISTarget(),
+        Family(),
+        settings,
+        torch.Generator().manual_seed(0),
+    )
+    assert transfer.dynamics is not None
+    assert {"dynamics/nll_train", "dynamics/steps"} <= set(transfer.metrics)
+    store = dynamics_store()
+    out = transfer.fit_dynamics(store, torch.Generator().manual_seed(1))
+    assert {f"dynamics/{k}" for k in component.DYNAMICS_METRICS} <= set(out)
+    # nll_train: the model's NLL on the training split's newest transitions (here all 54)
+    views = [store.task_view(k, ("obs", "action", "next_obs")) for k in range(N_TASKS)]
+    train = [[v[key][:54] for v in views] for key in ("obs", "action", "next_obs")]
+    nll = transfer.dynamics.heldout_nll(*train)
+    assert out["dynamics/nll_train"] == pytest.approx(float(nll.mean()), rel=1e-6)
+    held = [[v[key][54:] for v in views] for key in ("obs", "action", "next_obs")]
+    heldout = transfer.dynamics.heldout_nll(*held)
+    assert out["dynamics/heldout_nll_mean"] == pytest.approx(float(heldout.mean()), rel=1e-6)
+    assert out["dynamics/heldout_nll_worst"] == pytest.approx(float(heldout.max()), rel=1e-6)
+    if patience == 0:
+        assert out["dynamics/steps"] == 200 and out["dynamics/frac_members_stopped_early"] == 0
+    else:
+        assert out["dynamics/steps"] <= 200 and out["dynamics/steps"] % 5 == 0

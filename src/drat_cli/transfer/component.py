@@ -44,11 +44,31 @@ class TransferSettings:
 
     transfer_batch_size: int = 64  # transferred (valid) rows per meta-batch slot, every target
     dynamics_hidden: tuple[int, ...] = (128, 128)  # p_ψ's hidden layers
-    dynamics_train_steps: int = 100  # Adam steps per iteration on each task's own buffer
+    dynamics_train_steps: int = 100  # Adam steps per iteration on each task's own buffer (most)
     dynamics_batch_size: int = 128  # transitions per task per step
     dynamics_shared: bool = False  # one network conditioned on the task (paper Sec. 6)
+    # early stopping of p_ψ on the held-out split: the held-out NLL is measured every
+    # dynamics_eval_every steps, each member keeps its best parameters, and training stops
+    # after dynamics_patience evaluations without any member improving (0: no early
+    # stopping, dynamics_train_steps steps as before)
+    dynamics_eval_every: int = 10
+    dynamics_patience: int = 0
     value_error_rows: int = 64  # transferred trajectories the value errors are measured on
 
+
+# what fit_dynamics logs every iteration (under dynamics/)
+DYNAMICS_METRICS = (
+    "heldout_nll_mean",
+    "heldout_nll_worst",
+    "nll_train",
+    "nll_first",
+    "nll_last",
+    "steps",
+    "best_step_mean",
+    "frac_members_stopped_early",
+)
+# training transitions per task (the newest of the training split) nll_train is measured on
+NLL_TRAIN_ROWS = 2048
 
 # the transfer's own diagnostics worth a sweep panel (the paper's Figs. 4–5): key -> title
 PLOTS = {
@@ -100,7 +120,7 @@ class SampleTransfer:
         """Progress keys this component can report (the live display and plots read them)."""
         keys = ["transfer/trajectories"]
         if self.dynamics is not None:
-            keys += ["dynamics/heldout_nll_mean", "dynamics/nll_last"]
+            keys += [f"dynamics/{k}" for k in DYNAMICS_METRICS]
         keys += [f"target/{k}" for k in self.target.metrics]
         if self.mode is TransferMode.TRANSFER:
             keys += ["diag/value_error_v", "diag/value_error_dr"]
@@ -145,8 +165,11 @@ class SampleTransfer:
     def fit_dynamics(self, store: TaskBuffers, generator: torch.Generator) -> dict[str, float]:
         """Train p_ψ^k on task k's own replay data for every train task (one batched model).
 
-        The newest 10 % of each task's data is held out, and the held-out NLL per task
-        (normalised space, nats per transition) is reported as its mean and worst task.
+        The newest 10 % of each task's data is held out: training stops early on it
+        (`dynamics_patience` > 0, `DynamicsEnsemble.fit`), and the held-out NLL per task of
+        the final model (normalised space, nats per transition) is reported as its mean and
+        worst task; `dynamics/nll_train` is the final model's mean NLL on the newest
+        NLL_TRAIN_ROWS transitions of each task's training split (to compare with it).
         """
         assert self.dynamics is not None
         s = self.settings
@@ -162,13 +185,26 @@ class SampleTransfer:
             steps=int(s.dynamics_train_steps),
             batch_size=int(s.dynamics_batch_size),
             generator=generator,
+            heldout=(held["obs"], held["action"], held["next_obs"]),
+            eval_every=int(s.dynamics_eval_every),
+            patience=int(s.dynamics_patience),
         )
+        recent = {
+            key: [v[key][max(0, n - NLL_TRAIN_ROWS) : n] for v, n in zip(views, cut, strict=True)]
+            for key in names
+        }
         with torch.no_grad():
             nll = self.dynamics.heldout_nll(held["obs"], held["action"], held["next_obs"])
+            nll_train = self.dynamics.heldout_nll(
+                recent["obs"], recent["action"], recent["next_obs"]
+            )
         nll = nll[torch.isfinite(nll)]
         if nll.numel():
             out["dynamics/heldout_nll_mean"] = float(nll.mean())
             out["dynamics/heldout_nll_worst"] = float(nll.max())
+        nll_train = nll_train[torch.isfinite(nll_train)]
+        if nll_train.numel():
+            out["dynamics/nll_train"] = float(nll_train.mean())
         return out
 
     # -- every gradient step -------------------------------------------------------------

@@ -73,6 +73,11 @@ class PearlConfig:
     dynamics_train_steps: int = 100  # Adam steps per iteration on each task's own buffer
     dynamics_batch_size: int = 128  # transitions per task per step
     dynamics_shared: bool = False  # one network conditioned on the task (paper Sec. 6)
+    # early stopping of p_ψ on each task's newest 10 % (held out): the held-out NLL every
+    # dynamics_eval_every steps, each member keeps its best parameters, stop after
+    # dynamics_patience evaluations without improvement (0: dynamics_train_steps steps)
+    dynamics_eval_every: int = 10
+    dynamics_patience: int = 0
 
     # valid values, checked by drat_cli.config.check_ranges before anything is built
     RANGES: ClassVar[dict[str, str]] = {
@@ -91,6 +96,7 @@ class PearlConfig:
                 "num_steps_per_eval",
                 "dynamics_hidden",
                 "dynamics_batch_size",
+                "dynamics_eval_every",
             ),
             ">= 1",
         ),
@@ -103,6 +109,7 @@ class PearlConfig:
                 "num_exp_traj_eval",
                 "transfer_batch_size",
                 "dynamics_train_steps",
+                "dynamics_patience",
                 "kl_lambda",
                 "policy_mean_reg_weight",
                 "policy_std_reg_weight",
@@ -204,6 +211,8 @@ class Pearl:
                 dynamics_train_steps=int(c.dynamics_train_steps),
                 dynamics_batch_size=int(c.dynamics_batch_size),
                 dynamics_shared=bool(c.dynamics_shared),
+                dynamics_eval_every=int(c.dynamics_eval_every),
+                dynamics_patience=int(c.dynamics_patience),
             ),
             generator=self.gen,
         )
