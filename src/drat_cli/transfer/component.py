@@ -52,7 +52,7 @@ class TransferSettings:
     # after dynamics_patience evaluations without any member improving (0: no early
     # stopping, dynamics_train_steps steps as before)
     dynamics_eval_every: int = 10
-    dynamics_patience: int = 0
+    dynamics_patience: int = 3
     value_error_rows: int = 64  # transferred trajectories the value errors are measured on
 
 

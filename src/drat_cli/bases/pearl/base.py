@@ -77,7 +77,7 @@ class PearlConfig:
     # dynamics_eval_every steps, each member keeps its best parameters, stop after
     # dynamics_patience evaluations without improvement (0: dynamics_train_steps steps)
     dynamics_eval_every: int = 10
-    dynamics_patience: int = 0
+    dynamics_patience: int = 3
 
     # valid values, checked by drat_cli.config.check_ranges before anything is built
     RANGES: ClassVar[dict[str, str]] = {
