@@ -27,7 +27,7 @@ def pytest_collection_modifyitems(items):
 
 @pytest.fixture(autouse=True)
 def _no_run_plots(request, monkeypatch):
-    """Drawing a run's two PNGs takes longer than a whole smoke run of point-robot; tests
+    """Drawing a run's PNGs takes longer than a whole smoke run of point-robot; tests
     that do not look at them (all but those marked `plots`) skip drawing. `drat plot` and
     the runs a sweep starts as processes still draw."""
     if request.node.get_closest_marker("plots") is None:

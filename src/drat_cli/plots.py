@@ -5,6 +5,10 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import numpy as np
 
 from drat_cli.logging import read_progress
 
@@ -18,8 +22,96 @@ def _pyplot():
     return plt
 
 
+# DRaE's w_d distribution over the valid transferred steps (targets/drae.py): quantiles
+# and the fractions at w_d's clips; key -> the quantile's level (or the line's label)
+W_D_QUANTILES = {f"target/w_d_q{q:02d}": q for q in (5, 25, 50, 75, 95)}
+W_D_CLIPS = {
+    "target/w_d_frac_clipped_low": "at the lower clip ρ_l",
+    "target/w_d_frac_clipped_high": "at the upper clip ρ_max",
+}
+
+
+def seed_means(
+    runs: list[list[dict[str, float]]], keys: Sequence[str]
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Mean over seeds of each of `keys` against mean env steps, at the iterations all seeds
+    have and where every key is finite in every seed (one mask for all keys, so the arrays
+    line up: a quantile band is never drawn from different iterations per edge)."""
+    import numpy as np
+
+    n = min(len(r) for r in runs)
+    steps = np.array([[r[i]["env_steps"] for i in range(n)] for r in runs]).mean(0)
+    vals = {k: np.array([[r[i].get(k, math.nan) for i in range(n)] for r in runs]) for k in keys}
+    keep = np.ones(n, dtype=bool)
+    for v in vals.values():
+        keep &= np.isfinite(v).all(0)
+    return steps[keep], {k: v[:, keep].mean(0) for k, v in vals.items()}
+
+
+def w_d_curves(runs: list[list[dict[str, float]]]) -> dict[str, Any] | None:
+    """What the w_d figure draws for one method: the seed means of the quantiles
+    (`quantiles`: level -> array, against `x`) and of the clip fractions the target logs
+    (`clips`: key -> array, against `x_clips`). None when the runs log no w_d quantiles."""
+    if not runs or not all(k in runs[0][0] for k in W_D_QUANTILES):
+        return None
+    x, q = seed_means(runs, list(W_D_QUANTILES))
+    clip_keys = [k for k in W_D_CLIPS if k in runs[0][0]]
+    x_clips, clips = seed_means(runs, clip_keys) if clip_keys else (x[:0], {})
+    return {
+        "x": x,
+        "quantiles": {W_D_QUANTILES[k]: v for k, v in q.items()},
+        "x_clips": x_clips,
+        "clips": clips,
+        "seeds": len(runs),
+    }
+
+
+def _draw_w_d(ax_q: Any, ax_c: Any, c: dict[str, Any], title: str) -> None:
+    q = c["quantiles"]
+    ax_q.fill_between(c["x"], q[5], q[95], color="C0", alpha=0.15, lw=0, label="5–95 %")
+    ax_q.fill_between(c["x"], q[25], q[75], color="C0", alpha=0.35, lw=0, label="25–75 %")
+    ax_q.plot(c["x"], q[50], color="C0", lw=1.5, label="median")
+    ax_q.set_title(title, fontsize=9)
+    ax_q.set_ylabel("w_d")
+    ax_q.grid(alpha=0.3)
+    ax_q.legend(fontsize=7)
+    for i, (key, values) in enumerate(c["clips"].items()):
+        ax_c.plot(c["x_clips"], values, color=f"C{i + 1}", lw=0.8, label=W_D_CLIPS[key])
+    ax_c.set_ylabel("fraction of steps")
+    ax_c.set_xlabel("environment steps")
+    ax_c.set_ylim(-0.02, 1.02)
+    ax_c.grid(alpha=0.3)
+    if c["clips"]:
+        ax_c.legend(fontsize=7)
+
+
+def plot_w_d(curves: dict[str, dict[str, Any] | None], title: str, path: Path) -> Path | None:
+    """One column per method (name -> `w_d_curves`): the quantile bands above, the clip
+    fractions below. Nothing is written when no method logs w_d quantiles."""
+    shown = {m: c for m, c in curves.items() if c is not None and len(c["x"])}
+    if not shown:
+        return None
+    plt = _pyplot()
+    fig, axes = plt.subplots(
+        2,
+        len(shown),
+        figsize=(4.2 * len(shown), 5.0),
+        sharex="col",
+        squeeze=False,
+        gridspec_kw={"height_ratios": [2, 1]},
+    )
+    for col, (method, c) in enumerate(sorted(shown.items())):
+        seeds = f" ({c['seeds']} seeds)" if c["seeds"] > 1 else ""
+        _draw_w_d(axes[0, col], axes[1, col], c, f"{title}: {method}{seeds}" if method else title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def plot_run(run_dir: str | Path) -> list[Path]:
-    """plots/returns.png (test and train return vs env steps) and plots/losses.png."""
+    """plots/returns.png (test and train return vs env steps), plots/losses.png and, for a
+    target that logs them, plots/w_d.png (the w_d quantiles and clip fractions)."""
     run_dir = Path(run_dir)
     rows = read_progress(run_dir / "progress.csv")
     if not rows:
@@ -65,6 +157,9 @@ def plot_run(run_dir: str | Path) -> list[Path]:
         fig.savefig(path, dpi=100)
         plt.close(fig)
         written.append(path)
+    w_d = plot_w_d({"": w_d_curves([rows])}, run_dir.name, out_dir / "w_d.png")
+    if w_d is not None:
+        written.append(w_d)
     return written
 
 
@@ -199,7 +294,8 @@ def read_references(sweep_dir: Path) -> dict[str, dict[str, float]]:
 
 def plot_sweep(sweep_dir: str | Path) -> list[Path]:
     """Per family: test return vs env steps (mean ± std over seeds, a line per method), the
-    diagnostics of the paper's Figs. 4–5, and summary.md / summary.json with final and AUC."""
+    diagnostics of the paper's Figs. 4–5, the w_d distribution of the methods that log it
+    (<env>-w_d.png), and summary.md / summary.json with final and AUC."""
     import json
 
     sweep_dir = Path(sweep_dir)
@@ -269,6 +365,10 @@ def plot_sweep(sweep_dir: str | Path) -> list[Path]:
             fig.savefig(path, dpi=100)
             plt.close(fig)
             written.append(path)
+        w_d = {m: w_d_curves(runs) for m, runs in methods.items()}
+        w_d_path = plot_w_d(w_d, env, out_dir / f"{env}-w_d.png")
+        if w_d_path is not None:
+            written.append(w_d_path)
     rows = summarise(data)
     (sweep_dir / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
     lines = [
