@@ -46,3 +46,13 @@ envs:
       num_steps_posterior: 600
       embedding_batch_size: 256
       num_steps_per_eval: 500
+  hopper-params:
+    # identical dense reward, dynamics that differ (the paper's second claim, docs/results.md):
+    # about 10 minutes a run with --jobs 2 on 2 cores
+    run:
+      iterations: 30
+    base:
+      num_initial_steps: 1000
+      num_tasks_sample: 5
+      num_steps_prior: 400
+      num_extra_rl_steps_posterior: 600

@@ -329,6 +329,32 @@ def _split_section(data: dict[str, Any], key: str, where: str) -> tuple[dict, di
     return data, special
 
 
+def preset_layers(preset: str) -> list[tuple[str, dict]]:
+    """The YAML layers of a preset, the ones it `extends` first (cpu-long extends cpu)."""
+    layers: list[tuple[str, dict]] = []
+    name: str | None = preset
+    while name is not None:
+        if any(name == seen for seen, _ in layers):
+            chain = " → ".join([*(n for n, _ in reversed(layers)), name])
+            raise ConfigError(f"presets extend each other in a circle: {chain}.")
+        data = read_registry_yaml("presets", name)
+        if data is None:
+            valid = registry_names("presets")
+            raise ConfigError(
+                f"unknown preset {name!r}{registry.closest_hint(name, valid)}; "
+                f"valid presets: {', '.join(valid)}."
+            )
+        data = dict(data)
+        parent = data.pop("extends", None)
+        if parent is not None and not isinstance(parent, str):
+            raise ConfigError(
+                f"registry/presets/{name}.yaml: `extends` must name one preset, got {parent!r}."
+            )
+        layers.append((name, data))
+        name = parent
+    return layers[::-1]
+
+
 def compose(
     env: str,
     base: str,
@@ -368,17 +394,11 @@ def compose(
         if layer:
             cfg = _merge(cfg, layer, f"registry/{kind}/{chosen[section]}.yaml")
     if preset:
-        data = read_registry_yaml("presets", preset)
-        if data is None:
-            valid = registry_names("presets")
-            raise ConfigError(
-                f"unknown preset {preset!r}{registry.closest_hint(preset, valid)}; "
-                f"valid presets: {', '.join(valid)}."
-            )
-        generic, per_env = _split_section(data, "envs", f"registry/presets/{preset}.yaml")
-        cfg = _merge(cfg, generic, f"preset {preset!r}")
-        if env in per_env:
-            cfg = _merge(cfg, per_env[env], f"preset {preset!r} (envs.{env})")
+        for name, data in preset_layers(preset):
+            generic, per_env = _split_section(data, "envs", f"registry/presets/{name}.yaml")
+            cfg = _merge(cfg, generic, f"preset {name!r}")
+            if env in per_env:
+                cfg = _merge(cfg, per_env[env], f"preset {name!r} (envs.{env})")
     if config_file:
         path = Path(config_file)
         if not path.is_file():
