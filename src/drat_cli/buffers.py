@@ -10,10 +10,17 @@ The buffers are the one trajectory store of a run. Relabelers do not keep copies
 whole trajectories through the episode index, which records for every stored trajectory
 its task, where it starts in its task's stream and how many steps it has, in arrival order
 over all tasks. A trajectory the ring has (partly) overwritten drops out of the index.
+
+`move_episodes` moves stored trajectories to other tasks (HFR as its authors run it): they
+keep their ids, their transitions join the new task's stream and leave the old one's, whose
+later transitions close the gap, and the store's views (`EpisodeSubset`, PEARL's encoder
+buffers) follow them. Each task's valid transitions are always one contiguous stretch of
+its stream, the `size` newest of the `written`.
 """
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -83,6 +90,9 @@ class TaskBuffers:
         self.written = np.zeros(self.n_tasks, dtype=np.int64)
         self.n_episodes = 0  # episodes ever added: the next episode's id
         self._ep = _EpisodeIndex()
+        # the EpisodeSubsets of this store, told when an episode moves (weak: a view the
+        # base drops goes away)
+        self._subsets: list[weakref.ReferenceType[EpisodeSubset]] = []
 
     def _views(self) -> None:
         """Numpy views of the storage: writes of whole trajectories are plain slice copies."""
@@ -118,6 +128,17 @@ class TaskBuffers:
         length = int(len(path["obs"]))
         if length == 0:
             return -1
+        start = self._write(task, path, length)
+        episode = -1
+        if self.index_episodes:
+            episode = self.n_episodes
+            self._ep.append(episode, int(task), start, length)
+            self.n_episodes += 1
+        return episode
+
+    def _write(self, task: int, path: Mapping[str, np.ndarray | torch.Tensor], length: int) -> int:
+        """Append `length` transitions to task `task`'s stream; returns where they start (in
+        the stream's positions, which never wrap; storage row `position % capacity`)."""
         if length > self.max_size:
             raise ValueError(f"a path of {length} steps does not fit max_size {self.max_size}")
         row = int(self._rows(np.array([task]))[0])
@@ -132,17 +153,13 @@ class TaskBuffers:
             array[row, start : start + head] = value[:head]
             if head < length:
                 array[row, : length - head] = value[head:]
-        episode = -1
-        if self.index_episodes:
-            episode = self.n_episodes
-            self._ep.append(episode, int(task), int(self.written[task]), length)
-            self.n_episodes += 1
+        written = int(self.written[task])
         self.written[task] += length
         self.ptr[task] = (
             (start + length) % self.max_size if self.capacity == self.max_size else (start + length)
         )
         self.size[task] = min(int(self.size[task]) + length, self.max_size)
-        return episode
+        return written
 
     def clear(self, task: int) -> None:
         self.size[task] = 0
@@ -166,18 +183,34 @@ class TaskBuffers:
             raise RuntimeError(f"cannot sample from empty buffers of tasks {empty}")
         u = torch.rand((len(task_ids), batch_size), generator=generator, dtype=torch.float64)
         idx = (u * torch.from_numpy(sizes)[:, None]).long()
+        oldest = self._oldest_row(task_ids)
+        if oldest.any():  # a ring a move has left a gap in: the valid rows start there
+            idx = (idx + torch.from_numpy(oldest)[:, None]) % self.capacity
         rows = torch.from_numpy(self._rows(task_ids))[:, None]
         names = names or tuple(self.data)
         return {name: self.data[name][rows, idx] for name in names}
+
+    def _oldest_row(self, task_ids: np.ndarray) -> np.ndarray:
+        """Storage row of each task's oldest valid transition, 0 where every row is valid.
+
+        The valid transitions are the stream positions `written − size … written − 1`, at rows
+        `position % capacity`: rows `0 … size − 1` until the ring first wraps, every row once
+        it is full. Only a move out of a full ring leaves a gap (`size < capacity` with
+        `written > size`). Where every row is valid, row `idx` itself is used (any rotation is
+        as uniform; this one keeps the draws of buffers that never moved an episode)."""
+        task_ids = np.asarray(task_ids, dtype=np.int64)
+        size, written = self.size[task_ids], self.written[task_ids]
+        return np.where(size == self.capacity, 0, (written - size) % self.capacity)
 
     def task_view(self, task: int, names: Sequence[str] | None = None) -> dict[str, torch.Tensor]:
         """The valid transitions of one task, oldest first."""
         n = int(self.size[task])
         names = names or tuple(self.data)
         row = int(self._rows(np.array([task]))[0])
-        if n < self.capacity or int(self.ptr[task]) == 0:
+        first = (int(self.written[task]) - n) % self.capacity  # the oldest valid row
+        if first == 0:
             return {name: self.data[name][row, :n] for name in names}
-        order = torch.from_numpy((int(self.ptr[task]) + np.arange(n)) % self.capacity)
+        order = torch.from_numpy((first + np.arange(n)) % self.capacity)
         return {name: self.data[name][row, order] for name in names}
 
     # -- the episode index ----------------------------------------------------------------
@@ -217,9 +250,7 @@ class TaskBuffers:
     ) -> Episodes:
         """The episodes `ids` as zero-padded numpy arrays `[M, horizon, ...]` (one gather)."""
         ep = self._ep
-        at = np.searchsorted(ep.seq, np.asarray(ids, dtype=np.int64))
-        if len(at) and (at.max() >= len(ep.seq) or not np.array_equal(ep.seq[at], ids)):
-            raise KeyError("episode ids not in the index (overwritten or cleared)")
+        at = self._locate(ids)
         task, start, length = ep.task[at], ep.start[at], ep.length[at]
         if len(at) and int(length.max()) > horizon:
             raise ValueError(f"an episode of {int(length.max())} steps exceeds {horizon}")
@@ -242,10 +273,117 @@ class TaskBuffers:
             seq=np.asarray(ids, dtype=np.int64).copy(),
         )
 
+    def holds(self, ids: np.ndarray, task: int) -> np.ndarray:
+        """`[M]` bool: episode `ids[m]` is stored, intact, under task `task`."""
+        ep = self._ep
+        ids = np.asarray(ids, dtype=np.int64)
+        at = np.minimum(np.searchsorted(ep.seq, ids), max(len(ep.seq) - 1, 0))
+        if len(ep.seq) == 0:
+            return np.zeros(len(ids), dtype=bool)
+        return (ep.seq[at] == ids) & (ep.task[at] == task) & self._intact()[at]
+
+    def _locate(self, ids: np.ndarray) -> np.ndarray:
+        """Positions in the index of the episodes `ids` (KeyError for ids it does not hold)."""
+        ep = self._ep
+        ids = np.asarray(ids, dtype=np.int64)
+        at = np.searchsorted(ep.seq, ids)
+        if len(at) and (at.max() >= len(ep.seq) or not np.array_equal(ep.seq[at], ids)):
+            raise KeyError("episode ids not in the index (overwritten or cleared)")
+        return at
+
+    # -- moving episodes between tasks ------------------------------------------------
+    def move_episodes(
+        self,
+        ids: np.ndarray,
+        tasks: np.ndarray,
+        replace: Mapping[str, np.ndarray] | None = None,
+    ) -> int:
+        """Move the stored episodes `ids[M]` to the tasks `tasks[M]`; returns how many moved.
+
+        An episode keeps its id (so its place in the arrival order, `recent_episodes`). Its
+        transitions are appended to the new task's stream as `add_path` appends, with the
+        fields of `replace` (`name -> [M, T, ...]`, T at least the episode's length, its first
+        `length` steps used: rewards relabelled under the new task) in place of the stored
+        ones and every other field as stored. They leave the old task's stream: its later
+        transitions close the gap, so that task's sampling, `task_view`, start states and
+        episodes never return them again. Every EpisodeSubset of this store that holds a
+        moved episode for its old task holds it for the new one instead (appended last).
+        Episodes whose new task is their own stay where they are. Ids must be distinct,
+        stored and intact (KeyError otherwise).
+        """
+        ids = np.asarray(ids, dtype=np.int64)
+        tasks = np.asarray(tasks, dtype=np.int64)
+        if ids.shape != tasks.shape or ids.ndim != 1:
+            raise ValueError(f"ids {ids.shape} and tasks {tasks.shape} must be matching vectors")
+        if not self.index_episodes:
+            raise RuntimeError("buffers without an episode index cannot move episodes")
+        if len(np.unique(ids)) != len(ids):
+            raise ValueError("an episode can move only once per call")
+        ep = self._ep
+        at = self._locate(ids)
+        if len(at) and not self._intact()[at].all():
+            raise KeyError("episodes the ring has overwritten cannot move")
+        self._rows(tasks)  # every new task has storage
+        go = np.flatnonzero(ep.task[at] != tasks)
+        if len(go) == 0:
+            return 0
+        at, ids, tasks = at[go], ids[go], tasks[go]
+        source = ep.task[at].copy()
+        # 1. read the moving episodes, every field, before anything is written
+        paths = []
+        for m, a, task in zip(go, at, source, strict=True):
+            length = int(ep.length[a])
+            pos = (int(ep.start[a]) + np.arange(length)) % self.capacity
+            row = int(self.row[task])
+            path = {name: array[row, pos].copy() for name, array in self._np.items()}
+            for name, value in (replace or {}).items():
+                if name not in path:
+                    raise KeyError(f"field {name!r} is not stored")
+                path[name] = np.asarray(value[m][:length]).astype(path[name].dtype)
+            paths.append(path)
+        # 2. close the gaps they leave in their old tasks' streams
+        for task in np.unique(source):
+            self._cut(int(task), at[source == task])
+        # 3. append them to their new tasks, in id order, under their own ids
+        for a, task, path in zip(at, tasks, paths, strict=True):
+            ep.start[a] = self._write(int(task), path, int(ep.length[a]))
+            ep.task[a] = task
+        # 4. the views follow
+        for ref in self._subsets:
+            subset = ref()
+            if subset is not None:
+                subset.follow_moves(ids, source, tasks)
+        return len(ids)
+
+    def _cut(self, task: int, at: np.ndarray) -> None:
+        """Remove the index entries `at`'s transitions from task `task`'s stream: the later
+        transitions move back to close the gaps, and so do their episodes' starts."""
+        ep = self._ep
+        lo, hi = int(ep.start[at].min()), int(self.written[task])
+        gone = np.zeros(hi - lo, dtype=bool)
+        for a in at:
+            gone[int(ep.start[a]) - lo : int(ep.start[a]) - lo + int(ep.length[a])] = True
+        kept = lo + np.flatnonzero(~gone)
+        row = int(self.row[task])
+        src = torch.from_numpy(kept % self.capacity)
+        dst = torch.from_numpy((lo + np.arange(len(kept))) % self.capacity)
+        for t in self.data.values():
+            t[row, dst] = t[row, src]  # the right side is gathered first: overlap is safe
+        removed = int(gone.sum())
+        before = np.concatenate([[0], np.cumsum(gone)])  # removed positions before lo + i
+        later = np.flatnonzero((ep.task == task) & (ep.start >= lo))
+        later = later[~np.isin(later, at)]
+        ep.start[later] -= before[ep.start[later] - lo]
+        self.written[task] -= removed
+        self.size[task] -= removed
+        written = int(self.written[task])
+        self.ptr[task] = written % self.max_size if self.capacity == self.max_size else written
+
     # -- checkpointing ----------------------------------------------------------------
     def state_dict(self) -> dict:
-        used = int(self.size.max()) if self.n_tasks else 0
-        used = max(used, int(self.ptr.max()) if self.n_tasks else 0)
+        # rows in use: the first `size` until the ring wraps (or a move cut it), then all
+        wrapped = self.written != self.size
+        used = int(np.where(wrapped, self.capacity, self.size).max()) if self.n_tasks else 0
         used = min(used, self.capacity)
         return {
             "capacity": self.capacity,
@@ -334,6 +472,12 @@ class EpisodeSubset:
     a list of episode ids per task into the replay buffers, not a copy of the data. `sample`
     draws exactly as `TaskBuffers.sample` would from a buffer holding those episodes in the
     order they were added (the same random numbers, the same transitions).
+
+    When its store moves an episode to another task (`follow_moves`), the subset moves it
+    too. A task the moves of one call would leave empty keeps what it held before its last
+    `clear` instead (those of its episodes still stored under it): HFR's code clears a
+    task's encoder buffer only when something is added to it in an iteration, so a task
+    whose every new trajectory went elsewhere keeps its earlier context.
     """
 
     def __init__(self, store: TaskBuffers) -> None:
@@ -341,6 +485,9 @@ class EpisodeSubset:
         self.episodes: dict[int, list[int]] = {}
         self.lengths: dict[int, list[int]] = {}
         self.size = np.zeros(store.n_tasks, dtype=np.int64)
+        # what each task held before its last clear (episode ids, lengths): see follow_moves
+        self.before_clear: dict[int, tuple[list[int], list[int]]] = {}
+        store._subsets.append(weakref.ref(self))  # told when the store moves an episode
 
     def add(self, task: int, episode: int, length: int) -> None:
         if episode < 0:
@@ -352,9 +499,39 @@ class EpisodeSubset:
             raise ValueError("an episode subset cannot hold more than its store's max_size")
 
     def clear(self, task: int) -> None:
-        self.episodes.pop(int(task), None)
-        self.lengths.pop(int(task), None)
+        episodes = self.episodes.pop(int(task), [])
+        lengths = self.lengths.pop(int(task), [])
+        if episodes:
+            self.before_clear[int(task)] = (episodes, lengths)
         self.size[task] = 0
+
+    def follow_moves(self, ids: np.ndarray, source: np.ndarray, target: np.ndarray) -> None:
+        """The store moved episodes `ids[M]` from tasks `source[M]` to `target[M]`
+        (`TaskBuffers.move_episodes` calls this): one this subset holds for its source task
+        it holds for its target task instead, appended last, as a newly added episode of that
+        task would be; the others stay out. A source task these moves leave empty gets back
+        what it held before its last clear (its episodes still stored under it), if any."""
+        emptied = []
+        for episode, old, new in zip(ids.tolist(), source.tolist(), target.tolist(), strict=True):
+            held = self.episodes.get(int(old), [])
+            if episode not in held:
+                continue
+            j = held.index(episode)
+            del held[j]
+            length = self.lengths[int(old)].pop(j)
+            self.size[old] -= length
+            if not held:
+                self.episodes.pop(int(old))
+                self.lengths.pop(int(old))
+                emptied.append(int(old))
+            self.add(int(new), episode, length)
+        for task in emptied:
+            if self.episodes.get(task) or task not in self.before_clear:
+                continue  # refilled by a move into it, or nothing to go back to
+            earlier, lengths = self.before_clear.pop(task)
+            for episode, length in zip(earlier, lengths, strict=True):
+                if self.store.holds(np.array([episode]), task)[0]:
+                    self.add(task, episode, length)
 
     def sample(
         self,
@@ -391,14 +568,18 @@ class EpisodeSubset:
         return {name: store.data[name][rows, cols] for name in names}
 
     def state_dict(self) -> dict:
+        before = sorted(self.before_clear)
         return {
             "tasks": torch.tensor(sorted(self.episodes), dtype=torch.int64),
             "episodes": [torch.tensor(self.episodes[t]) for t in sorted(self.episodes)],
             "lengths": [torch.tensor(self.lengths[t]) for t in sorted(self.episodes)],
+            "before_clear_tasks": torch.tensor(before, dtype=torch.int64),
+            "before_clear_episodes": [torch.tensor(self.before_clear[t][0]) for t in before],
+            "before_clear_lengths": [torch.tensor(self.before_clear[t][1]) for t in before],
         }
 
     def load_state_dict(self, state: Mapping) -> None:
-        self.episodes, self.lengths = {}, {}
+        self.episodes, self.lengths, self.before_clear = {}, {}, {}
         self.size = np.zeros(self.store.n_tasks, dtype=np.int64)
         for task, eps, lens in zip(
             state["tasks"].tolist(), state["episodes"], state["lengths"], strict=True
@@ -406,3 +587,14 @@ class EpisodeSubset:
             self.episodes[int(task)] = [int(e) for e in eps.tolist()]
             self.lengths[int(task)] = [int(n) for n in lens.tolist()]
             self.size[task] = sum(self.lengths[int(task)])
+        if "before_clear_tasks" in state:  # checkpoints from before moves existed have none
+            for task, eps, lens in zip(
+                state["before_clear_tasks"].tolist(),
+                state["before_clear_episodes"],
+                state["before_clear_lengths"],
+                strict=True,
+            ):
+                self.before_clear[int(task)] = (
+                    [int(e) for e in eps.tolist()],
+                    [int(n) for n in lens.tolist()],
+                )
