@@ -237,6 +237,7 @@ class TransferBatch:
     source_task: np.ndarray
     target_task: np.ndarray  # -1 for a hindsight episode (its own task, see `goal`)
     goal: np.ndarray | None = None  # [M, goal_dim] hindsight goals (HTR), else None
+    episode: np.ndarray | None = None  # [M] the rows' episode ids in the store, if read there
 
     def __len__(self) -> int:
         return int(self.obs.shape[0])
@@ -302,6 +303,8 @@ class TransferMode(str, Enum):
     TRANSFER = "transfer"  # D_j for every train task j, mixed into j's critic batch (DRaT)
     HINDSIGHT = "hindsight"  # a pool of episodes, each its own task; the relabeler rewrites
     # meta-batch slots with them when a batch is drawn (HTR)
+    MOVE = "move"  # episodes moved in the store to another task, rewards relabelled: the
+    # new task's own data from then on, no transferred rows (HFR as its authors run it)
 
 
 Batch = dict[str, torch.Tensor]  # named fields `[n_slots, n, ...]` as a base draws them
@@ -316,10 +319,16 @@ class Relabeler(Protocol):
     - TRANSFER: D_j for every train task j, one TransferBatch whose `target_task` names j;
       windows of it join task j's critic batch with the value target's targets;
     - HINDSIGHT: a pool of relabelled episodes (`target_task = -1`) the relabeler keeps
-      until the next `select`; `transform_batch` turns meta-batch slots into them.
+      until the next `select`; `transform_batch` turns meta-batch slots into them;
+    - MOVE: the episodes to move now (`episode` names them, `target_task` their new task,
+      `reward` / `dense_reward` their rewards under it); the transfer component moves them
+      in the store (`TaskBuffers.move_episodes`: out of their task's replay and encoder
+      buffers, into the new task's) and mixes nothing into critic batches. `select` must
+      name each episode once: a moved episode is the new task's own data for good.
 
-    Relabelers read trajectories from the one store (the base's replay buffers) by episode;
-    what they keep themselves is small (HFR's decisions), and goes into `state_dict`.
+    Relabelers read trajectories from the one store (the base's replay buffers) by episode
+    and never write it (MOVE asks the transfer component to); what they keep themselves is
+    small (HFR's decisions), and goes into `state_dict`.
     """
 
     Config: ClassVar[type]

@@ -118,6 +118,7 @@ def transfer_batch(
         source_task=rows.source.astype(np.int64),
         target_task=np.asarray(target_task, dtype=np.int64),
         goal=goal,
+        episode=rows.seq.copy(),
     )
 
 
@@ -152,7 +153,7 @@ class StoreRelabeler(RelabelerDefaults):
 
     Config: ClassVar[type]
     name: ClassVar[str]
-    mode: ClassVar[TransferMode]
+    mode: TransferMode  # set on the class; HFR's depends on its config (relabel.move)
 
     def __init__(self, cfg: Any = None) -> None:
         self.cfg = config_of(cfg, self.Config)

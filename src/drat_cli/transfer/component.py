@@ -8,7 +8,12 @@ slots, evaluates them with the base's WindowCritic under each slot's latent z (t
 task's), and returns the transferred critic rows with their targets. `end_iteration`
 averages the targets' diagnostics, measures value errors on transferred trajectories and
 moves ρ_l (Alg. 1 line 13). `transform_batch` lets a hindsight relabeler (HTR) rewrite a
-freshly drawn meta-batch.
+freshly drawn meta-batch. A MOVE relabeler (HFR, `relabel.move=true`) builds no transfer
+set: `prepare` moves the episodes it names to their new tasks in the store
+(`TaskBuffers.move_episodes`), where they are ordinary data of the new task from then on,
+and the value target has nothing to weigh. The initial collection never moves (a base says
+where it ends, `initial_collection_done`): HFR's code stores it unrelabelled, and it keeps
+every task's replay buffer from ever being emptied by moves.
 
 The component never sees the base: it is given the one trajectory store (the replay
 buffers), the base's WindowCritic and the base's random streams, and gives back tensors.
@@ -88,6 +93,7 @@ class SampleTransfer:
                 generator=generator,
             )
         self.rho_l = 0.0
+        self.first_movable = 0  # MOVE: episodes with smaller ids (the initial data) stay home
         self.transfer_set: TransferSet | None = None
         self._weight_diag: dict[str, float] = {}
         self._diag_sums: dict[str, float] = {}
@@ -99,12 +105,18 @@ class SampleTransfer:
     def metrics(self) -> tuple[str, ...]:
         """Progress keys this component can report (the live display and plots read them)."""
         keys = ["transfer/trajectories"]
+        if self.mode is TransferMode.MOVE:
+            return tuple(keys)  # trajectories moved this iteration; no transferred rows
         if self.dynamics is not None:
             keys += ["dynamics/heldout_nll_mean", "dynamics/nll_last"]
         keys += [f"target/{k}" for k in self.target.metrics]
         if self.mode is TransferMode.TRANSFER:
             keys += ["diag/value_error_v", "diag/value_error_dr"]
         return tuple(keys)
+
+    def initial_collection_done(self, store: TaskBuffers) -> None:
+        """The base's initial collection is in `store`: in MOVE mode its episodes never move."""
+        self.first_movable = int(store.n_episodes)
 
     # -- once per iteration, after collection (Alg. 1 lines 7–10) ------------------------
     def prepare(
@@ -114,7 +126,10 @@ class SampleTransfer:
         rng: np.random.Generator,
         generator: torch.Generator,
     ) -> dict[str, float]:
-        """Fit p_ψ, select D_j for every train task, weigh it: the iteration's transfer set."""
+        """Fit p_ψ, select D_j for every train task, weigh it: the iteration's transfer set.
+
+        MOVE: move the selected episodes in `store` instead (no transfer set);
+        `transfer/trajectories` counts the episodes moved."""
         self.transfer_set = None
         if self.mode is TransferMode.NONE:
             return {}
@@ -125,6 +140,20 @@ class SampleTransfer:
         batch = self.relabeler.select(family, store, family.train_ids, rng, critic)
         if batch is None or len(batch) == 0:
             out["transfer/trajectories"] = 0.0
+            return out
+        if self.mode is TransferMode.MOVE:
+            if batch.episode is None:
+                raise ValueError(
+                    f"relabeler {self.relabeler.name} moves episodes: its TransferBatch must "
+                    "name them (episode)."
+                )
+            go = np.flatnonzero(batch.episode >= self.first_movable)
+            moved = store.move_episodes(
+                batch.episode[go],
+                batch.target_task[go],
+                {"reward": batch.reward[go], "dense_reward": batch.dense_reward[go]},
+            )
+            out["transfer/trajectories"] = float(moved)
             return out
         out["transfer/trajectories"] = float(len(batch))
         if self.mode is TransferMode.HINDSIGHT:
@@ -229,7 +258,7 @@ class SampleTransfer:
         self._diag_sums, self._diag_count = {}, 0
         if self.transfer_set is not None:
             out.update(self.value_errors(critic, rng))
-        if self.target.needs_critic:
+        if self.target.needs_critic and self.mode is not TransferMode.MOVE:
             mean = rho_l_update(self._rho_var, self._rho_kept)
             ends = {"rho_var_count": float(sum(int(m.sum()) for m in self._rho_kept))}
             ends["rho_l"] = self.rho_l
@@ -282,6 +311,7 @@ class SampleTransfer:
             "relabeler": self.relabeler.state_dict(),
             "target": self.target.state_dict(),
             "rho_l": self.rho_l,
+            "first_movable": self.first_movable,
             "rho_var": list(self._rho_var),
             "rho_var_kept": list(self._rho_kept),
         }
@@ -294,6 +324,7 @@ class SampleTransfer:
         self.relabeler.load_state_dict(state["relabeler"])
         self.target.load_state_dict(state["target"])
         self.rho_l = float(state["rho_l"])
+        self.first_movable = int(state.get("first_movable", 0))  # older checkpoints: 0
         self._rho_var = list(_tensors(state["rho_var"]))
         self._rho_kept = list(_tensors(state["rho_var_kept"]))
         if self.dynamics is not None:

@@ -242,6 +242,7 @@ class Pearl:
     def initial_collection(self) -> dict[str, float]:
         c = self.c
         steps = self.collect(self.family.train_ids, [Phase(int(c.num_initial_steps), PRIOR)])
+        self.transfer.initial_collection_done(self.replay)  # HFR's moves leave it home
         self.total_env_steps += steps
         return {"collect/steps": float(steps)}
 
