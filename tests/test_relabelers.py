@@ -456,9 +456,11 @@ def test_hfr_sampling_frequencies_match_the_distribution():
 
 
 def test_hfr_keeps_originals_and_decides_each_trajectory_once():
+    """relabel.move=false: the transfer set is the window's decisions, the same each select
+    until new trajectories arrive (tests/test_hfr_move.py: move=true)."""
     rng = np.random.default_rng(5)
     family = CountingFamily(point_robot(n_train=4))
-    rel = Stored(HFRRelabel(HFRRelabel.Config(original_prob=0.5)))
+    rel = Stored(HFRRelabel(HFRRelabel.Config(original_prob=0.5, move=False)))
     fill(rel, family, rng, per_task=50)
     critic = StubCritic()
     first = rel.select(family, family.train_ids, rng, critic)
@@ -535,8 +537,10 @@ def test_one_vectorised_reward_call_per_kind_per_select(name):
 def test_plugin_shape_config_and_registry_yaml(name):
     cls = CLASSES[name]
     assert cls.name == name and cls.Config().name == name
-    assert cls.mode is (TransferMode.HINDSIGHT if name == "htr" else TransferMode.TRANSFER)
+    modes = {"htr": TransferMode.HINDSIGHT, "hfr": TransferMode.MOVE}  # hfr: relabel.move
+    assert cls.mode is modes.get(name, TransferMode.TRANSFER)
     rel = cls(OmegaConf.structured(cls.Config))  # the config layer's DictConfig works too
+    assert rel.mode is cls.mode
     assert isinstance(rel, Relabeler) and isinstance(cls(), Relabeler)
     family, critic = selecting(name)
     empty = TaskBuffers(4, transition_fields(2, 2, 2), 100)

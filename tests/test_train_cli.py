@@ -269,13 +269,21 @@ def test_module_entry_point(tmp_path):
     assert Path(tmp_path).exists()
 
 
-@pytest.mark.parametrize("method", ["drat", "hfr", "htr"])
-def test_resume_restores_transfer_state(cli, crash, tmp_path, method):
+@pytest.mark.parametrize(
+    ("method", "extra"),
+    [
+        pytest.param("drat", (), id="drat"),
+        pytest.param("hfr", (), id="hfr"),  # moves episodes between tasks' buffers
+        pytest.param("hfr", ("relabel.move=false",), id="hfr-copy"),
+        pytest.param("htr", (), id="htr"),
+    ],
+)
+def test_resume_restores_transfer_state(cli, crash, tmp_path, method, extra):
     """Relabeler state, ρ_l, the dynamics model and its optimiser survive a kill."""
     args = ("--env", "point-robot", "--method", method, "--preset", "smoke", "--quiet")
-    cli("train", *args, "--run-dir", tmp_path / "straight", "run.iterations=4")
+    cli("train", *args, "--run-dir", tmp_path / "straight", "run.iterations=4", *extra)
     killed = tmp_path / "killed"
-    crash("after-checkpoint", 1, "train", *args, "--run-dir", killed, "run.iterations=4")
+    crash("after-checkpoint", 1, "train", *args, "--run-dir", killed, "run.iterations=4", *extra)
     assert len(progress_numbers(killed)) == 2
     cli("train", "--resume", killed, "--quiet")
     straight = progress_numbers(tmp_path / "straight")

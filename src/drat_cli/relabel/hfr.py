@@ -6,10 +6,22 @@ utility U(τ, k) is the critic's mean min-Q over `utility_batch_size` start stat
 z inferred from τ relabelled under k; log Z_k = logsumexp over `log_z_samples` contexts of
 k's own data − log(log_z_samples); τ goes to k ~ softmax_k(U(τ, k) − log Z_k).
 
-A trajectory is decided once, when `select` first sees it (HFR stores it once); D_j is every
-trajectory of the window (the `cache_size` most recent) of another task whose decision is
-j, so the transfer set is a window of recent decisions like the other relabelers' and is
-rebuilt the same way each iteration.
+A trajectory is decided once, when `select` first sees it (HFR stores it once). What "goes
+to k" means is `move`:
+- `move: true` (default, TransferMode.MOVE; what HFR's authors' code does): τ moves to task
+  k. `select` returns the trajectories newly decided for another task, with their episode
+  ids and their rewards (and dense rewards) under k; the transfer component moves them in
+  the store: out of τ's task's replay buffer and encoder buffer, into k's replay buffer (every
+  other field as collected) and, if τ was in its own task's encoder buffer, k's encoder
+  buffer (the rule a trajectory newly collected on k follows: encoder data when it comes
+  from a phase that feeds the encoder, `Phase.to_encoder`). From then on τ is ordinary data
+  of k (SAC's Q, V and policy batches, context) and no transferred row; it keeps its
+  episode id, so it is never decided again.
+- `move: false` (the earlier behaviour, TransferMode.TRANSFER): τ stays in its task's
+  buffers; D_j is every trajectory of the window (the `cache_size` most recent) of another
+  task whose decision is j, rebuilt each iteration like the other relabelers' transfer
+  sets, and its rows join task j's critic (Q) batch only, with the value target's (td)
+  targets.
 All start states of task k in one select are the same draw, for U and log Z alike
 (common random numbers: U − log Z then compares like with like). The coin comes first, so
 kept trajectories cost no critic calls.
@@ -51,12 +63,17 @@ class HFRRelabelConfig:
     log_z_samples: int = 20  # contexts of each task's own data for log Z_k
     original_prob: float = 0.5  # chance a new trajectory stays with its own task only
     utility_chunk_size: int = 512  # most rows per critic.utility call (memory bound)
+    # true: a trajectory decided for another task k moves there (k's replay and encoder
+    # buffers, rewards under k), as HFR's authors' code stores it; false: it stays home and
+    # joins k's critic batch as transferred rows (the behaviour before relabel.move existed)
+    move: bool = True
 
     RANGES: ClassVar[dict[str, str]] = {
         **dict.fromkeys(
             ("cache_size", "utility_batch_size", "log_z_samples", "utility_chunk_size"), ">= 1"
         ),
         "original_prob": "[0, 1]",
+        "move": "{True, False}",
     }
 
 
@@ -79,15 +96,19 @@ def _pad(x: np.ndarray, length: int) -> np.ndarray:
 
 
 class HFRRelabel(StoreRelabeler):
-    """D_j = recent trajectories of other tasks that HFR's task posterior sent to j."""
+    """HFR's task posterior sends each new trajectory to a task: moved there (MOVE), or in
+    D_j, the recent trajectories of other tasks sent to j (TRANSFER, `relabel.move=false`)."""
 
     Config = HFRRelabelConfig
     name = "hfr"
-    mode = TransferMode.TRANSFER
+    mode = TransferMode.MOVE  # the default; an instance's follows its relabel.move
 
     def __init__(self, cfg: Any = None) -> None:
         super().__init__(cfg)
         c = self.cfg
+        if not isinstance(c.move, bool):
+            raise ValueError(f"relabel.move must be true or false (got {c.move!r}).")
+        self.mode = TransferMode.MOVE if c.move else TransferMode.TRANSFER
         if not 0.0 <= float(c.original_prob) <= 1.0:
             raise ValueError(f"relabel.original_prob must lie in [0, 1] (got {c.original_prob}).")
         for key in ("utility_batch_size", "log_z_samples", "utility_chunk_size"):
@@ -182,7 +203,8 @@ class HFRRelabel(StoreRelabeler):
         critic: CriticView | None = None,
     ) -> TransferBatch | None:
         """Decide the new trajectories (one reward call, chunked utility calls), then return
-        every trajectory of the window decided for another task."""
+        every trajectory of the window decided for another task (TRANSFER), or only those
+        of this call's decisions that go to another task, to be moved there (MOVE)."""
         ids = store.recent_episodes(self.window)
         if len(ids) == 0:
             return None
@@ -210,6 +232,10 @@ class HFRRelabel(StoreRelabeler):
                 self.decision[m] = targets[k]
                 self.source[m] = rows.source
                 self.target_reward[m] = per_step[k, np.arange(len(move))]
+                if self.mode is TransferMode.MOVE:
+                    return self._moves(family, rows, targets[k], per_step[k, np.arange(len(move))])
+        if self.mode is TransferMode.MOVE:
+            return None  # decided before: moved then, or kept
         d, src = self.decision[slot], self.source[slot]
         out = ids[(d >= 0) & (d != src)]
         if len(out) == 0:
@@ -218,6 +244,16 @@ class HFRRelabel(StoreRelabeler):
         at = out % self.window
         target = self.decision[at]
         reward = self.target_reward[at]
+        return transfer_batch(chosen, target, reward, dense_rewards(family, target, chosen, reward))
+
+    def _moves(
+        self, family: TaskFamily, rows: Episodes, target: np.ndarray, reward: np.ndarray
+    ) -> TransferBatch | None:
+        """The rows decided for another task than their own, with their rewards there."""
+        go = np.flatnonzero(target != rows.source)
+        if len(go) == 0:
+            return None
+        chosen, target, reward = rows.take(go), target[go], reward[go]
         return transfer_batch(chosen, target, reward, dense_rewards(family, target, chosen, reward))
 
     def state_dict(self) -> dict[str, Any]:
