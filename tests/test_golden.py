@@ -5,7 +5,10 @@ The fixtures in tests/fixtures/golden/ were written by
 component was pulled out of the PEARL base; every column they hold but the timings must be
 identical. Columns added since (the learner's gradient norms `grad/*`, new diagnostics) are
 not compared. Only a deliberate change of the numbers refreshes a fixture, in its own commit:
-so far the recursive targets' (`ist`, `dr`, `drat`) for equal transferred-row budgets.
+so far the recursive targets' (`ist`, `dr`, `drat`) for equal transferred-row budgets, and
+`hfr` when it began to move relabelled trajectories (`relabel.move=true`, its default).
+A fixture `ENV-M.VARIANT.csv` is the same run with the overrides `VARIANTS[VARIANT]`: `hfr.copy`
+holds the numbers `hfr` recorded before moves existed, which `relabel.move=false` keeps.
 Three representative methods run in `make test`; the whole set is `slow`.
 """
 
@@ -18,6 +21,7 @@ import pytest
 from conftest import progress_numbers
 
 GOLDEN = Path(__file__).parent / "fixtures" / "golden"
+VARIANTS = {"copy": ("relabel.move=false",)}  # hfr as it was: relabelled copies, not moves
 ALL = sorted(p.stem for p in GOLDEN.glob("*.csv"))
 FAST = {
     "point-robot-goal-params-sparse-drat",
@@ -32,7 +36,8 @@ def _case(name: str):
 
 @pytest.mark.parametrize("name", [_case(n) for n in ALL])
 def test_smoke_run_reproduces_recorded_progress(cli, tmp_path, name):
-    env, method = name.rsplit("-", 1)
+    run_name, _, variant = name.partition(".")
+    env, method = run_name.rsplit("-", 1)
     run = tmp_path / "run"
     cli(
         "train",
@@ -48,6 +53,7 @@ def test_smoke_run_reproduces_recorded_progress(cli, tmp_path, name):
         run,
         "--quiet",
         "run.iterations=3",
+        *VARIANTS[variant] if variant else (),
     )
     with (GOLDEN / f"{name}.csv").open(newline="") as fh:
         expected = list(csv.DictReader(fh))
