@@ -5,10 +5,13 @@ The fixtures in tests/fixtures/golden/ were written by
 component was pulled out of the PEARL base; every column they hold but the timings must be
 identical. Columns added since (the learner's gradient norms `grad/*`, new diagnostics) are
 not compared. Only a deliberate change of the numbers refreshes a fixture, in its own commit:
-so far the recursive targets' (`ist`, `dr`, `drat`) for equal transferred-row budgets, and
-`hfr` when it began to move relabelled trajectories (`relabel.move=true`, its default).
+so far the recursive targets' (`ist`, `dr`, `drat`) for equal transferred-row budgets,
+`hfr` when it began to move relabelled trajectories (`relabel.move=true`, its default), and
+every method with transferred rows when they began to train V and the policy too
+(`base.transfer_losses=all`) and AIR began to break ties by advantage (issue 11).
 A fixture `ENV-M.VARIANT.csv` is the same run with the overrides `VARIANTS[VARIANT]`: `hfr.copy`
-holds the numbers `hfr` recorded before moves existed, which `relabel.move=false` keeps.
+holds the numbers `hfr` recorded before moves existed, and `M.before11` the numbers before
+issue 11's baselines, which the keys in `VARIANTS` (and `AIR_BEFORE11`) keep.
 Three representative methods run in `make test`; the whole set is `slow`.
 """
 
@@ -21,13 +24,26 @@ import pytest
 from conftest import progress_numbers
 
 GOLDEN = Path(__file__).parent / "fixtures" / "golden"
-VARIANTS = {"copy": ("relabel.move=false",)}  # hfr as it was: relabelled copies, not moves
+VARIANTS = {
+    # hfr as it was: relabelled copies, not moves, training the Q loss only
+    "copy": ("relabel.move=false", "base.transfer_losses=critic"),
+    # before issue 11's fair baselines: transferred rows in the Q loss only, AIR's ties by
+    # raw return (the tie-break key exists for the air relabeler only)
+    "before11": ("base.transfer_losses=critic",),
+}
+AIR_BEFORE11 = ("relabel.tie_break=return",)
 ALL = sorted(p.stem for p in GOLDEN.glob("*.csv"))
 FAST = {
     "point-robot-goal-params-sparse-drat",
     "point-robot-goal-params-sparse-htr",
     "hopper-params-drat",
 }
+
+
+def uses_air(env: str, method: str) -> bool:
+    from drat_cli.config import method_plugins
+
+    return method_plugins(method, env)[0] == "air"
 
 
 def _case(name: str):
@@ -54,6 +70,7 @@ def test_smoke_run_reproduces_recorded_progress(cli, tmp_path, name):
         "--quiet",
         "run.iterations=3",
         *VARIANTS[variant] if variant else (),
+        *(AIR_BEFORE11 if variant == "before11" and uses_air(env, method) else ()),
     )
     with (GOLDEN / f"{name}.csv").open(newline="") as fh:
         expected = list(csv.DictReader(fh))
