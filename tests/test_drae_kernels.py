@@ -9,6 +9,7 @@ import pytest
 import torch
 from conftest import progress_numbers
 
+from drat_cli.api import TransferMode
 from drat_cli.dynamics import DynamicsEnsemble
 from drat_cli.targets.drae import DRAEConfig, DRAETarget
 from drat_cli.targets.estimators import drae_weights, log_ratio_to_weight, rho_l_update
@@ -195,6 +196,7 @@ def test_component_moves_rho_l_by_mode(mode, want):
     st = SampleTransfer.__new__(SampleTransfer)
     st.target = _Stub(mode)  # type: ignore[assignment]
     st.transfer_set = None
+    st.mode = TransferMode.TRANSFER
     st.rho_l, st._diag_sums, st._diag_count = 0.0, {}, 0
     st._rho_var = [torch.tensor([-1.0, 2.0, 5.0])]
     st._rho_kept = [torch.tensor([True, True, True])]
