@@ -477,3 +477,29 @@ def test_sweep_seeds_take_counts_ranges_and_lists(tmp_path):
     grown = write_spec(tmp_path, {**spec, "seeds": [3, 4]})
     assert grown["seeds"] == [0, 1, 3, 4]
     assert json.loads((tmp_path / "sweep.json").read_text())["seeds"] == [0, 1, 3, 4]
+
+
+def test_a_checkpoint_from_before_hfr_moves_still_resumes(cli, run_copy, tmp_path):
+    """Checkpoints written before HFR's moves lack the encoder buffers' pre-clear contents
+    and the first movable episode: they resume, to the numbers of a current checkpoint."""
+    current = tmp_path / "current"
+    shutil.copytree(run_copy, current)
+    latest = run_copy / "checkpoints" / "latest.pt"
+    payload = torch.load(latest, weights_only=True)
+    dropped = []
+
+    def strip(tree, path=""):
+        if isinstance(tree, dict):
+            for key in [k for k in tree if k in checkpoint.OPTIONAL_SINCE_V2]:
+                dropped.append(f"{path}.{key}")
+                del tree[key]
+            for key, value in tree.items():
+                strip(value, f"{path}.{key}")
+
+    strip(payload)
+    assert len(dropped) >= 4, dropped
+    torch.save(payload, latest)
+    for run in (run_copy, current):
+        cli("train", "--resume", run, "--quiet", "run.iterations=3")
+    assert progress_numbers(run_copy) == progress_numbers(current)
+    assert len(progress_numbers(run_copy)) == 3

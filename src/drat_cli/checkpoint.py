@@ -150,13 +150,21 @@ def nonfinite(tree: Any, prefix: str) -> list[str]:
     return out
 
 
+# state entries added after format 2 whose loaders fill them in when a file lacks them
+# (HFR's moves: the encoder buffers' pre-clear contents, the first movable episode)
+OPTIONAL_SINCE_V2 = frozenset(
+    {"before_clear_tasks", "before_clear_episodes", "before_clear_lengths", "first_movable"}
+)
+
+
 def mismatches(saved: Any, fresh: Any, prefix: str) -> list[str]:
     """How `saved` (from a file) fails to have the structure of `fresh` (a freshly built
     component's state): missing entries, and tensors of another dtype, rank or shape.
 
     A dimension of size 0 in the fresh tensor is one that grows with data (a buffer's
-    filled length), so any saved size is accepted there. Entries only the file has, and
-    lists of another length, are left to the component's own `load_state_dict`.
+    filled length), so any saved size is accepted there. Entries only the file has, lists
+    of another length, and the entries in OPTIONAL_SINCE_V2 a file may lack, are left to
+    the component's own `load_state_dict`.
     """
     if isinstance(fresh, torch.Tensor):
         if not isinstance(saved, torch.Tensor):
@@ -177,7 +185,8 @@ def mismatches(saved: Any, fresh: Any, prefix: str) -> list[str]:
         out = []
         for key, value in fresh.items():
             if key not in saved:
-                out.append(f"{prefix}.{key} is missing")
+                if key not in OPTIONAL_SINCE_V2:
+                    out.append(f"{prefix}.{key} is missing")
             else:
                 out.extend(mismatches(saved[key], value, f"{prefix}.{key}"))
         return out
