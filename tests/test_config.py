@@ -103,3 +103,20 @@ def test_wheel_ships_registry_yaml(tmp_path):
     assert "[drat.envs]" in text and "point-robot = drat_cli.envs.point_robot:PointRobot" in text
     for source in (ROOT / "registry").rglob("*.yaml"):
         yaml.safe_load(source.read_text())  # every registry file parses
+
+
+def test_a_preset_extends_another_and_circles_are_refused(tmp_path, monkeypatch):
+    from drat_cli import config
+
+    base = config.compose("point-robot-goal-params-sparse", "pearl", "air", "td", preset="cpu")
+    long = config.compose("point-robot-goal-params-sparse", "pearl", "air", "td", preset="cpu-long")
+    assert base.base.net_size == long.base.net_size == 64  # cpu's generic part
+    assert base.base.num_steps_posterior == long.base.num_steps_posterior == 600  # its envs part
+    assert (base.run.iterations, long.run.iterations) == (48, 120)  # cpu-long's own layer
+    for kind in ("presets",):
+        (tmp_path / kind).mkdir()
+    (tmp_path / "presets" / "a.yaml").write_text("extends: b\n")
+    (tmp_path / "presets" / "b.yaml").write_text("extends: a\n")
+    monkeypatch.setattr(config, "registry_root", lambda: tmp_path)
+    with pytest.raises(config.ConfigError, match="in a circle: a → b → a"):
+        config.preset_layers("a")

@@ -335,7 +335,7 @@ def preset_layers(preset: str) -> list[tuple[str, dict]]:
     name: str | None = preset
     while name is not None:
         if any(name == seen for seen, _ in layers):
-            chain = " → ".join([*(n for n, _ in reversed(layers)), name])
+            chain = " → ".join([*(n for n, _ in layers), name])
             raise ConfigError(f"presets extend each other in a circle: {chain}.")
         data = read_registry_yaml("presets", name)
         if data is None:
