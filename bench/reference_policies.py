@@ -7,7 +7,8 @@
 On the test tasks of the point-robot families under a preset (default `cpu`): standing
 still (all-zero actions) and a goal-aware P-controller on position and velocity,
 a = clip(3 (g - xy) - v, -1, 1). Neither adapts, so one trajectory per task is the
-whole evaluation; the P-controller is told the goal, which no agent is.
+whole evaluation; the P-controller is told the goal, which no agent is. On hopper-params
+(no goals) only standing still; a trajectory's return stops at its termination.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ import numpy as np
 from drat_cli import registry
 from drat_cli.config import compose
 
-ENVS = ("point-robot-params", "point-robot-goal-params-sparse")
+ENVS = ("point-robot-params", "point-robot-goal-params-sparse", "hopper-params")
+GOAL_ENVS = ENVS[:2]  # the families the P-controller is defined for
 RESULTS = Path(__file__).parent / "results" / "reference_policies.json"
 
 
@@ -33,18 +35,21 @@ def rollout_returns(family, backend, policy, seed: int) -> np.ndarray:
     _, state = env.reset(np.random.default_rng(seed))
     goals = family.tasks.goals[ids]
     total = np.zeros(len(ids))
+    alive = np.ones(len(ids), dtype=bool)
     for _ in range(family.max_path_length):
-        out = env.step(policy(goals, state))
-        total += out.reward
+        out = env.step(policy(goals, state, int(family.action_dim)))
+        total += np.where(alive, out.reward, 0.0)
+        alive &= ~np.asarray(out.terminated, dtype=bool)
         state = out.state
     return total
 
 
-def zero_policy(goals: np.ndarray, state: np.ndarray) -> np.ndarray:
-    return np.zeros((len(goals), 2))
+def zero_policy(goals: np.ndarray, state: np.ndarray, action_dim: int) -> np.ndarray:
+    return np.zeros((len(goals), action_dim))
 
 
-def p_controller(goals: np.ndarray, state: np.ndarray) -> np.ndarray:
+def p_controller(goals: np.ndarray, state: np.ndarray, action_dim: int) -> np.ndarray:
+    del action_dim
     return np.clip(3.0 * (goals - state[:, :2]) - state[:, 3:5], -1.0, 1.0)
 
 
@@ -60,7 +65,10 @@ def main() -> None:
         family = registry.load("envs", name)(cfg.env)
         backend = registry.load("backends", family.backends[0])()
         row = {}
-        for label, policy in (("zero_actions", zero_policy), ("p_controller", p_controller)):
+        policies = [("zero_actions", zero_policy)]
+        if name in GOAL_ENVS:
+            policies.append(("p_controller", p_controller))
+        for label, policy in policies:
             r = rollout_returns(family, backend, policy, args.seed)
             row[label] = {"mean": float(r.mean()), "std": float(r.std())}
         results[name] = {"preset": args.preset, "n_test_tasks": len(family.test_ids), **row}
@@ -68,11 +76,9 @@ def main() -> None:
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {RESULTS}")
+    labels = {"zero_actions": "standing still", "p_controller": "P-controller (told the goal)"}
     lines = {
-        name: {
-            "standing still": row["zero_actions"]["mean"],
-            "P-controller (told the goal)": row["p_controller"]["mean"],
-        }
+        name: {labels[k]: v["mean"] for k, v in row.items() if k in labels}
         for name, row in results.items()
     }
     for sweep in args.sweep_dir:
