@@ -329,6 +329,18 @@ def _split_section(data: dict[str, Any], key: str, where: str) -> tuple[dict, di
     return data, special
 
 
+def read_named_yaml(kind: str, what: str, name: str) -> dict[str, Any]:
+    """registry/KIND/NAME.yaml, or a ConfigError naming the closest and the valid names."""
+    data = read_registry_yaml(kind, name)
+    if data is None:
+        valid = registry_names(kind)
+        raise ConfigError(
+            f"unknown {what} {name!r}{registry.closest_hint(name, valid)}; "
+            f"valid {what}s: {', '.join(valid)}."
+        )
+    return data
+
+
 def preset_layers(preset: str) -> list[tuple[str, dict]]:
     """The YAML layers of a preset, the ones it `extends` first (cpu-long extends cpu)."""
     layers: list[tuple[str, dict]] = []
@@ -337,14 +349,7 @@ def preset_layers(preset: str) -> list[tuple[str, dict]]:
         if any(name == seen for seen, _ in layers):
             chain = " → ".join([*(n for n, _ in layers), name])
             raise ConfigError(f"presets extend each other in a circle: {chain}.")
-        data = read_registry_yaml("presets", name)
-        if data is None:
-            valid = registry_names("presets")
-            raise ConfigError(
-                f"unknown preset {name!r}{registry.closest_hint(name, valid)}; "
-                f"valid presets: {', '.join(valid)}."
-            )
-        data = dict(data)
+        data = dict(read_named_yaml("presets", "preset", name))
         parent = data.pop("extends", None)
         if parent is not None and not isinstance(parent, str):
             raise ConfigError(
@@ -425,13 +430,7 @@ DEFAULT_METHOD = "drat"
 
 def method_plugins(method: str, env: str) -> tuple[str, str]:
     """(relabeler, target) that `--method` names for this family (registry/methods/)."""
-    data = read_registry_yaml("methods", method)
-    if data is None:
-        valid = registry_names("methods")
-        raise ConfigError(
-            f"unknown method {method!r}{registry.closest_hint(method, valid)}; "
-            f"valid methods: {', '.join(valid)}."
-        )
+    data = read_named_yaml("methods", "method", method)
     spec = data.get("method", {})
     try:
         family = registry.load("envs", env)
