@@ -122,12 +122,10 @@ def small_agent(use_next_obs: bool = False) -> PearlAgent:
     )
 
 
-def test_sac_losses_on_a_tiny_batch_match_hand_computation():
-    agent = small_agent()
-    # zero learning rates for the critic and encoder: the policy and V losses, computed
-    # after the critic step, then see the same networks as the hand computation
-    learner = PearlLearner(
-        agent,
+def hand_check_learner(agent: PearlAgent, **changes) -> PearlLearner:
+    """Zero learning rates for the critic and encoder: the policy and V losses, computed
+    after the critic step, then see the same networks as a hand computation."""
+    kw = dict(
         policy_lr=1e-3,
         qf_lr=0.0,
         vf_lr=1e-3,
@@ -139,6 +137,14 @@ def test_sac_losses_on_a_tiny_batch_match_hand_computation():
         policy_mean_reg_weight=1e-3,
         policy_std_reg_weight=1e-3,
     )
+    return PearlLearner(agent, **{**kw, **changes})
+
+
+def test_sac_losses_on_a_tiny_batch_match_hand_computation():
+    agent = small_agent()
+    # zero learning rates for the critic and encoder: the policy and V losses, computed
+    # after the critic step, then see the same networks as the hand computation
+    learner = hand_check_learner(agent)
     torch.manual_seed(3)
     T, b = 2, 5
     obs, next_obs = torch.randn(T, b, 3), torch.randn(T, b, 3)
@@ -302,20 +308,7 @@ def test_transferred_rows_join_the_losses_transfer_losses_names(losses):
     from drat_cli.api import TransferRows
 
     agent = small_agent()
-    learner = PearlLearner(
-        agent,
-        policy_lr=1e-3,
-        qf_lr=0.0,
-        vf_lr=1e-3,
-        context_lr=0.0,
-        discount=0.9,
-        reward_scale=5.0,
-        kl_lambda=0.1,
-        soft_target_tau=0.5,
-        policy_mean_reg_weight=1e-3,
-        policy_std_reg_weight=1e-3,
-        transfer_losses=losses,
-    )
+    learner = hand_check_learner(agent, transfer_losses=losses)
     torch.manual_seed(4)
     T, b, n = 2, 5, 3
     obs, next_obs = torch.randn(T, b, 3), torch.randn(T, b, 3)
@@ -364,8 +357,4 @@ def test_transferred_rows_join_the_losses_transfer_losses_names(losses):
     assert out["loss/vf"].item() == pytest.approx(vf_loss.item(), rel=1e-5)
     assert out["loss/policy"].item() == pytest.approx(policy_loss.item(), rel=1e-5)
     with pytest.raises(ValueError, match="transfer_losses"):
-        PearlLearner(
-            agent, policy_lr=1e-3, qf_lr=1e-3, vf_lr=1e-3, context_lr=1e-3, discount=0.9,
-            reward_scale=1.0, kl_lambda=0.1, soft_target_tau=0.5, policy_mean_reg_weight=0.0,
-            policy_std_reg_weight=0.0, transfer_losses="some",
-        )  # fmt: skip
+        hand_check_learner(agent, transfer_losses="some")
