@@ -8,51 +8,55 @@ run:
 env:
   n_train_tasks: 40
   n_test_tasks: 20
-base:
-  net_size: 64
-  encoder_hidden: [64, 64, 64]
-  meta_batch: 8
-  batch_size: 128
-  num_train_steps_per_itr: 300
-  num_evals: 1
-  policy_lr: 1.0e-3
-  qf_lr: 1.0e-3
-  vf_lr: 1.0e-3
-  context_lr: 1.0e-3
-  transfer_batch_size: 32
-  dynamics_hidden: [64, 64]
-  dynamics_train_steps: 50
-  dynamics_batch_size: 128
+bases:
+  pearl:
+    net_size: 64
+    encoder_hidden: [64, 64, 64]
+    meta_batch: 8
+    batch_size: 128
+    num_train_steps_per_itr: 300
+    num_evals: 1
+    policy_lr: 1.0e-3
+    qf_lr: 1.0e-3
+    vf_lr: 1.0e-3
+    context_lr: 1.0e-3
+    transfer_batch_size: 32
+    dynamics_hidden: [64, 64]
+    dynamics_train_steps: 50
+    dynamics_batch_size: 128
 envs:
   point-robot-params:
     run:
       iterations: 72
-    base:
-      num_initial_steps: 250
-      num_steps_prior: 250
-      num_extra_rl_steps_posterior: 250
-      # Dense rewards of about -1 per step over T = 50: a shorter horizon and a smaller
-      # reward scale keep Q near -80 instead of -8000, which the critic fits within the
-      # budget (oyster's 100 / 0.99 were still drifting after 7,000 gradient steps).
-      reward_scale: 10.0
-      discount: 0.9
+    bases:
+      pearl:
+        num_initial_steps: 250
+        num_steps_prior: 250
+        num_extra_rl_steps_posterior: 250
+        # Dense rewards of about -1 per step over T = 50: a shorter horizon and a smaller
+        # reward scale keep Q near -80 instead of -8000, which the critic fits within the
+        # budget (oyster's 100 / 0.99 were still drifting after 7,000 gradient steps).
+        reward_scale: 10.0
+        discount: 0.9
   point-robot-goal-params-sparse:
     run:
       iterations: 48
-    base:
-      num_initial_steps: 250
-      num_tasks_sample: 5
-      num_steps_prior: 150
-      num_steps_posterior: 600
-      embedding_batch_size: 256
-      num_steps_per_eval: 500
+    bases:
+      pearl:
+        num_initial_steps: 250
+        num_tasks_sample: 5
+        num_steps_prior: 150
+        num_steps_posterior: 600
+        embedding_batch_size: 256
+        num_steps_per_eval: 500
   hopper-params:
     # identical dense reward, dynamics that differ (the paper's second claim, docs/results.md):
     # about 10 minutes a run with --jobs 2 on 2 cores
     run:
       iterations: 30
-    base:
-      num_initial_steps: 1000
-      num_tasks_sample: 5
-      num_steps_prior: 400
-      num_extra_rl_steps_posterior: 600
+    bases:
+      pearl:
+        num_initial_steps: 1000
+        num_tasks_sample: 5
+        num_steps_prior: 400
+        num_extra_rl_steps_posterior: 600

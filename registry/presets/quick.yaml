@@ -6,143 +6,154 @@ run:
   eval_every: 4
   checkpoint_every: 10
   threads: 2
-base:
-  net_size: 64       # small networks, many tasks per step: the most learning per second here
-  meta_batch: 16
+bases:
+  pearl:
+    net_size: 64       # small networks, many tasks per step: the most learning per second here
+    meta_batch: 16
 envs:
   point-robot:
-    base:
-      num_train_steps_per_itr: 400
+    bases:
+      pearl:
+        num_train_steps_per_itr: 400
   sparse-point-robot:
-    base:
-      num_train_steps_per_itr: 200
-      num_steps_posterior: 300
-      embedding_batch_size: 256
+    bases:
+      pearl:
+        num_train_steps_per_itr: 200
+        num_steps_posterior: 300
+        embedding_batch_size: 256
   point-robot-params:
     run:
       iterations: 10
     env:
       n_train_tasks: 20
       n_test_tasks: 5
-    base:
-      num_initial_steps: 100
-      num_tasks_sample: 5
-      num_steps_prior: 50
-      num_steps_posterior: 0
-      num_extra_rl_steps_posterior: 50
-      num_train_steps_per_itr: 100
-      num_steps_per_eval: 100
-      num_exp_traj_eval: 1
-      embedding_batch_size: 64
+    bases:
+      pearl:
+        num_initial_steps: 100
+        num_tasks_sample: 5
+        num_steps_prior: 50
+        num_steps_posterior: 0
+        num_extra_rl_steps_posterior: 50
+        num_train_steps_per_itr: 100
+        num_steps_per_eval: 100
+        num_exp_traj_eval: 1
+        embedding_batch_size: 64
   point-robot-goal-params-sparse:
     run:
       iterations: 10
     env:
       n_train_tasks: 20
       n_test_tasks: 5
-    base:
-      num_initial_steps: 100
-      num_tasks_sample: 5
-      num_steps_prior: 50
-      num_steps_posterior: 0
-      num_extra_rl_steps_posterior: 50
-      num_train_steps_per_itr: 100
-      num_steps_per_eval: 100
-      num_exp_traj_eval: 1
-      embedding_batch_size: 64
+    bases:
+      pearl:
+        num_initial_steps: 100
+        num_tasks_sample: 5
+        num_steps_prior: 50
+        num_steps_posterior: 0
+        num_extra_rl_steps_posterior: 50
+        num_train_steps_per_itr: 100
+        num_steps_per_eval: 100
+        num_exp_traj_eval: 1
+        embedding_batch_size: 64
   hopper-params:
     run:
       iterations: 10
     env:
       n_train_tasks: 20
       n_test_tasks: 5
-    base:
-      num_initial_steps: 400
-      num_tasks_sample: 5
-      num_steps_prior: 200
-      num_steps_posterior: 0
-      num_extra_rl_steps_posterior: 200
-      num_train_steps_per_itr: 100
-      num_steps_per_eval: 400
-      num_exp_traj_eval: 1
-      embedding_batch_size: 64
+    bases:
+      pearl:
+        num_initial_steps: 400
+        num_tasks_sample: 5
+        num_steps_prior: 200
+        num_steps_posterior: 0
+        num_extra_rl_steps_posterior: 200
+        num_train_steps_per_itr: 100
+        num_steps_per_eval: 400
+        num_exp_traj_eval: 1
+        embedding_batch_size: 64
   walker-params:
     run:
       iterations: 10
     env:
       n_train_tasks: 20
       n_test_tasks: 5
-    base:
-      num_initial_steps: 400
-      num_tasks_sample: 5
-      num_steps_prior: 200
-      num_steps_posterior: 0
-      num_extra_rl_steps_posterior: 200
-      num_train_steps_per_itr: 100
-      num_steps_per_eval: 400
-      num_exp_traj_eval: 1
-      embedding_batch_size: 64
+    bases:
+      pearl:
+        num_initial_steps: 400
+        num_tasks_sample: 5
+        num_steps_prior: 200
+        num_steps_posterior: 0
+        num_extra_rl_steps_posterior: 200
+        num_train_steps_per_itr: 100
+        num_steps_per_eval: 400
+        num_exp_traj_eval: 1
+        embedding_batch_size: 64
   ant-goal-params-sparse:
     run:
       iterations: 10
     env:
       n_train_tasks: 20
       n_test_tasks: 5
-    base:
-      num_initial_steps: 400
-      num_tasks_sample: 5
-      num_steps_prior: 200
-      num_steps_posterior: 0
-      num_extra_rl_steps_posterior: 200
-      num_train_steps_per_itr: 100
-      num_steps_per_eval: 400
-      num_exp_traj_eval: 1
-      embedding_batch_size: 64
+    bases:
+      pearl:
+        num_initial_steps: 400
+        num_tasks_sample: 5
+        num_steps_prior: 200
+        num_steps_posterior: 0
+        num_extra_rl_steps_posterior: 200
+        num_train_steps_per_itr: 100
+        num_steps_per_eval: 400
+        num_exp_traj_eval: 1
+        embedding_batch_size: 64
   humanoid-goal-params-sparse:
     run:
       iterations: 10
     env:
       n_train_tasks: 20
       n_test_tasks: 5
-    base:
-      num_initial_steps: 400
-      num_tasks_sample: 5
-      num_steps_prior: 200
-      num_steps_posterior: 0
-      num_extra_rl_steps_posterior: 200
-      num_train_steps_per_itr: 100
-      num_steps_per_eval: 400
-      num_exp_traj_eval: 1
-      embedding_batch_size: 64
+    bases:
+      pearl:
+        num_initial_steps: 400
+        num_tasks_sample: 5
+        num_steps_prior: 200
+        num_steps_posterior: 0
+        num_extra_rl_steps_posterior: 200
+        num_train_steps_per_itr: 100
+        num_steps_per_eval: 400
+        num_exp_traj_eval: 1
+        embedding_batch_size: 64
   dmc-walker-walk-params:
     run:
       iterations: 10
     env:
       n_train_tasks: 20
       n_test_tasks: 5
-    base:
-      num_initial_steps: 400
-      num_tasks_sample: 5
-      num_steps_prior: 200
-      num_steps_posterior: 0
-      num_extra_rl_steps_posterior: 200
-      num_train_steps_per_itr: 100
-      num_steps_per_eval: 400
-      num_exp_traj_eval: 1
-      embedding_batch_size: 64
+    bases:
+      pearl:
+        num_initial_steps: 400
+        num_tasks_sample: 5
+        num_steps_prior: 200
+        num_steps_posterior: 0
+        num_extra_rl_steps_posterior: 200
+        num_train_steps_per_itr: 100
+        num_steps_per_eval: 400
+        num_exp_traj_eval: 1
+        embedding_batch_size: 64
   dmc-cheetah-run-params:
     run:
       iterations: 10
     env:
       n_train_tasks: 20
       n_test_tasks: 5
-    base:
-      num_initial_steps: 400
-      num_tasks_sample: 5
-      num_steps_prior: 200
-      num_steps_posterior: 0
-      num_extra_rl_steps_posterior: 200
-      num_train_steps_per_itr: 100
-      num_steps_per_eval: 400
-      num_exp_traj_eval: 1
-      embedding_batch_size: 64
+    bases:
+      pearl:
+        num_initial_steps: 400
+        num_tasks_sample: 5
+        num_steps_prior: 200
+        num_steps_posterior: 0
+        num_extra_rl_steps_posterior: 200
+        num_train_steps_per_itr: 100
+        num_steps_per_eval: 400
+        num_exp_traj_eval: 1
+        embedding_batch_size: 64

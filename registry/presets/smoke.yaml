@@ -6,23 +6,24 @@ run:
 env:
   n_train_tasks: 8
   n_test_tasks: 4
-base:
-  net_size: 32
-  net_depth: 2
-  encoder_hidden: [32, 32]
-  meta_batch: 4
-  batch_size: 32
-  embedding_batch_size: 16
-  num_initial_steps: 1          # phases collect whole trajectories: 1 step means one trajectory
-  num_tasks_sample: 2
-  num_steps_prior: 1
-  num_steps_posterior: 0
-  num_extra_rl_steps_posterior: 1
-  num_train_steps_per_itr: 3
-  num_evals: 1
-  num_steps_per_eval: 1
-  num_exp_traj_eval: 1
-  transfer_batch_size: 8
-  dynamics_hidden: [32, 32]
-  dynamics_train_steps: 5
-  dynamics_batch_size: 32
+bases:
+  pearl:
+    net_size: 32
+    net_depth: 2
+    encoder_hidden: [32, 32]
+    meta_batch: 4
+    batch_size: 32
+    embedding_batch_size: 16
+    num_initial_steps: 1          # phases collect whole trajectories: 1 step means one trajectory
+    num_tasks_sample: 2
+    num_steps_prior: 1
+    num_steps_posterior: 0
+    num_extra_rl_steps_posterior: 1
+    num_train_steps_per_itr: 3
+    num_evals: 1
+    num_steps_per_eval: 1
+    num_exp_traj_eval: 1
+    transfer_batch_size: 8
+    dynamics_hidden: [32, 32]
+    dynamics_train_steps: 5
+    dynamics_batch_size: 32

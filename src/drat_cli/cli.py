@@ -110,13 +110,13 @@ def plugin_options(fn):
 def compose_from_options(
     env, base, relabel, target, method, preset, config_file, backend, overrides, seed=None
 ):
-    from drat_cli.config import ConfigError, compose, parse_overrides, resolve_plugins
+    from drat_cli.config import ConfigError, compose, parse_overrides, resolve_run_plugins
 
     if env is None:
         from drat_cli import registry
 
         raise ConfigError(f"--env is required; valid envs: {', '.join(registry.names('envs'))}.")
-    relabel, target, label = resolve_plugins(env, relabel, target, method)
+    base, relabel, target, label = resolve_run_plugins(env, base, relabel, target, method)
     if seed is not None:
         given = parse_overrides(list(overrides)).get("run", {}).get("seed")
         if given is not None and str(given) != str(seed):
@@ -128,7 +128,7 @@ def compose_from_options(
         overrides.append(f"run.seed={seed}")
     return compose(
         env,
-        base or DEFAULTS["base"],
+        base,
         relabel,
         target,
         preset=preset,

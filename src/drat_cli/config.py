@@ -3,8 +3,11 @@
 Layers, later wins:
 
     plugin Config defaults ← env YAML ← base YAML ← the env YAML's `bases.<base>` section
-    ← relabeler YAML ← target YAML ← --preset (its generic part, then `envs.<env>`)
-    ← --config FILE ← key=value overrides
+    ← relabeler YAML ← target YAML ← --preset (its generic part and its `bases.<base>`
+    section, then `envs.<env>` and its `bases.<base>`) ← --config FILE ← key=value overrides
+
+Bases have different keys (PEARL's `net_size` is no MAML key), so a preset gives base keys
+per base, under `bases: <base>:`; a plain `base:` section in a preset applies to every base.
 
 The env YAML's `bases.<base>` section holds a family's settings for one base (oyster's
 per-env configs), so it must beat the base's generic YAML; that is why it is applied right
@@ -395,10 +398,19 @@ def compose(
             cfg = _merge(cfg, layer, f"registry/{kind}/{chosen[section]}.yaml")
     if preset:
         for name, data in preset_layers(preset):
-            generic, per_env = _split_section(data, "envs", f"registry/presets/{name}.yaml")
-            cfg = _merge(cfg, generic, f"preset {name!r}")
-            if env in per_env:
-                cfg = _merge(cfg, per_env[env], f"preset {name!r} (envs.{env})")
+            where = f"registry/presets/{name}.yaml"
+            generic, per_env = _split_section(data, "envs", where)
+            for part, label in ((generic, ""), (per_env.get(env), f"envs.{env}")):
+                if part is None:
+                    continue
+                if not isinstance(part, dict):
+                    raise ConfigError(f"{where}: `{label}` must be a mapping.")
+                part, per_base = _split_section(part, "bases", where)
+                at = f" ({label})" if label else ""
+                cfg = _merge(cfg, part, f"preset {name!r}{at}")
+                if base in per_base:  # this base's own keys (each base has its own schema)
+                    dotted = f"{label}.bases.{base}" if label else f"bases.{base}"
+                    cfg = _merge(cfg, {"base": per_base[base]}, f"preset {name!r} ({dotted})")
     if config_file:
         path = Path(config_file)
         if not path.is_file():
@@ -421,10 +433,10 @@ def compose(
 
 
 DEFAULT_METHOD = "drat"
+DEFAULT_BASE = "pearl"
 
 
-def method_plugins(method: str, env: str) -> tuple[str, str]:
-    """(relabeler, target) that `--method` names for this family (registry/methods/)."""
+def _method_spec(method: str) -> dict[str, Any]:
     data = read_registry_yaml("methods", method)
     if data is None:
         valid = registry_names("methods")
@@ -433,6 +445,16 @@ def method_plugins(method: str, env: str) -> tuple[str, str]:
             f"valid methods: {', '.join(valid)}."
         )
     spec = data.get("method", {})
+    if not isinstance(spec, dict) or "relabel" not in spec or "target" not in spec:
+        raise ConfigError(
+            f"registry/methods/{method}.yaml must hold `method:` with `relabel` and `target`."
+        )
+    return spec
+
+
+def method_plugins(method: str, env: str) -> tuple[str, str]:
+    """(relabeler, target) that `--method` names for this family (registry/methods/)."""
+    spec = _method_spec(method)
     try:
         family = registry.load("envs", env)
     except registry.PluginError as exc:
@@ -442,10 +464,15 @@ def method_plugins(method: str, env: str) -> tuple[str, str]:
     return relabel, spec["target"]
 
 
-def method_label(env: str, relabel: str, target: str) -> str:
+def method_base(method: str) -> str:
+    """The base `--method` runs on: its YAML's `method.base`, else pearl (the paper's)."""
+    return str(_method_spec(method).get("base") or DEFAULT_BASE)
+
+
+def method_label(env: str, relabel: str, target: str, base: str = DEFAULT_BASE) -> str:
     """The registry method name these choices amount to, else `relabel+target`."""
     for name in registry_names("methods"):
-        if method_plugins(name, env) == (relabel, target):
+        if method_plugins(name, env) == (relabel, target) and method_base(name) == base:
             return name
     return f"{relabel}+{target}"
 
@@ -454,6 +481,16 @@ def resolve_plugins(
     env: str, relabel: str | None, target: str | None, method: str | None
 ) -> tuple[str, str, str]:
     """--method expands to --relabel/--target; what is not given comes from `drat`."""
+    base, rel, tgt, label = resolve_run_plugins(env, None, relabel, target, method)
+    return rel, tgt, label
+
+
+def resolve_run_plugins(
+    env: str, base: str | None, relabel: str | None, target: str | None, method: str | None
+) -> tuple[str, str, str, str]:
+    """(base, relabeler, target, method label): --method expands to --relabel/--target and,
+    unless --base is given, to the method's base (`method.base`, pearl when it names none);
+    what is not given comes from `drat` on pearl."""
     if method and (relabel or target):
         raise ConfigError(
             f"--method {method} already chooses the relabeler and target; give --method or "
@@ -461,10 +498,13 @@ def resolve_plugins(
         )
     if method:
         rel, tgt = method_plugins(method, env)
-        return rel, tgt, method
+        chosen = base or method_base(method)
+        label = method if chosen == method_base(method) else method_label(env, rel, tgt, chosen)
+        return chosen, rel, tgt, label
+    chosen = base or DEFAULT_BASE
     default_rel, default_tgt = method_plugins(DEFAULT_METHOD, env)
     rel, tgt = relabel or default_rel, target or default_tgt
-    return rel, tgt, method_label(env, rel, tgt)
+    return chosen, rel, tgt, method_label(env, rel, tgt, chosen)
 
 
 def to_yaml(cfg: DictConfig) -> str:

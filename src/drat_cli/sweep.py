@@ -183,7 +183,7 @@ def run_sweep(
     console: Console,
 ) -> int:
     """Run the grid (`seeds`: a list, or N for 0..N-1); returns the number of failed runs."""
-    from drat_cli.config import compose, resolve_plugins
+    from drat_cli.config import compose, resolve_run_plugins
 
     seeds = seed_list(seeds)
     if jobs < 1 or not seeds:
@@ -191,8 +191,8 @@ def run_sweep(
     totals = {}
     for env in envs:  # fail fast on bad names or overrides, before any process starts
         for method in methods:
-            rel, tgt, _ = resolve_plugins(env, None, None, method)
-            cfg = compose(env, "pearl", rel, tgt, preset=preset, overrides=overrides)
+            base, rel, tgt, _ = resolve_run_plugins(env, None, None, None, method)
+            cfg = compose(env, base, rel, tgt, preset=preset, overrides=overrides)
             totals[(env, method)] = int(cfg.run.iterations)
     if sweep_dir.exists() and not sweep_dir.is_dir():
         raise ConfigError(f"--sweep-dir {str(sweep_dir)!r} is a file, not a directory.")
