@@ -115,11 +115,12 @@ class RecordingCritic:
     Every call is recorded with the windows it was given."""
 
     discount, reward_scale, reward_field = 0.5, 2.0, "reward"
+    behaviour_is_policy = False
 
     def __init__(self) -> None:
         self.calls: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
 
-    def window_values(self, obs, action, pre_tanh_action, next_obs, z, needs_critic):
+    def window_values(self, obs, action, pre_tanh_action, next_obs, z, needs_critic, step=None):
         self.calls.append((obs.clone(), next_obs.clone(), z.clone()))
         b, h = obs.shape[:2]
 

@@ -499,9 +499,17 @@ class WindowValues:
 
 class WindowCritic(CriticView, Protocol):
     """The narrow view a base lends the transfer component (and, as a CriticView, the
-    relabelers): its critic on given windows under given latents, nothing else of the base."""
+    relabelers): its critic on given windows under given latents, nothing else of the base.
+
+    Two members serve bases other than PEARL (the `maml` base, docs/design.md): `step`, each
+    window step's index in its trajectory, for critics whose values depend on time (MAML's
+    linear baseline reads t), and `behaviour_is_policy`, True when every stored action the
+    transfer component can select was drawn from the very policy the critic's log π is
+    (an on-policy base's pre-update data): the transfer component then takes the stored
+    behaviour log-probability as log π, so ρπ = 1 exactly, not up to rounding."""
 
     reward_field: str  # "reward" or "dense_reward": which stored reward the critic learns
+    behaviour_is_policy: bool  # True: log π = the stored log μ, ρπ = 1 (PEARL: False)
 
     def window_values(
         self,
@@ -511,6 +519,7 @@ class WindowCritic(CriticView, Protocol):
         next_obs: torch.Tensor,  # [B, H, obs_dim]
         z: torch.Tensor,  # [B, latent] one latent per window
         needs_critic: bool,  # False: only v_target_next is needed, the rest may be zeros
+        step: torch.Tensor | None = None,  # [B, H] long: t of each step in its trajectory
     ) -> WindowValues: ...
 
     def infer_z(self, task_ids: np.ndarray) -> torch.Tensor:
@@ -520,12 +529,20 @@ class WindowCritic(CriticView, Protocol):
 
 @dataclass
 class TransferRows:
-    """Extra critic rows: transitions of meta-batch slot `slot[k]` with fixed critic `target[k]`."""
+    """Extra critic rows: transitions of meta-batch slot `slot[k]` with fixed critic `target[k]`.
+
+    The optional fields are what a policy-gradient base (`maml`) needs to turn a row into a
+    likelihood-ratio term with advantage `target − value`: the stored (unsquashed) action
+    its log-density is of, the behaviour log-probability and the critic's V(s_t) under the
+    slot's latent; PEARL reads none of them."""
 
     obs: torch.Tensor  # [K, obs_dim]
     action: torch.Tensor  # [K, action_dim]
     slot: torch.Tensor  # [K] long, index into the meta-batch
     target: torch.Tensor  # [K]
+    pre_tanh_action: torch.Tensor | None = None  # [K, action_dim]
+    behaviour_logp: torch.Tensor | None = None  # [K] log μ(a_t | s_t)
+    value: torch.Tensor | None = None  # [K] V(s_t, z_slot) as the WindowCritic gave it
 
     def __len__(self) -> int:
         return int(self.slot.shape[0])

@@ -145,11 +145,15 @@ class SampleTransfer:
         critic: WindowCritic,
         rng: np.random.Generator,
         generator: torch.Generator,
+        task_ids: np.ndarray | None = None,
     ) -> dict[str, float]:
         """Fit p_ψ, select D_j for every train task, weigh it: the iteration's transfer set.
 
-        MOVE: move the selected episodes in `store` instead (no transfer set);
-        `transfer/trajectories` counts the episodes moved."""
+        `task_ids` (default: every train task) are the target tasks D_j is selected for: an
+        on-policy base (`maml`) passes its meta-batch, whose data alone is in the store.
+        p_ψ is fitted on every train task's data all the same (tasks without data in the
+        store leave their member untouched). MOVE: move the selected episodes in `store`
+        instead (no transfer set); `transfer/trajectories` counts the episodes moved."""
         self.transfer_set = None
         if self.mode is TransferMode.NONE:
             return {}
@@ -157,7 +161,8 @@ class SampleTransfer:
         if self.dynamics is not None:
             out.update(self.fit_dynamics(store, generator))
         family = self.family
-        batch = self.relabeler.select(family, store, family.train_ids, rng, critic)
+        targets = family.train_ids if task_ids is None else np.asarray(task_ids, dtype=np.int64)
+        batch = self.relabeler.select(family, store, targets, rng, critic)
         if batch is None or len(batch) == 0:
             out["transfer/trajectories"] = 0.0
             return out
@@ -296,6 +301,9 @@ class SampleTransfer:
             action=win["action"][valid],
             slot=slots[:, None].expand(valid.shape)[valid],
             target=out.targets[valid],
+            pre_tanh_action=win["pre_tanh_action"][valid],
+            behaviour_logp=win["behaviour_logp"][valid],
+            value=w.v[valid],
         )
 
     # -- end of the iteration (Alg. 1 line 13) -------------------------------------------

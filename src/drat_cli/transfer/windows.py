@@ -40,6 +40,9 @@ class TransferSet:
             w = torch.ones(data["reward"].shape)
         else:
             w = torch.as_tensor(w_d, dtype=torch.float32)[torch.from_numpy(order)]
+        M, T = data["valid"].shape
+        # each step's index in its trajectory (time-dependent critics read it: WindowCritic)
+        data["step"] = torch.arange(T, dtype=torch.long).expand(M, T).contiguous()
         return cls(
             data=data,
             length=data["valid"].sum(-1),
@@ -152,14 +155,29 @@ def evaluate_windows(
     target_task: torch.Tensor,
 ) -> TransferWindows:
     """The base's values on the windows, every one under its target task's latent `z[B]`."""
+    step = win.get("step")
     values = critic.window_values(
-        win["obs"], win["action"], win["pre_tanh_action"], win["next_obs"], z, needs_critic
+        win["obs"],
+        win["action"],
+        win["pre_tanh_action"],
+        win["next_obs"],
+        z,
+        needs_critic,
+        step=step,
     )
     model_next = None
     if "model_next_obs" in win:  # drae-mb: V̄ at p_ψ^j's predicted next state, same latents
         model_next = critic.window_values(
-            win["obs"], win["action"], win["pre_tanh_action"], win["model_next_obs"], z, False
+            win["obs"],
+            win["action"],
+            win["pre_tanh_action"],
+            win["model_next_obs"],
+            z,
+            False,
+            step=step,
         ).v_target_next
+    # an on-policy base's data came from the policy itself: ρπ = 1 exactly (WindowCritic)
+    log_pi = win["behaviour_logp"] if critic.behaviour_is_policy else values.log_pi
     return TransferWindows(
         reward=critic.reward_scale * win[critic.reward_field],
         done=win["terminal"],
@@ -168,7 +186,7 @@ def evaluate_windows(
         q=values.q,
         v_next=values.v_next,
         v_target_next=values.v_target_next,
-        log_pi=values.log_pi,
+        log_pi=log_pi,
         behaviour_logp=win["behaviour_logp"],
         w_d=win["w_d"],
         source_task=source_task,

@@ -17,6 +17,8 @@ CONTEXT_FIELDS = ("obs", "action", "reward", "next_obs")
 
 
 class PearlCritic:
+    behaviour_is_policy = False  # off-policy replay: log π is recomputed under each z
+
     def __init__(
         self,
         agent: PearlAgent,
@@ -50,8 +52,11 @@ class PearlCritic:
         next_obs: torch.Tensor,
         z: torch.Tensor,
         needs_critic: bool,
+        step: torch.Tensor | None = None,
     ) -> WindowValues:
-        """V, min Q, V̄(s') and log π of `[B, H]` windows, window b under latent `z[b]`."""
+        """V, min Q, V̄(s') and log π of `[B, H]` windows, window b under latent `z[b]`
+        (PEARL's values do not depend on the time step `step`)."""
+        del step
         agent = self.agent
         B, H = obs.shape[:2]
         zz = z[:, None, :].expand(B, H, z.shape[-1]).reshape(B * H, -1)
