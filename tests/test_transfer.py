@@ -120,7 +120,7 @@ class RecordingCritic:
     def __init__(self) -> None:
         self.calls: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
 
-    def window_values(self, obs, action, pre_tanh_action, next_obs, z, needs_critic, step=None):
+    def window_values(self, obs, action, pre_tanh_action, next_obs, z, needs_critic, window=None):
         self.calls.append((obs.clone(), next_obs.clone(), z.clone()))
         b, h = obs.shape[:2]
 

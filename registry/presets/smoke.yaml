@@ -27,3 +27,15 @@ bases:
     dynamics_hidden: [32, 32]
     dynamics_train_steps: 5
     dynamics_batch_size: 32
+  maml:
+    hidden_sizes: [16, 16]
+    meta_batch: 3
+    rollouts_per_task: 2
+    ppo_epochs: 2
+    cg_iters: 3
+    max_backtracks: 3
+    num_evals: 2
+    transfer_batch_size: 8
+    dynamics_hidden: [32, 32]
+    dynamics_train_steps: 5
+    dynamics_batch_size: 32

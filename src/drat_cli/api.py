@@ -12,7 +12,7 @@ observations, float32 is accepted); learners speak torch. Actions are always nor
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, ClassVar, NamedTuple, Protocol, runtime_checkable
@@ -501,12 +501,14 @@ class WindowCritic(CriticView, Protocol):
     """The narrow view a base lends the transfer component (and, as a CriticView, the
     relabelers): its critic on given windows under given latents, nothing else of the base.
 
-    Two members serve bases other than PEARL (the `maml` base, docs/design.md): `step`, each
-    window step's index in its trajectory, for critics whose values depend on time (MAML's
-    linear baseline reads t), and `behaviour_is_policy`, True when every stored action the
-    transfer component can select was drawn from the very policy the critic's log π is
-    (an on-policy base's pre-update data): the transfer component then takes the stored
-    behaviour log-probability as log π, so ρπ = 1 exactly, not up to rounding."""
+    Two members serve bases other than PEARL (the `maml` base, docs/design.md): `window`,
+    the windows' other stored fields, for critics whose values need more than states and
+    actions (MAML's linear baseline reads each step's index `step` in its trajectory, its
+    Q̂ = r + γ V̂(s') the `reward` and `terminal` fields), and `behaviour_is_policy`, True
+    when every stored action the transfer component can select was drawn from the very
+    policy the critic's log π is (an on-policy base's pre-update data): the transfer
+    component then takes the stored behaviour log-probability as log π, so ρπ = 1 exactly,
+    not up to rounding."""
 
     reward_field: str  # "reward" or "dense_reward": which stored reward the critic learns
     behaviour_is_policy: bool  # True: log π = the stored log μ, ρπ = 1 (PEARL: False)
@@ -519,7 +521,9 @@ class WindowCritic(CriticView, Protocol):
         next_obs: torch.Tensor,  # [B, H, obs_dim]
         z: torch.Tensor,  # [B, latent] one latent per window
         needs_critic: bool,  # False: only v_target_next is needed, the rest may be zeros
-        step: torch.Tensor | None = None,  # [B, H] long: t of each step in its trajectory
+        # the windows' fields `[B, H, ...]` by name (obs, reward, terminal, valid, step: t of
+        # each step in its trajectory, ...); None where a caller has none to give
+        window: Mapping[str, torch.Tensor] | None = None,
     ) -> WindowValues: ...
 
     def infer_z(self, task_ids: np.ndarray) -> torch.Tensor:

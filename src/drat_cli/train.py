@@ -363,6 +363,9 @@ def run_loop(
                         res = comps.base.evaluate(split, None, eval_rng(cfg.run.seed, it, split))
                         row[f"eval/return_{split}"] = res["mean"]
                         row[f"eval/return_{split}_std"] = res["std"]
+                        # a base's returns at other stages (maml: pre-update, each inner step)
+                        for stage, value in res.get("returns", {}).items():
+                            row[f"eval/return_{split}_{stage}"] = value
                 else:
                     row["eval/return_test"] = row["eval/return_train"] = float("nan")
                     row["eval/return_test_std"] = row["eval/return_train_std"] = float("nan")

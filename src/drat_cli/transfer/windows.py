@@ -155,7 +155,6 @@ def evaluate_windows(
     target_task: torch.Tensor,
 ) -> TransferWindows:
     """The base's values on the windows, every one under its target task's latent `z[B]`."""
-    step = win.get("step")
     values = critic.window_values(
         win["obs"],
         win["action"],
@@ -163,7 +162,7 @@ def evaluate_windows(
         win["next_obs"],
         z,
         needs_critic,
-        step=step,
+        window=win,
     )
     model_next = None
     if "model_next_obs" in win:  # drae-mb: V̄ at p_ψ^j's predicted next state, same latents
@@ -174,7 +173,7 @@ def evaluate_windows(
             win["model_next_obs"],
             z,
             False,
-            step=step,
+            window={**win, "next_obs": win["model_next_obs"]},
         ).v_target_next
     # an on-policy base's data came from the policy itself: ρπ = 1 exactly (WindowCritic)
     log_pi = win["behaviour_logp"] if critic.behaviour_is_policy else values.log_pi

@@ -5,6 +5,8 @@ random streams it needs, never the base."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 import torch
 
@@ -52,11 +54,11 @@ class PearlCritic:
         next_obs: torch.Tensor,
         z: torch.Tensor,
         needs_critic: bool,
-        step: torch.Tensor | None = None,
+        window: Mapping[str, torch.Tensor] | None = None,
     ) -> WindowValues:
         """V, min Q, V̄(s') and log π of `[B, H]` windows, window b under latent `z[b]`
-        (PEARL's values do not depend on the time step `step`)."""
-        del step
+        (PEARL's values read nothing of the window's other fields)."""
+        del window
         agent = self.agent
         B, H = obs.shape[:2]
         zz = z[:, None, :].expand(B, H, z.shape[-1]).reshape(B * H, -1)
