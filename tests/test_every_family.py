@@ -9,7 +9,7 @@ import math
 import pytest
 
 from drat_cli import registry
-from drat_cli.config import registry_names
+from drat_cli.config import method_base, registry_names
 
 FAMILIES = [n for n in registry.names("envs")]
 PAIRS = [(f, b) for f in FAMILIES for b in registry.load("envs", f).backends]
@@ -61,6 +61,10 @@ def methods_on(families):
     return [(f, m) for f in families for m in METHODS]
 
 
+# the maml base has no PEARL step counts: one test task, its smoke sizes otherwise
+ONE_TEST_TASK_MAML = ("env.n_test_tasks=1", "run.eval_every=3")
+
+
 def run_method(cli, tmp_path, family, method):
     run = tmp_path / "run"
     args = ("train", "--env", family, "--method", method, "--preset", "smoke", "--quiet")
@@ -68,7 +72,8 @@ def run_method(cli, tmp_path, family, method):
         out = cli(*args, "--run-dir", run, expect=2).output
         assert "goal" in out  # HTR needs goals; a clear error, not a traceback
         return
-    cli(*args, "--run-dir", run, "run.iterations=3", *ONE_TEST_TASK)
+    extra = ONE_TEST_TASK_MAML if method_base(method) == "maml" else ONE_TEST_TASK
+    cli(*args, "--run-dir", run, "run.iterations=3", *extra)
     assert_finite_diagnostics(last_row(run))
 
 

@@ -162,14 +162,15 @@ class TRPOOuter:
             shs = (direction @ hvp(direction)).clamp(min=1e-30)
         full = torch.sqrt(2.0 * self.max_kl / shs) * direction
         old = theta.detach().clone()
+        objective = objective.detach()
         accepted, kl_after, new_obj = 0.0, 0.0, float(objective)
         for i in range(self.max_backtracks):
             cand = old + (self.backtrack_ratio**i) * full
             obj, kl = self.objective_and_kl(cand, pre, post, old_post)
-            if float(obj) > float(objective) and float(kl) <= self.max_kl:
+            if float(obj.detach()) > float(objective) and float(kl.detach()) <= self.max_kl:
                 with torch.no_grad():
                     theta.copy_(cand)
-                accepted, kl_after, new_obj = 1.0, float(kl), float(obj)
+                accepted, kl_after, new_obj = 1.0, float(kl.detach()), float(obj.detach())
                 break
         return {
             "loss/outer_first": float(-objective.detach()),

@@ -1,0 +1,198 @@
+"""The maml base end to end (issue 12): transfer into the inner step, refusals, methods
+choosing their base, determinism and resume after a kill."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from conftest import progress_numbers
+
+from drat_cli.api import TransferBatch, TransferMode
+from drat_cli.bases.maml import baseline as bl
+from drat_cli.bases.maml.critic_view import MamlCritic
+from drat_cli.config import compose, resolve_run_plugins
+from drat_cli.targets.drae import DRAETarget
+from drat_cli.transfer import SampleTransfer, TransferSettings
+
+SMOKE = ("--env", "point-robot", "--preset", "smoke", "--quiet")
+
+
+# -- DR advantages of transferred rows ----------------------------------------------------
+class CopyRelabeler:
+    """Hands over a fixed TransferBatch (a task's own episode, sent to that task)."""
+
+    name, mode = "copy", TransferMode.TRANSFER
+
+    def __init__(self, batch):
+        self.batch = batch
+
+    def check_family(self, family):
+        pass
+
+    def select(self, family, store, train_ids, rng, critic):
+        return self.batch
+
+    def transform_batch(self, *args):
+        pass
+
+    def state_dict(self):
+        return {}
+
+    def load_state_dict(self, state):
+        pass
+
+
+class Family:
+    obs_dim, action_dim, max_path_length = 2, 1, 6
+    train_ids = np.arange(2)
+    tasks = np.zeros(2)
+
+
+def own_episode(T: int, gen: torch.Generator) -> TransferBatch:
+    obs = torch.randn(1, T + 1, 2, generator=gen).numpy()
+    f32 = np.float32
+    return TransferBatch(
+        obs=obs[:, :T].astype(f32),
+        action=np.zeros((1, T, 1), f32),
+        pre_tanh_action=np.zeros((1, T, 1), f32),
+        next_obs=obs[:, 1:].astype(f32),
+        state=obs[:, :T],
+        next_state=obs[:, 1:],
+        reward=torch.randn(1, T, generator=gen).numpy().astype(f32),
+        dense_reward=np.zeros((1, T), f32),
+        terminal=np.zeros((1, T), bool),
+        behaviour_logp=torch.randn(1, T, generator=gen).numpy().astype(f32),
+        valid=np.ones((1, T), bool),
+        source_task=np.array([1]),
+        target_task=np.array([1]),
+    )
+
+
+@pytest.mark.parametrize("q_hat", ["value", "td"])
+def test_dr_advantages_with_unit_weights_and_identical_rewards(q_hat):
+    """w_d = 1 (kernel one), ρπ = 1 and the task's own rewards: with Q̂ = V̂ (`value`) DR's
+    advantage is GAE(λ = 1) = G_t − V̂(s_t); with Q̂ = r + γV̂(s') (`td`) the one-step TD
+    residual r + γV̂(s') − V̂(s), i.e. GAE(λ = 0)."""
+    T, gamma = Family.max_path_length, 0.9
+    gen = torch.Generator().manual_seed(0)
+    batch = own_episode(T, gen)
+    target = DRAETarget(DRAETarget.Config(kernel="one", horizon=T))
+    transfer = SampleTransfer(CopyRelabeler(batch), target, Family(), TransferSettings(
+        transfer_batch_size=T), generator=gen)
+    critic = MamlCritic(2, bl.n_features(2), T, gamma, q_hat)
+    coef = torch.randn(2, bl.n_features(2), generator=gen, dtype=torch.float64).numpy()
+    critic.set_baselines(np.arange(2), coef)
+    transfer.prepare(None, critic, np.random.default_rng(0), gen)  # type: ignore[arg-type]
+    rows = transfer.critic_rows(np.array([1]), critic.infer_z(np.array([1])), critic,
+                                np.random.default_rng(0))
+    assert rows is not None and len(rows) == T
+    adv = (rows.target - rows.value).double()
+    obs = torch.from_numpy(batch.obs[0]).double()
+    b = (bl.features(obs, torch.arange(T), T) * torch.from_numpy(coef[1])).sum(-1)
+    b_next = (bl.features(torch.from_numpy(batch.next_obs[0]).double(), torch.arange(1, T + 1), T)
+              * torch.from_numpy(coef[1])).sum(-1)
+    r = torch.from_numpy(batch.reward[0]).double()
+    if q_hat == "value":
+        # the window bootstraps with V̂(s_T) after the last step (a time limit, not terminal)
+        g = torch.zeros(T, dtype=torch.float64)
+        acc = b_next[-1]
+        for t in range(T - 1, -1, -1):
+            acc = r[t] + gamma * acc
+            g[t] = acc
+        expected = g - b
+    else:
+        expected = r + gamma * b_next - b
+    assert torch.allclose(adv, expected, atol=1e-4), (adv, expected)
+    assert torch.equal(rows.behaviour_logp, torch.from_numpy(batch.behaviour_logp[0]))
+
+
+# -- the CLI ------------------------------------------------------------------------------
+def test_relabel_none_is_bit_identical_to_plain_maml(cli, tmp_path):
+    cli("train", *SMOKE, "--method", "maml", "--run-dir", tmp_path / "plain")
+    cli("train", *SMOKE, "--base", "maml", "--relabel", "none", "--target", "drae",
+        "--run-dir", tmp_path / "none")
+    assert progress_numbers(tmp_path / "plain") == progress_numbers(tmp_path / "none")
+
+
+@pytest.mark.parametrize("relabel", ["hfr", "htr"])
+def test_relabelers_that_need_a_q_critic_or_hindsight_are_refused(cli, tmp_path, relabel):
+    out = cli("train", *SMOKE, "--base", "maml", "--relabel", relabel, "--target", "td",
+              "--run-dir", tmp_path / "r", expect=2).output
+    flat = " ".join(out.split())
+    assert "cannot run on the maml base" in flat and "none, return, air" in flat
+    assert not (tmp_path / "r").exists()
+
+
+def test_methods_choose_their_base():
+    assert resolve_run_plugins("point-robot", None, None, None, "maml") == (
+        "maml", "none", "td", "maml")
+    assert resolve_run_plugins("hopper-params", None, None, None, "maml-drat")[:3] == (
+        "maml", "return", "drae")
+    assert resolve_run_plugins("point-robot", None, None, None, "maml-drat")[:3] == (
+        "maml", "air", "drae")
+    assert resolve_run_plugins("point-robot", None, None, None, "drat")[0] == "pearl"
+    # --base wins over the method's; the label then names what runs
+    assert resolve_run_plugins("point-robot", "pearl", None, None, "maml") == (
+        "pearl", "none", "td", "pearl")
+    assert resolve_run_plugins("point-robot", "maml", "none", "td", None)[3] == "maml"
+    cfg = compose("point-robot", "maml", "none", "td", preset="smoke")
+    assert cfg.base.name == "maml" and cfg.base.meta_batch == 3  # the preset's bases.maml
+    assert compose("point-robot", "pearl", "none", "td", preset="smoke").base.meta_batch == 4
+
+
+def test_sweep_runs_maml_methods_on_their_base(tmp_path, monkeypatch):
+    from drat_cli import sweep
+
+    monkeypatch.setattr(sweep, "_run_locked", lambda *a: 0)  # no processes: the checks only
+    import drat_cli.config as config
+
+    calls = []
+    orig = config.compose
+    monkeypatch.setattr(config, "compose", lambda env, base, *a, **k: calls.append(base) or orig(env, base, *a, **k))
+    from rich.console import Console
+
+    sweep.run_sweep(tmp_path / "s", ["point-robot"], ["maml", "pearl"], 1, "smoke", 1, [], Console())
+    assert calls == ["maml", "pearl"]  # its runs' commands name the method: train picks the base
+
+
+def test_trpo_and_first_order_and_two_inner_steps_run(cli, tmp_path):
+    for i, extra in enumerate(
+        [("base.outer=trpo",), ("base.first_order=true",), ("base.inner_steps=2",)]
+    ):
+        run = tmp_path / f"r{i}"
+        cli("train", *SMOKE, "--method", "maml", "--run-dir", run, *extra)
+        rows = progress_numbers(run)
+        assert len(rows) == 2 and all(np.isfinite(float(r["eval/return_test"])) for r in rows)
+        assert "eval/return_test_pre" in rows[-1]
+        if extra == ("base.inner_steps=2",):
+            assert rows[-1]["eval/return_test_step2"] == rows[-1]["eval/return_test"]
+
+
+def test_bad_maml_values_are_clear_errors(cli, tmp_path):
+    out = cli("train", *SMOKE, "--method", "maml", "--run-dir", tmp_path / "r",
+              "base.outer=sgd", expect=2).output
+    assert "base.outer" in out and "ppo" in out
+    out = cli("train", *SMOKE, "--method", "maml", "--run-dir", tmp_path / "r",
+              "base.num_train_steps_per_itr=3", expect=2).output
+    assert "unknown config key" in out
+
+
+@pytest.mark.parametrize("method", ["maml", "maml-drat"])
+def test_maml_resume_after_kill_gives_identical_numbers(cli, crash, tmp_path, method):
+    args = ("--env", "point-robot-params", "--method", method, "--preset", "smoke", "--quiet",
+            "env.n_train_tasks=4", "env.n_test_tasks=2")
+    cli("train", *args, "--run-dir", tmp_path / "straight", "run.iterations=3")
+    cli("train", *args, "--run-dir", tmp_path / "again", "run.iterations=3")
+    straight = progress_numbers(tmp_path / "straight")
+    assert progress_numbers(tmp_path / "again") == straight  # same seed, same numbers
+    killed = tmp_path / "killed"
+    crash("after-checkpoint", 1, "train", *args, "--run-dir", killed, "run.iterations=3")
+    assert len(progress_numbers(killed)) == 2
+    cli("train", "--resume", killed, "--quiet")
+    assert progress_numbers(killed) == straight
+    if method == "maml-drat":
+        assert float(straight[-1]["transfer/trajectories"]) > 0
+        assert float(straight[-1]["target/rho_pi_mean"]) == 1.0
+    payload = torch.load(killed / "checkpoints" / "latest.pt", weights_only=True)
+    assert payload["base"]["policy"].dim() == 1
