@@ -78,20 +78,28 @@ def test_dr_advantages_with_unit_weights_and_identical_rewards(q_hat):
     gen = torch.Generator().manual_seed(0)
     batch = own_episode(T, gen)
     target = DRAETarget(DRAETarget.Config(kernel="one", horizon=T))
-    transfer = SampleTransfer(CopyRelabeler(batch), target, Family(), TransferSettings(
-        transfer_batch_size=T), generator=gen)
+    transfer = SampleTransfer(
+        CopyRelabeler(batch),
+        target,
+        Family(),
+        TransferSettings(transfer_batch_size=T),
+        generator=gen,
+    )
     critic = MamlCritic(2, bl.n_features(2), T, gamma, q_hat)
     coef = torch.randn(2, bl.n_features(2), generator=gen, dtype=torch.float64).numpy()
     critic.set_baselines(np.arange(2), coef)
     transfer.prepare(None, critic, np.random.default_rng(0), gen)  # type: ignore[arg-type]
-    rows = transfer.critic_rows(np.array([1]), critic.infer_z(np.array([1])), critic,
-                                np.random.default_rng(0))
+    rows = transfer.critic_rows(
+        np.array([1]), critic.infer_z(np.array([1])), critic, np.random.default_rng(0)
+    )
     assert rows is not None and len(rows) == T
     adv = (rows.target - rows.value).double()
     obs = torch.from_numpy(batch.obs[0]).double()
     b = (bl.features(obs, torch.arange(T), T) * torch.from_numpy(coef[1])).sum(-1)
-    b_next = (bl.features(torch.from_numpy(batch.next_obs[0]).double(), torch.arange(1, T + 1), T)
-              * torch.from_numpy(coef[1])).sum(-1)
+    b_next = (
+        bl.features(torch.from_numpy(batch.next_obs[0]).double(), torch.arange(1, T + 1), T)
+        * torch.from_numpy(coef[1])
+    ).sum(-1)
     r = torch.from_numpy(batch.reward[0]).double()
     if q_hat == "value":
         # the window bootstraps with V̂(s_T) after the last step (a time limit, not terminal)
@@ -110,15 +118,36 @@ def test_dr_advantages_with_unit_weights_and_identical_rewards(q_hat):
 # -- the CLI ------------------------------------------------------------------------------
 def test_relabel_none_is_bit_identical_to_plain_maml(cli, tmp_path):
     cli("train", *SMOKE, "--method", "maml", "--run-dir", tmp_path / "plain")
-    cli("train", *SMOKE, "--base", "maml", "--relabel", "none", "--target", "drae",
-        "--run-dir", tmp_path / "none")
+    cli(
+        "train",
+        *SMOKE,
+        "--base",
+        "maml",
+        "--relabel",
+        "none",
+        "--target",
+        "drae",
+        "--run-dir",
+        tmp_path / "none",
+    )
     assert progress_numbers(tmp_path / "plain") == progress_numbers(tmp_path / "none")
 
 
 @pytest.mark.parametrize("relabel", ["hfr", "htr"])
 def test_relabelers_that_need_a_q_critic_or_hindsight_are_refused(cli, tmp_path, relabel):
-    out = cli("train", *SMOKE, "--base", "maml", "--relabel", relabel, "--target", "td",
-              "--run-dir", tmp_path / "r", expect=2).output
+    out = cli(
+        "train",
+        *SMOKE,
+        "--base",
+        "maml",
+        "--relabel",
+        relabel,
+        "--target",
+        "td",
+        "--run-dir",
+        tmp_path / "r",
+        expect=2,
+    ).output
     flat = " ".join(out.split())
     assert "cannot run on the maml base" in flat and "none, return, air" in flat
     assert not (tmp_path / "r").exists()
@@ -126,15 +155,29 @@ def test_relabelers_that_need_a_q_critic_or_hindsight_are_refused(cli, tmp_path,
 
 def test_methods_choose_their_base():
     assert resolve_run_plugins("point-robot", None, None, None, "maml") == (
-        "maml", "none", "td", "maml")
+        "maml",
+        "none",
+        "td",
+        "maml",
+    )
     assert resolve_run_plugins("hopper-params", None, None, None, "maml-drat")[:3] == (
-        "maml", "return", "drae")
+        "maml",
+        "return",
+        "drae",
+    )
     assert resolve_run_plugins("point-robot", None, None, None, "maml-drat")[:3] == (
-        "maml", "air", "drae")
+        "maml",
+        "air",
+        "drae",
+    )
     assert resolve_run_plugins("point-robot", None, None, None, "drat")[0] == "pearl"
     # --base wins over the method's; the label then names what runs
     assert resolve_run_plugins("point-robot", "pearl", None, None, "maml") == (
-        "pearl", "none", "td", "pearl")
+        "pearl",
+        "none",
+        "td",
+        "pearl",
+    )
     assert resolve_run_plugins("point-robot", "maml", "none", "td", None)[3] == "maml"
     cfg = compose("point-robot", "maml", "none", "td", preset="smoke")
     assert cfg.base.name == "maml" and cfg.base.meta_batch == 3  # the preset's bases.maml
@@ -149,10 +192,14 @@ def test_sweep_runs_maml_methods_on_their_base(tmp_path, monkeypatch):
 
     calls = []
     orig = config.compose
-    monkeypatch.setattr(config, "compose", lambda env, base, *a, **k: calls.append(base) or orig(env, base, *a, **k))
+    monkeypatch.setattr(
+        config, "compose", lambda env, base, *a, **k: calls.append(base) or orig(env, base, *a, **k)
+    )
     from rich.console import Console
 
-    sweep.run_sweep(tmp_path / "s", ["point-robot"], ["maml", "pearl"], 1, "smoke", 1, [], Console())
+    sweep.run_sweep(
+        tmp_path / "s", ["point-robot"], ["maml", "pearl"], 1, "smoke", 1, [], Console()
+    )
     assert calls == ["maml", "pearl"]  # its runs' commands name the method: train picks the base
 
 
@@ -170,18 +217,36 @@ def test_trpo_and_first_order_and_two_inner_steps_run(cli, tmp_path):
 
 
 def test_bad_maml_values_are_clear_errors(cli, tmp_path):
-    out = cli("train", *SMOKE, "--method", "maml", "--run-dir", tmp_path / "r",
-              "base.outer=sgd", expect=2).output
+    out = cli(
+        "train", *SMOKE, "--method", "maml", "--run-dir", tmp_path / "r", "base.outer=sgd", expect=2
+    ).output
     assert "base.outer" in out and "ppo" in out
-    out = cli("train", *SMOKE, "--method", "maml", "--run-dir", tmp_path / "r",
-              "base.num_train_steps_per_itr=3", expect=2).output
+    out = cli(
+        "train",
+        *SMOKE,
+        "--method",
+        "maml",
+        "--run-dir",
+        tmp_path / "r",
+        "base.num_train_steps_per_itr=3",
+        expect=2,
+    ).output
     assert "unknown config key" in out
 
 
 @pytest.mark.parametrize("method", ["maml", "maml-drat"])
 def test_maml_resume_after_kill_gives_identical_numbers(cli, crash, tmp_path, method):
-    args = ("--env", "point-robot-params", "--method", method, "--preset", "smoke", "--quiet",
-            "env.n_train_tasks=4", "env.n_test_tasks=2")
+    args = (
+        "--env",
+        "point-robot-params",
+        "--method",
+        method,
+        "--preset",
+        "smoke",
+        "--quiet",
+        "env.n_train_tasks=4",
+        "env.n_test_tasks=2",
+    )
     cli("train", *args, "--run-dir", tmp_path / "straight", "run.iterations=3")
     cli("train", *args, "--run-dir", tmp_path / "again", "run.iterations=3")
     straight = progress_numbers(tmp_path / "straight")
@@ -196,3 +261,30 @@ def test_maml_resume_after_kill_gives_identical_numbers(cli, crash, tmp_path, me
         assert float(straight[-1]["target/rho_pi_mean"]) == 1.0
     payload = torch.load(killed / "checkpoints" / "latest.pt", weights_only=True)
     assert payload["base"]["policy"].dim() == 1
+
+
+@pytest.mark.slow
+def test_maml_learns_on_point_robot(cli, tmp_path):
+    """After a `quick` run on point-robot the post-update test return beats the pre-update
+    one and iteration 0's. The margin is NOT yet calibrated over 3 seeds (issue 12 asks for
+    mean − 2 std > 0 over 3 seeds); 0 stands in for it until it is."""
+    run = tmp_path / "run"
+    cli(
+        "train",
+        "--env",
+        "point-robot",
+        "--method",
+        "maml",
+        "--preset",
+        "quick",
+        "--quiet",
+        "--run-dir",
+        run,
+        "run.eval_every=1",
+        "run.threads=1",
+    )
+    rows = progress_numbers(run)
+    first, last = rows[0], rows[-1]
+    margin = 0.0  # uncalibrated
+    assert float(last["eval/return_test"]) - float(last["eval/return_test_pre"]) > margin
+    assert float(last["eval/return_test"]) - float(first["eval/return_test"]) > margin

@@ -69,7 +69,12 @@ def test_bandit_meta_gradient_matches_the_closed_form_within_3_standard_errors()
     (grads,) = torch.autograd.grad(surrogate(BANDIT, adapted, outer).sum(), theta)
     est, se = grads.mean(0), grads.std(0) / math.sqrt(k)
     for i, exact in zip((1, 2), exact_meta_gradient(), strict=True):
-        assert abs(float(est[i]) - exact) < 3 * float(se[i]), (i, float(est[i]), exact, float(se[i]))
+        assert abs(float(est[i]) - exact) < 3 * float(se[i]), (
+            i,
+            float(est[i]),
+            exact,
+            float(se[i]),
+        )
         assert float(se[i]) < 0.1 * abs(exact)  # the test has power: SE well below the value
     assert float(grads[:, 0].abs().max()) == 0.0  # w multiplies obs = 0
     # first-order MAML on the same samples misses (1 − 2α) in μ: far outside 3 SE
@@ -88,7 +93,9 @@ def small_problem(dtype=torch.float64, k: int = 2, n: int = 7, seed: int = 0):
         obs = torch.randn(k, n, 2, generator=gen, dtype=dtype)
         act = torch.randn(k, n, 2, generator=gen, dtype=dtype)
         with torch.no_grad():
-            logp = log_prob(spec, theta, obs, act) + 0.1 * torch.randn(k, n, generator=gen, dtype=dtype)
+            logp = log_prob(spec, theta, obs, act) + 0.1 * torch.randn(
+                k, n, generator=gen, dtype=dtype
+            )
         adv = torch.randn(k, n, generator=gen, dtype=dtype)
         weight = torch.ones(k, n, dtype=dtype)
         weight[:, -1] = 0.0  # a padded row
@@ -140,15 +147,20 @@ def test_first_order_drops_exactly_the_hessian_term():
     # d/dθ Σ_k F_k(θ + α∇J_k(θ)) = Σ_k (I + α H_k) g'_k, first order: Σ_k g'_k
     (adapted,) = adapt(spec, theta.detach(), [inner], alpha, first_order=True)
     hessian_term = torch.zeros_like(full)
+    first_ref = torch.zeros_like(full)
     for k in range(len(inner)):
-        one = Samples(*(getattr(inner, f)[k : k + 1] for f in ("obs", "action", "logp", "adv", "weight")))
+        one = Samples(
+            *(getattr(inner, f)[k : k + 1] for f in ("obs", "action", "logp", "adv", "weight"))
+        )
         hk = torch.autograd.functional.hessian(
             lambda t, one=one: inner_objective(spec, t, one).sum(), theta.detach()
         )
         pk = adapted[k].detach().requires_grad_(True)
-        outer_k = Samples(*(getattr(outer, f)[k : k + 1] for f in ("obs", "action", "logp", "adv", "weight")))
+        outer_k = Samples(
+            *(getattr(outer, f)[k : k + 1] for f in ("obs", "action", "logp", "adv", "weight"))
+        )
         (gk,) = torch.autograd.grad(surrogate(spec, pk[None], outer_k).sum(), pk)
-        first_ref = gk if k == 0 else first_ref + gk
+        first_ref += gk
         hessian_term += alpha * hk @ gk
     assert torch.allclose(first, first_ref, atol=1e-12, rtol=0)
     assert torch.allclose(full - first, hessian_term, atol=1e-10, rtol=0)
@@ -180,8 +192,15 @@ def test_trpo_step_satisfies_its_kl_constraint_and_improves_the_surrogate():
         outer.logp = log_prob(spec, old_post, outer.obs, outer.action)
     theta = torch.nn.Parameter(theta0.clone())
     trpo = TRPOOuter(
-        spec, theta, max_kl=0.01, cg_iters=10, cg_damping=1e-5, backtrack_ratio=0.8,
-        max_backtracks=15, inner_lr=0.1, first_order=False,
+        spec,
+        theta,
+        max_kl=0.01,
+        cg_iters=10,
+        cg_damping=1e-5,
+        backtrack_ratio=0.8,
+        max_backtracks=15,
+        inner_lr=0.1,
+        first_order=False,
     )
     before = float(surrogate(spec, old_post, outer).mean().detach())
     out = trpo.step([inner], outer, [theta0, old_post])
@@ -204,7 +223,9 @@ def test_conjugate_gradient_solves_a_linear_system():
 def test_batched_forward_equals_one_forward_per_task():
     gen = torch.Generator().manual_seed(0)
     spec = PolicySpec(obs_dim=3, action_dim=2, hidden=(8, 8))
-    thetas = torch.stack([spec.init(gen) + 0.1 * torch.randn(spec.size, generator=gen) for _ in range(4)])
+    thetas = torch.stack(
+        [spec.init(gen) + 0.1 * torch.randn(spec.size, generator=gen) for _ in range(4)]
+    )
     obs = torch.randn(4, 5, 3, generator=gen)
     mean, log_std = distribution(spec, thetas, obs)
     for k in range(4):

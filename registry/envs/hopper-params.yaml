@@ -18,3 +18,6 @@ bases:          # per-base refinements for this family, applied right after the 
     embedding_batch_size: 100
     use_next_obs_in_context: true
     reward_scale: 5.0
+  maml:         # T = 200 (terminations shorten most episodes): 20 of the 40 train tasks
+    meta_batch: 20
+    rollouts_per_task: 10

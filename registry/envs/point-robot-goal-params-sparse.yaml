@@ -22,3 +22,6 @@ bases:          # per-base refinements for this family, applied right after the 
     discount: 0.96
     reward_scale: 100.0
     kl_lambda: 1.0
+  maml:         # T = 50 on MuJoCo: 20 tasks × 10 episodes per stage (10,000 steps)
+    meta_batch: 20
+    rollouts_per_task: 10

@@ -15,3 +15,6 @@ bases:          # per-base refinements for this family, applied right after the 
     num_steps_per_eval: 150
     reward_scale: 100.0
     kl_lambda: 0.1
+  maml:         # T = 50 on MuJoCo: 20 tasks × 10 episodes per stage (10,000 steps)
+    meta_batch: 20
+    rollouts_per_task: 10

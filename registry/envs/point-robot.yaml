@@ -13,3 +13,6 @@ bases:          # per-base refinements for this family, applied right after the 
     num_steps_per_eval: 60
     reward_scale: 100.0
     kl_lambda: 0.1
+  maml:         # ProMP's sizes on a 20-step task: 20 tasks × 20 episodes per stage
+    meta_batch: 20
+    rollouts_per_task: 20

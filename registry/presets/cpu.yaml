@@ -60,3 +60,10 @@ envs:
         num_tasks_sample: 5
         num_steps_prior: 400
         num_extra_rl_steps_posterior: 600
+  maml:              # at most ~8 minutes a run on 2 cores (uncalibrated, issue 12)
+    meta_batch: 10
+    rollouts_per_task: 10
+    num_evals: 5
+    transfer_batch_size: 32
+    dynamics_hidden: [64, 64]
+    dynamics_train_steps: 50

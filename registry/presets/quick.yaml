@@ -157,3 +157,7 @@ envs:
         num_steps_per_eval: 400
         num_exp_traj_eval: 1
         embedding_batch_size: 64
+  maml:              # a few minutes: 10 tasks × 10 episodes per stage
+    meta_batch: 10
+    rollouts_per_task: 10
+    num_evals: 10

@@ -84,14 +84,16 @@ def main() -> None:
 # -- train ---------------------------------------------------------------------------
 def plugin_options(fn):
     fn = click.option("--env", "env", default=None, help="task family (see `drat list envs`)")(fn)
-    fn = click.option("--base", default=None, help=f"meta-RL base [{DEFAULTS['base']}]")(fn)
+    fn = click.option(
+        "--base", default=None, help="meta-RL base: pearl, maml [the method's base, else pearl]"
+    )(fn)
     fn = click.option("--relabel", default=None, help=f"relabeler [{DEFAULTS['relabel']}]")(fn)
     fn = click.option("--target", default=None, help=f"value target [{DEFAULTS['target']}]")(fn)
     fn = click.option(
         "--method",
         default=None,
-        help="a method of the paper (pearl, htr, hfr, air, ist, dr, drat): sets "
-        "--relabel and --target [drat]",
+        help="a method (pearl, htr, hfr, air, ist, dr, drat, drat-mb, maml, maml-drat): "
+        "sets --relabel and --target, and the base unless --base is given [drat]",
     )(fn)
     fn = click.option("--preset", default=None, help="registry preset: paper, quick, smoke, ...")(
         fn

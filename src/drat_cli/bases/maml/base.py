@@ -141,7 +141,10 @@ METRICS = (
 def refuse_relabeler(relabeler: Relabeler) -> None:
     """MAML transfers only by TRANSFER relabelers that need no Q critic nor hindsight goals."""
     mode = TransferMode(relabeler.mode)
-    if relabeler.name in REFUSED_RELABELERS or mode not in (TransferMode.NONE, TransferMode.TRANSFER):
+    if relabeler.name in REFUSED_RELABELERS or mode not in (
+        TransferMode.NONE,
+        TransferMode.TRANSFER,
+    ):
         raise ValueError(
             f"relabeler {relabeler.name!r} cannot run on the maml base: MAML's inner step "
             "takes transferred trajectories from the meta-batch's own pre-update episodes, "
@@ -171,9 +174,13 @@ class Maml:
         c = cfg.base
         refuse_relabeler(relabeler)
         if str(c.outer) not in OUTERS:
-            raise ValueError(f"base.outer={c.outer!r} is not valid; valid values: {', '.join(OUTERS)}.")
+            raise ValueError(
+                f"base.outer={c.outer!r} is not valid; valid values: {', '.join(OUTERS)}."
+            )
         if str(c.q_hat) not in Q_HATS:
-            raise ValueError(f"base.q_hat={c.q_hat!r} is not valid; valid values: {', '.join(Q_HATS)}.")
+            raise ValueError(
+                f"base.q_hat={c.q_hat!r} is not valid; valid values: {', '.join(Q_HATS)}."
+            )
         self.cfg, self.c, self.family = cfg, c, family
         self.num_evals = int(c.num_evals)
         self.horizon = int(family.max_path_length)
@@ -185,7 +192,7 @@ class Maml:
             family.obs_dim, family.action_dim, tuple(int(h) for h in c.hidden_sizes)
         )
         self.theta = torch.nn.Parameter(self.spec.init(self.gen, float(c.init_std)))
-        common = {"inner_lr": float(c.inner_lr), "first_order": bool(c.first_order)}
+        inner_lr, first_order = float(c.inner_lr), bool(c.first_order)
         self.outer: PPOOuter | TRPOOuter
         if str(c.outer) == "ppo":
             self.outer = PPOOuter(
@@ -198,7 +205,8 @@ class Maml:
                 target_inner_kl=float(c.target_inner_kl),
                 init_kl_penalty=float(c.init_inner_kl_penalty),
                 adaptive_kl=bool(c.adaptive_inner_kl),
-                **common,
+                inner_lr=inner_lr,
+                first_order=first_order,
             )
         else:
             self.outer = TRPOOuter(
@@ -209,7 +217,8 @@ class Maml:
                 cg_damping=float(c.cg_damping),
                 backtrack_ratio=float(c.backtrack_ratio),
                 max_backtracks=int(c.max_backtracks),
-                **common,
+                inner_lr=inner_lr,
+                first_order=first_order,
             )
         n_train = len(family.train_ids)
         self.meta_batch = min(int(c.meta_batch), n_train)
@@ -352,8 +361,14 @@ class Maml:
         sampled_with, pre = [params], []
         for stage in range(int(c.inner_steps)):
             roll = collect(
-                self.env, self.spec, params, tasks, int(c.rollouts_per_task),
-                self.horizon, self.rng, self.gen,
+                self.env,
+                self.spec,
+                params,
+                tasks,
+                int(c.rollouts_per_task),
+                self.horizon,
+                self.rng,
+                self.gen,
             )
             steps += roll.steps
             samples, coef, mean, std = self.process(roll)
@@ -368,8 +383,14 @@ class Maml:
             params = adapt(self.spec, params, [samples], float(c.inner_lr), True)[-1].detach()
             sampled_with.append(params)
         roll = collect(
-            self.env, self.spec, params, tasks, int(c.rollouts_per_task),
-            self.horizon, self.rng, self.gen,
+            self.env,
+            self.spec,
+            params,
+            tasks,
+            int(c.rollouts_per_task),
+            self.horizon,
+            self.rng,
+            self.gen,
         )
         steps += roll.steps
         out["maml/return_post"] = float(roll.returns().mean())

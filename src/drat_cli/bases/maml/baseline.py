@@ -27,9 +27,7 @@ def n_features(obs_dim: int) -> int:
     return 2 * obs_dim + 4
 
 
-def fit(
-    feats: np.ndarray, returns: np.ndarray, mask: np.ndarray, reg: float = 1e-5
-) -> np.ndarray:
+def fit(feats: np.ndarray, returns: np.ndarray, mask: np.ndarray, reg: float = 1e-5) -> np.ndarray:
     """Ridge coefficients `[K, F]` per task from features `[K, N, F]`, targets `[K, N]` and the
     mask of valid rows `[K, N]`: argmin_c ‖m ⊙ (F c − y)‖² + reg ‖c‖² (float64)."""
     f = np.asarray(feats, dtype=np.float64) * np.asarray(mask, dtype=np.float64)[..., None]
@@ -80,7 +78,9 @@ def gae(
     return torch.where(valid, out, torch.zeros_like(out))
 
 
-def normalise(adv: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def normalise(
+    adv: torch.Tensor, mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-task normalised advantages over the valid entries of `[K, N]`, with the mean and
     std `[K]` used (so other rows of the task can be put on the same scale)."""
     m = mask.to(adv.dtype)

@@ -70,7 +70,9 @@ def distribution(
     return h, log_std.expand_as(h)
 
 
-def gaussian_log_prob(action: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+def gaussian_log_prob(
+    action: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor
+) -> torch.Tensor:
     """log N(action; mean, diag σ²) summed over the last dim."""
     z = (action - mean) * torch.exp(-log_std)
     return -0.5 * (z * z).sum(-1) - log_std.sum(-1) - 0.5 * action.shape[-1] * LOG_2PI

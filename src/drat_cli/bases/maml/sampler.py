@@ -70,7 +70,7 @@ def collect(
     obs, state = env.reset(rng)  # every slot (a VecEnv steps only reset slots); idle ones wait
     obs_dim, act_dim, state_dim = obs.shape[-1], spec.action_dim, state.shape[-1]
     T = int(horizon)
-    buf = {
+    buf: dict[str, np.ndarray] = {
         "obs": np.zeros((used, T, obs_dim), np.float32),
         "action": np.zeros((used, T, act_dim), np.float32),
         "raw_action": np.zeros((used, T, act_dim), np.float32),
