@@ -84,14 +84,16 @@ def main() -> None:
 # -- train ---------------------------------------------------------------------------
 def plugin_options(fn):
     fn = click.option("--env", "env", default=None, help="task family (see `drat list envs`)")(fn)
-    fn = click.option("--base", default=None, help=f"meta-RL base [{DEFAULTS['base']}]")(fn)
+    fn = click.option(
+        "--base", default=None, help="meta-RL base: pearl, maml [the method's base, else pearl]"
+    )(fn)
     fn = click.option("--relabel", default=None, help=f"relabeler [{DEFAULTS['relabel']}]")(fn)
     fn = click.option("--target", default=None, help=f"value target [{DEFAULTS['target']}]")(fn)
     fn = click.option(
         "--method",
         default=None,
-        help="a method of the paper (pearl, htr, hfr, air, ist, dr, drat): sets "
-        "--relabel and --target [drat]",
+        help="a method (pearl, htr, hfr, air, ist, dr, drat, drat-mb, maml, maml-drat): "
+        "sets --relabel and --target, and the base unless --base is given [drat]",
     )(fn)
     fn = click.option("--preset", default=None, help="registry preset: paper, quick, smoke, ...")(
         fn
@@ -110,13 +112,13 @@ def plugin_options(fn):
 def compose_from_options(
     env, base, relabel, target, method, preset, config_file, backend, overrides, seed=None
 ):
-    from drat_cli.config import ConfigError, compose, parse_overrides, resolve_plugins
+    from drat_cli.config import ConfigError, compose, parse_overrides, resolve_run_plugins
 
     if env is None:
         from drat_cli import registry
 
         raise ConfigError(f"--env is required; valid envs: {', '.join(registry.names('envs'))}.")
-    relabel, target, label = resolve_plugins(env, relabel, target, method)
+    base, relabel, target, label = resolve_run_plugins(env, base, relabel, target, method)
     if seed is not None:
         given = parse_overrides(list(overrides)).get("run", {}).get("seed")
         if given is not None and str(given) != str(seed):
@@ -128,7 +130,7 @@ def compose_from_options(
         overrides.append(f"run.seed={seed}")
     return compose(
         env,
-        base or DEFAULTS["base"],
+        base,
         relabel,
         target,
         preset=preset,
