@@ -206,7 +206,7 @@ def test_trpo_step_satisfies_its_kl_constraint_and_improves_the_surrogate():
     out = trpo.step([inner], outer, [theta0, old_post])
     assert out["maml/trpo_accepted"] == 1.0
     (new_post,) = adapt(spec, theta.detach(), [inner], 0.1)
-    kl = float(mean_kl(spec, old_post, new_post, outer).mean())
+    kl = float(mean_kl(spec, old_post, new_post, outer).mean().detach())
     assert 0.0 < kl <= 0.01 + 1e-9 and abs(kl - out["maml/trpo_kl"]) < 1e-9
     assert float(surrogate(spec, new_post, outer).mean()) > before
 
