@@ -208,7 +208,7 @@ def test_trpo_step_satisfies_its_kl_constraint_and_improves_the_surrogate():
     (new_post,) = adapt(spec, theta.detach(), [inner], 0.1)
     kl = float(mean_kl(spec, old_post, new_post, outer).mean().detach())
     assert 0.0 < kl <= 0.01 + 1e-9 and abs(kl - out["maml/trpo_kl"]) < 1e-9
-    assert float(surrogate(spec, new_post, outer).mean()) > before
+    assert float(surrogate(spec, new_post, outer).mean().detach()) > before
 
 
 def test_conjugate_gradient_solves_a_linear_system():
