@@ -51,9 +51,10 @@ envs:
         num_steps_per_eval: 500
   hopper-params:
     # identical dense reward, dynamics that differ (the paper's second claim, docs/results.md):
-    # about 10 minutes a run with --jobs 2 on 2 cores
+    # about 10 minutes a run with --jobs 2 on 2 cores (PEARL, seed 0, the run that set this
+    # budget: test return 62 at iteration 3, 218 at 23, 264 at 47; standing still scores 143)
     run:
-      iterations: 30
+      iterations: 40
     bases:
       pearl:
         num_initial_steps: 1000
