@@ -39,3 +39,16 @@ bases:
     dynamics_hidden: [32, 32]
     dynamics_train_steps: 5
     dynamics_batch_size: 32
+  mql:
+    hidden_sizes: [32, 32]
+    context_hidden: 8
+    history_length: 4
+    batch_size: 32
+    num_initial_steps: 20
+    num_tasks_sample: 2
+    num_train_steps: 6
+    num_evals: 1
+    snapshot_size: 200
+    snap_iters: 2
+    main_snap_iters: 3
+    sample_mult: 2

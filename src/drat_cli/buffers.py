@@ -202,6 +202,21 @@ class TaskBuffers:
         size, written = self.size[task_ids], self.written[task_ids]
         return np.where(size == self.capacity, 0, (written - size) % self.capacity)
 
+    def stream_positions(
+        self, task_ids: np.ndarray, offsets: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Storage (row, column) of transitions given by their offset in arrival order from
+        each task's oldest valid transition: `task_ids[n]`, `offsets[n, ...]` (long, each in
+        `0 … size − 1`). Unlike `sample`'s rows, consecutive offsets are consecutive steps of
+        the stream even in a wrapped ring, so a trajectory's earlier steps are at smaller
+        offsets (the mql base reads history windows this way, docs/design.md)."""
+        task_ids = np.asarray(task_ids, dtype=np.int64)
+        first = (self.written[task_ids] - self.size[task_ids]) % self.capacity
+        extra = (1,) * (offsets.dim() - 1)
+        first_t = torch.from_numpy(first).view(-1, *extra)
+        rows = torch.from_numpy(self._rows(task_ids)).view(-1, *extra).expand_as(offsets)
+        return rows, (offsets + first_t) % self.capacity
+
     def task_view(self, task: int, names: Sequence[str] | None = None) -> dict[str, torch.Tensor]:
         """The valid transitions of one task, oldest first."""
         n = int(self.size[task])
