@@ -24,6 +24,14 @@ bases:
     dynamics_hidden: [64, 64]
     dynamics_train_steps: 50
     dynamics_batch_size: 128
+  mql:               # uncalibrated (issue 13): the cpu preset's widths and learning rate,
+                     # a shorter adaptation than the Walker script's 400 steps of 1280
+    hidden_sizes: [64, 64]
+    batch_size: 128
+    lr: 1.0e-3
+    num_evals: 1
+    main_snap_iters: 100
+    sample_mult: 2
 envs:
   point-robot-params:
     run:
@@ -38,6 +46,11 @@ envs:
         # budget (oyster's 100 / 0.99 were still drifting after 7,000 gradient steps).
         reward_scale: 10.0
         discount: 0.9
+      mql:           # PEARL's env steps per iteration (about 2,500): 40 episodes of T = 50,
+                     # the reference's 200 TD3 steps per 1,000 env steps
+        num_initial_steps: 250
+        num_tasks_sample: 40
+        num_train_steps: 400
   point-robot-goal-params-sparse:
     run:
       iterations: 48
@@ -61,6 +74,11 @@ envs:
         num_tasks_sample: 5
         num_steps_prior: 400
         num_extra_rl_steps_posterior: 600
+      mql:           # at most PEARL's 5,000 env steps per iteration: 25 episodes of T = 200
+                     # (fewer steps where the hopper falls), 200 TD3 steps per 5 episodes
+        num_initial_steps: 1000
+        num_tasks_sample: 25
+        num_train_steps: 1000
   maml:              # at most ~8 minutes a run on 2 cores (uncalibrated, issue 12)
     meta_batch: 10
     rollouts_per_task: 10

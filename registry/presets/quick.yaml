@@ -10,11 +10,23 @@ bases:
   pearl:
     net_size: 64       # small networks, many tasks per step: the most learning per second here
     meta_batch: 16
+  mql:               # 64-wide networks, a short adaptation (uncalibrated, issue 13)
+    hidden_sizes: [64, 64]
+    num_initial_steps: 200
+    num_train_steps: 100
+    num_evals: 1
+    snap_iters: 10
+    main_snap_iters: 30
+    sample_mult: 2
 envs:
   point-robot:
     bases:
       pearl:
         num_train_steps_per_itr: 400
+      mql:           # T = 20: 20 episodes (400 steps) and 200 TD3 steps an iteration
+        num_initial_steps: 100
+        num_tasks_sample: 20
+        num_train_steps: 200
   sparse-point-robot:
     bases:
       pearl:
@@ -38,6 +50,10 @@ envs:
         num_steps_per_eval: 100
         num_exp_traj_eval: 1
         embedding_batch_size: 64
+      mql:
+        num_initial_steps: 100
+        num_tasks_sample: 5
+        num_train_steps: 100
   point-robot-goal-params-sparse:
     run:
       iterations: 10
@@ -72,6 +88,10 @@ envs:
         num_steps_per_eval: 400
         num_exp_traj_eval: 1
         embedding_batch_size: 64
+      mql:
+        num_initial_steps: 400
+        num_tasks_sample: 5
+        num_train_steps: 100
   walker-params:
     run:
       iterations: 10
