@@ -61,8 +61,9 @@ def methods_on(families):
     return [(f, m) for f in families for m in METHODS]
 
 
-# the maml base has no PEARL step counts: one test task, its smoke sizes otherwise
+# the maml and mql bases have no PEARL step counts: one test task, their smoke sizes otherwise
 ONE_TEST_TASK_MAML = ("env.n_test_tasks=1", "run.eval_every=3")
+OWN_STEP_COUNTS = ("maml", "mql")
 
 
 def run_method(cli, tmp_path, family, method):
@@ -72,7 +73,7 @@ def run_method(cli, tmp_path, family, method):
         out = cli(*args, "--run-dir", run, expect=2).output
         assert "goal" in out  # HTR needs goals; a clear error, not a traceback
         return
-    extra = ONE_TEST_TASK_MAML if method_base(method) == "maml" else ONE_TEST_TASK
+    extra = ONE_TEST_TASK_MAML if method_base(method) in OWN_STEP_COUNTS else ONE_TEST_TASK
     cli(*args, "--run-dir", run, "run.iterations=3", *extra)
     assert_finite_diagnostics(last_row(run))
 

@@ -21,3 +21,5 @@ bases:          # per-base refinements for this family, applied right after the 
   maml:         # T = 200 (terminations shorten most episodes): 20 of the 40 train tasks
     meta_batch: 20
     rollouts_per_task: 10
+  # mql: the reference code has no hopper script; every mql setting is its Walker
+  # (walker-rand-params) script's, i.e. MqlConfig's defaults (docs/design.md, "The MQL base")

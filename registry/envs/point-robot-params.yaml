@@ -18,3 +18,4 @@ bases:          # per-base refinements for this family, applied right after the 
   maml:         # T = 50 on MuJoCo: 20 tasks × 10 episodes per stage (10,000 steps)
     meta_batch: 20
     rollouts_per_task: 10
+  # mql: no reference script for point robots; MqlConfig's defaults (the Walker script's)

@@ -16,3 +16,4 @@ bases:          # per-base refinements for this family, applied right after the 
   maml:         # ProMP's sizes on a 20-step task: 20 tasks × 20 episodes per stage
     meta_batch: 20
     rollouts_per_task: 20
+  # mql: no reference script for point robots; MqlConfig's defaults (the Walker script's)
