@@ -120,3 +120,14 @@ def test_a_preset_extends_another_and_circles_are_refused(tmp_path, monkeypatch)
     monkeypatch.setattr(config, "registry_root", lambda: tmp_path)
     with pytest.raises(config.ConfigError, match="in a circle: a → b → a"):
         config.preset_layers("a")
+
+
+def test_a_preset_section_for_an_unknown_family_is_an_error(tmp_path, monkeypatch):
+    """A base's keys put under `envs:` by mistake (as `maml:` once was) must not be ignored."""
+    from drat_cli import config
+
+    (tmp_path / "presets").mkdir()
+    (tmp_path / "presets" / "p.yaml").write_text("envs:\n  maml:\n    meta_batch: 10\n")
+    monkeypatch.setattr(config, "registry_root", lambda: tmp_path)
+    with pytest.raises(ConfigError, match=r"envs\.maml` is not a task family"):
+        compose("point-robot", "pearl", "none", "td", preset="p")

@@ -32,6 +32,13 @@ bases:
     num_evals: 1
     main_snap_iters: 100
     sample_mult: 2
+  maml:              # at most ~8 minutes a run on 2 cores (uncalibrated, issue 12)
+    meta_batch: 10
+    rollouts_per_task: 10
+    num_evals: 5
+    transfer_batch_size: 32
+    dynamics_hidden: [64, 64]
+    dynamics_train_steps: 50
 envs:
   point-robot-params:
     run:
@@ -79,10 +86,3 @@ envs:
         num_initial_steps: 1000
         num_tasks_sample: 25
         num_train_steps: 1000
-  maml:              # at most ~8 minutes a run on 2 cores (uncalibrated, issue 12)
-    meta_batch: 10
-    rollouts_per_task: 10
-    num_evals: 5
-    transfer_batch_size: 32
-    dynamics_hidden: [64, 64]
-    dynamics_train_steps: 50

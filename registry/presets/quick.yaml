@@ -18,6 +18,10 @@ bases:
     snap_iters: 10
     main_snap_iters: 30
     sample_mult: 2
+  maml:              # a few minutes: 10 tasks × 10 episodes per stage
+    meta_batch: 10
+    rollouts_per_task: 10
+    num_evals: 10
 envs:
   point-robot:
     bases:
@@ -177,7 +181,3 @@ envs:
         num_steps_per_eval: 400
         num_exp_traj_eval: 1
         embedding_batch_size: 64
-  maml:              # a few minutes: 10 tasks × 10 episodes per stage
-    meta_batch: 10
-    rollouts_per_task: 10
-    num_evals: 10

@@ -332,6 +332,18 @@ def _split_section(data: dict[str, Any], key: str, where: str) -> tuple[dict, di
     return data, special
 
 
+def _check_env_names(per_env: dict[str, Any], where: str) -> None:
+    """A preset's `envs:` keys must be task families (a base's keys put there by mistake
+    would be silently ignored otherwise)."""
+    known = registry.names(PLUGIN_GROUP_OF["env"])
+    for env in per_env:
+        if env not in known:
+            raise ConfigError(
+                f"{where}: `envs.{env}` is not a task family{registry.closest_hint(env, known)}; "
+                f"the families: {', '.join(known)}."
+            )
+
+
 def read_named_yaml(kind: str, what: str, name: str) -> dict[str, Any]:
     """registry/KIND/NAME.yaml, or a ConfigError naming the closest and the valid names."""
     data = read_registry_yaml(kind, name)
@@ -405,6 +417,7 @@ def compose(
         for name, data in preset_layers(preset):
             where = f"registry/presets/{name}.yaml"
             generic, per_env = _split_section(data, "envs", where)
+            _check_env_names(per_env, where)
             for part, label in ((generic, ""), (per_env.get(env), f"envs.{env}")):
                 if part is None:
                     continue
