@@ -378,24 +378,118 @@ def plot_cmd(directory):
     help="N (seeds 0..N-1), a range 3-5, a list 0,2,7, or a mix 0,4-6",
 )
 @click.option("--preset", default=None)
-@click.option("--jobs", type=int, default=1, show_default=True, help="runs at a time")
+@click.option(
+    "--jobs",
+    type=int,
+    default=None,
+    help="runs at a time [1; with ray or submitit: every pending run, the engine queues them]",
+)
 @click.option(
     "--sweep-dir",
     type=click.Path(file_okay=False),
     default=None,
     help="[sweeps/TIME]; run again with the same folder to continue a sweep",
 )
+@click.option(
+    "--executor",
+    type=click.Choice(["local", "ray", "submitit"]),
+    default="local",
+    show_default=True,
+    help="where runs execute: child processes here, Ray tasks, or SLURM jobs (docs/scaling.md)",
+)
+@click.option(
+    "--threads",
+    type=int,
+    default=None,
+    help="torch threads per run (ray: its num_cpus) [local: cores // jobs; ray, submitit: 1]",
+)
+@click.option(
+    "--retries",
+    type=int,
+    default=None,
+    help="times a killed run is started again, resuming from its checkpoint "
+    "[local: 0; ray, submitit: 2]",
+)
+@click.option(
+    "--ray-address",
+    envvar="RAY_ADDRESS",
+    default=None,
+    help="Ray cluster to join (or RAY_ADDRESS) [a local Ray instance]",
+)
+@click.option(
+    "--submitit-cluster",
+    type=click.Choice(["slurm", "local"]),
+    default="slurm",
+    show_default=True,
+    help="submitit's SLURM executor, or its local executor (jobs on this machine)",
+)
+@click.option("--slurm-partition", default=None, help="SLURM partition [the cluster's default]")
+@click.option(
+    "--slurm-time",
+    "slurm_time",
+    type=int,
+    default=24 * 60,
+    show_default=True,
+    help="a job's time limit in minutes (a job that reaches it is requeued and resumes)",
+)
+@click.option("--slurm-cpus", type=int, default=None, help="CPUs per job [--threads]")
+@click.option("--slurm-mem", "slurm_mem", type=float, default=None, help="memory per job, GB")
 @click.argument("overrides", nargs=-1)
 @friendly_errors
-def sweep_cmd(envs, methods, seeds, preset, jobs, sweep_dir, overrides):
+def sweep_cmd(
+    envs,
+    methods,
+    seeds,
+    preset,
+    jobs,
+    sweep_dir,
+    executor,
+    threads,
+    retries,
+    ray_address,
+    submitit_cluster,
+    slurm_partition,
+    slurm_time,
+    slurm_cpus,
+    slurm_mem,
+    overrides,
+):
     """Run every env × method × seed as its own process, resumably."""
-    from drat_cli.sweep import parse_seeds, run_sweep
+    from drat_cli.config import ConfigError
+    from drat_cli.executors import ExecutorOptions
+    from drat_cli.sweep import Engine, parse_seeds, run_sweep
 
     seeds = parse_seeds(seeds)
+    for name, value in (("--slurm-time", slurm_time), ("--slurm-cpus", slurm_cpus)):
+        if value is not None and value < 1:
+            raise ConfigError(f"{name} must be at least 1 (got {value}).")
+    if slurm_mem is not None and slurm_mem <= 0:
+        raise ConfigError(f"--slurm-mem must be positive (got {slurm_mem}).")
     if sweep_dir is None:
         sweep_dir = f"sweeps/{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    engine = Engine(
+        executor,
+        ExecutorOptions(
+            ray_address=ray_address,
+            submitit_cluster=submitit_cluster,
+            slurm_partition=slurm_partition,
+            slurm_time_min=slurm_time,
+            slurm_cpus=slurm_cpus,
+            slurm_mem_gb=slurm_mem,
+        ),
+        retries=retries,
+        threads=threads,
+    )
     failed = run_sweep(
-        Path(sweep_dir), list(envs), list(methods), seeds, preset, jobs, list(overrides), console
+        Path(sweep_dir),
+        list(envs),
+        list(methods),
+        seeds,
+        preset,
+        jobs,
+        list(overrides),
+        console,
+        engine,
     )
     if failed:
         raise UserError(

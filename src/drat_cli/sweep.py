@@ -16,13 +16,13 @@ from __future__ import annotations
 import json
 import os
 import re
-import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -33,6 +33,7 @@ from rich.progress import (
 )
 
 from drat_cli.config import ConfigError
+from drat_cli.executors import ExecutorOptions, Outcome, RunJob, log_tail
 from drat_cli.runlock import DirectoryLock
 
 SPEC_FILE = "sweep.json"
@@ -172,22 +173,51 @@ def command(
     return [*cmd, f"run.threads={threads}", *overrides]
 
 
+@dataclass
+class Engine:
+    """Where and how the runs of a sweep execute (`drat sweep --executor ...`)."""
+
+    name: str = "local"  # drat_cli.executors.EXECUTORS
+    options: ExecutorOptions = field(default_factory=ExecutorOptions)
+    retries: int | None = None  # retries of a killed run [local 0, ray and submitit 2]
+    threads: int | None = None  # torch threads per run [local: cores // jobs; others 1]
+
+    def retry_count(self) -> int:
+        return self.retries if self.retries is not None else (0 if self.name == "local" else 2)
+
+    def torch_threads(self, jobs: int) -> int:
+        if self.threads is not None:
+            return self.threads
+        return max(1, (os.cpu_count() or 2) // jobs) if self.name == "local" else 1
+
+
 def run_sweep(
     sweep_dir: Path,
     envs: list[str],
     methods: list[str],
     seeds: int | list[int],
     preset: str | None,
-    jobs: int,
+    jobs: int | None,
     overrides: list[str],
     console: Console,
+    engine: Engine | None = None,
 ) -> int:
-    """Run the grid (`seeds`: a list, or N for 0..N-1); returns the number of failed runs."""
+    """Run the grid (`seeds`: a list, or N for 0..N-1); returns the number of failed runs.
+    `jobs`: runs submitted at a time [1 for the local pool; every pending run otherwise]."""
     from drat_cli.config import compose, resolve_run_plugins
+    from drat_cli.executors import EXECUTORS
 
+    engine = engine or Engine()
     seeds = seed_list(seeds)
-    if jobs < 1 or not seeds:
+    if engine.name not in EXECUTORS:
+        raise ConfigError(
+            f"unknown executor {engine.name!r}; choose one of {', '.join(EXECUTORS)}."
+        )
+    if (jobs is not None and jobs < 1) or not seeds:
         raise ConfigError(f"--jobs and --seeds must be at least 1 (got {jobs} and {seeds}).")
+    for what, value in (("--threads", engine.threads), ("--retries", engine.retries)):
+        if value is not None and value < (1 if what == "--threads" else 0):
+            raise ConfigError(f"{what} must be at least {1 if what == '--threads' else 0}.")
     totals = {}
     for env in envs:  # fail fast on bad names or overrides, before any process starts
         for method in methods:
@@ -202,13 +232,20 @@ def run_sweep(
         raise ConfigError(
             f"cannot create the sweep directory {str(sweep_dir)!r} ({exc.strerror or exc})."
         ) from None
+    if engine.name != "local":  # other machines see the runs by their absolute paths
+        sweep_dir = sweep_dir.resolve()
     with DirectoryLock(sweep_dir, "sweep directory"):
         return _run_locked(
-            sweep_dir, envs, methods, seeds, preset, jobs, overrides, totals, console
+            sweep_dir, envs, methods, seeds, preset, jobs, overrides, totals, console, engine
         )
 
 
-def _run_locked(sweep_dir, envs, methods, seeds, preset, jobs, overrides, totals, console) -> int:
+def _run_locked(
+    sweep_dir, envs, methods, seeds, preset, jobs, overrides, totals, console, engine
+) -> int:
+    from drat_cli.executors import RunJob, make_executor
+    from drat_cli.executors.base import forwarded_environ
+
     write_spec(
         sweep_dir,
         {
@@ -220,54 +257,156 @@ def _run_locked(sweep_dir, envs, methods, seeds, preset, jobs, overrides, totals
         },
     )
     specs = grid(sweep_dir, envs, methods, seeds)
-    threads = max(1, (os.cpu_count() or 2) // jobs)
-    pending = []
-    for spec in specs:
-        state = run_state(spec, totals[(spec.env, spec.method)])
-        if state != "finished":
-            pending.append((spec, state))
-    failed: list[RunSpec] = []
-    progress = Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-    )
-    with progress:
-        overall = progress.add_task(
-            "[bold]sweep", total=len(specs), completed=len(specs) - len(pending)
+    # a first look, for the display only: each run decides for itself when it starts
+    pending = [s for s in specs if run_state(s, totals[(s.env, s.method)]) != "finished"]
+    if jobs is None:
+        jobs = 1 if engine.name == "local" else max(1, len(pending))
+    threads = engine.torch_threads(jobs)
+    environ = forwarded_environ()
+    queue = [
+        RunJob(
+            s.env,
+            s.method,
+            s.seed,
+            str(s.path),
+            preset,
+            tuple(overrides),
+            threads,
+            totals[(s.env, s.method)],
+            environ=environ,
         )
-        running: list[tuple[RunSpec, subprocess.Popen, TaskID]] = []
-        queue = list(pending)
-        while queue or running:
-            while queue and len(running) < jobs:
-                spec, state = queue.pop(0)
-                spec.path.parent.mkdir(parents=True, exist_ok=True)
-                log = open(spec.path.parent / f"{spec.path.name}.log", "w")  # noqa: SIM115
-                proc = subprocess.Popen(
-                    command(spec, state, preset, overrides, threads),
-                    stdout=log,
-                    stderr=subprocess.STDOUT,
-                )
-                task = progress.add_task(spec.label, total=totals[(spec.env, spec.method)])
-                running.append((spec, proc, task))
-            time.sleep(0.5)
-            still = []
-            for spec, proc, task in running:
-                progress.update(task, completed=iterations_done(spec.path))
-                if proc.poll() is None:
-                    still.append((spec, proc, task))
-                    continue
-                progress.remove_task(task)
-                progress.advance(overall)
-                if proc.returncode != 0:
-                    failed.append(spec)
-                    console.print(
-                        f"[red]failed[/] {spec.label} (exit {proc.returncode}); "
-                        f"see {spec.path.parent / (spec.path.name + '.log')}"
-                    )
-            running = still
+        for s in pending
+    ]
+    failed: list[RunJob] = []
+    if not queue:
+        console.print(f"sweep {sweep_dir}: {len(specs)}/{len(specs)} runs finished")
+        return 0
+    retries = engine.retry_count()
+    executor = make_executor(
+        engine.name, engine.options, retries, local_cpus=min(jobs, len(queue)) * threads
+    )
+    display = SweepDisplay(console, specs, totals, len(specs) - len(pending))
+    try:
+        executor.start(sweep_dir)
+        with display:
+            running: set[RunJob] = set()
+            while queue or running:
+                while queue and len(running) < jobs:
+                    job = queue.pop(0)
+                    executor.submit(job)
+                    running.add(job)
+                for job, outcome in executor.wait_any(0.5):
+                    running.discard(job)
+                    if not outcome.ok and outcome.killed and job.attempt < retries:
+                        display.retrying(job, outcome, retries)
+                        queue.insert(0, job.retry())
+                        continue
+                    display.ended(job, outcome)
+                    if not outcome.ok:
+                        failed.append(job)
+                display.refresh(running, queued=len(queue), failed=len(failed))
+    finally:
+        executor.close()  # cancels whatever still runs (an interrupted sweep)
     done = len(specs) - len(failed)
     console.print(f"sweep {sweep_dir}: {done}/{len(specs)} runs finished")
     return len(failed)
+
+
+class SweepDisplay:
+    """The sweep's live display, the same for every executor: an overall bar (runs done,
+    running, queued, failed, ETA) and a bar per started run, read from the run directories
+    (progress.csv), which the driver sees for every executor. A run counts as started once
+    its log exists; a failed run is reported with the tail of its log."""
+
+    def __init__(self, console: Console, specs, totals, done: int) -> None:
+        self.console = console
+        self.totals = totals
+        self.iter_total = sum(totals[(s.env, s.method)] for s in specs)
+        # iterations already on disk: the ETA counts only what this sweep does
+        self.iter_start = sum(
+            min(iterations_done(s.path), totals[(s.env, s.method)]) for s in specs
+        )
+        self.iter_ended = 0  # iterations of runs that ended in this sweep, beyond iter_start
+        self.t0 = time.monotonic()
+        self.progress = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("{task.fields[eta]}"),
+            console=console,
+        )
+        self.overall = self.progress.add_task(
+            "[bold]sweep", total=len(specs), completed=done, eta=""
+        )
+        self.bars: dict[RunJob, TaskID] = {}
+        self.started: dict[RunJob, int] = {}  # iterations a run had when its job started
+
+    def __enter__(self) -> SweepDisplay:
+        self.progress.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.progress.__exit__(*exc)
+
+    def refresh(self, running, queued: int, failed: int) -> None:
+        live = 0
+        for job in running:
+            if job not in self.bars:
+                if not job.log.exists():  # queued with the engine, not started yet
+                    continue
+                self.bars[job] = self.progress.add_task(job.label, total=job.total, eta="")
+            n = iterations_done(Path(job.path))
+            self.started.setdefault(job, n)
+            live += max(0, n - self.started[job])
+            self.progress.update(self.bars[job], completed=n)
+        parts = [f"running {len(self.bars)}"]
+        if queued or len(running) > len(self.bars):
+            parts.append(f"queued {queued + len(running) - len(self.bars)}")
+        if failed:
+            parts.append(f"[red]failed {failed}[/]")
+        self.progress.update(
+            self.overall,
+            description="[bold]sweep[/] · " + " · ".join(parts),
+            eta=self.eta(live),
+        )
+
+    def eta(self, live: int) -> str:
+        done = self.iter_ended + live
+        elapsed = time.monotonic() - self.t0
+        left = self.iter_total - self.iter_start - done
+        if done <= 0 or elapsed <= 0 or left <= 0:
+            return ""
+        return f"ETA {format_seconds(left * elapsed / done)}"
+
+    def _end_bar(self, job: RunJob) -> None:
+        n = iterations_done(Path(job.path))
+        self.iter_ended += max(0, n - self.started.pop(job, n))
+        task = self.bars.pop(job, None)
+        if task is not None:
+            self.progress.remove_task(task)
+
+    def retrying(self, job: RunJob, outcome: Outcome, retries: int) -> None:
+        self._end_bar(job)
+        self.console.print(
+            f"[yellow]retrying[/] {job.label} (killed, {outcome.describe()}; attempt "
+            f"{job.attempt + 2} of {retries + 1}): it resumes from its latest checkpoint"
+        )
+
+    def ended(self, job: RunJob, outcome: Outcome) -> None:
+        self._end_bar(job)
+        self.progress.advance(self.overall)
+        if outcome.ok:
+            return
+        self.console.print(f"[red]failed[/] {job.label} ({outcome.describe()}); see {job.log}")
+        for line in log_tail(job.log):
+            self.console.print(f"  [dim]│[/] {escape(line)}", highlight=False)
+
+
+def format_seconds(s: float) -> str:
+    s = int(round(s))
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60:02d} s"
+    return f"{s // 3600} h {s % 3600 // 60:02d} min"
