@@ -433,7 +433,7 @@ def plot_cmd(directory):
     help="a job's time limit in minutes (a job that reaches it is requeued and resumes)",
 )
 @click.option("--slurm-cpus", type=int, default=None, help="CPUs per job [--threads]")
-@click.option("--slurm-mem", "slurm_mem", type=float, default=None, help="memory per job, GB")
+@click.option("--slurm-mem", "slurm_mem", type=int, default=None, help="memory per job in GB")
 @click.argument("overrides", nargs=-1)
 @friendly_errors
 def sweep_cmd(
@@ -460,11 +460,13 @@ def sweep_cmd(
     from drat_cli.sweep import Engine, parse_seeds, run_sweep
 
     seeds = parse_seeds(seeds)
-    for name, value in (("--slurm-time", slurm_time), ("--slurm-cpus", slurm_cpus)):
+    for name, value in (
+        ("--slurm-time", slurm_time),
+        ("--slurm-cpus", slurm_cpus),
+        ("--slurm-mem", slurm_mem),
+    ):
         if value is not None and value < 1:
             raise ConfigError(f"{name} must be at least 1 (got {value}).")
-    if slurm_mem is not None and slurm_mem <= 0:
-        raise ConfigError(f"--slurm-mem must be positive (got {slurm_mem}).")
     if sweep_dir is None:
         sweep_dir = f"sweeps/{datetime.now().strftime('%Y%m%d-%H%M%S')}"
     engine = Engine(

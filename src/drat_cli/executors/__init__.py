@@ -39,7 +39,7 @@ class ExecutorOptions:
     slurm_partition: str | None = None
     slurm_time_min: int = 24 * 60
     slurm_cpus: int | None = None  # [the run's torch threads]
-    slurm_mem_gb: float | None = None
+    slurm_mem_gb: int | None = None
 
 
 def import_executor_module(name: str):

@@ -42,7 +42,7 @@ class SubmititExecutor:
         partition: str | None,
         time_min: int,
         cpus: int | None,
-        mem_gb: float | None,
+        mem_gb: int | None,
     ) -> None:
         self.cluster = cluster
         self.partition = partition
@@ -53,9 +53,9 @@ class SubmititExecutor:
         self.jobs: dict[RunJob, Any] = {}
 
     def start(self, sweep_dir: Path) -> None:
-        if self.cluster == "slurm" and shutil.which("sbatch") is None:
+        if self.cluster == "slurm" and shutil.which("srun") is None:
             raise ConfigError(
-                "--executor submitit submits SLURM jobs, but SLURM's sbatch is not on PATH "
+                "--executor submitit submits SLURM jobs, but SLURM's srun is not on PATH "
                 "here; run the sweep on a SLURM login node, or give --submitit-cluster local "
                 "to run the jobs on this machine through submitit."
             )
