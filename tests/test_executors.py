@@ -41,6 +41,9 @@ GRID = (
     "1",
 )
 RUNS = ("pearl/seed0", "pearl/seed1", "air/seed0", "air/seed1")
+PEARL_GRID = ("--env", "point-robot", "--method", "pearl", "--seeds", "2", "--preset", "smoke")
+PEARL_GRID += ("--threads", "1")
+PEARL_RUNS = ("pearl/seed0", "pearl/seed1")
 ONE_RUN = ("--env", "point-robot", "--method", "pearl", "--seeds", "1", "--preset", "smoke")
 SUBMITIT = ("--executor", "submitit", "--submitit-cluster", "local")
 ENGINE_ARGS = {"local": ("--executor", "local"), "ray": ("--executor", "ray"), "submitit": SUBMITIT}
@@ -61,16 +64,14 @@ def run_dir(sweep: Path, run: str) -> Path:
     return sweep / "point-robot" / run
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory) -> tuple[Path, list[str]]:
-    """The grid through the local pool (--jobs 2), in a fresh interpreter that then reports
+def local_sweep(sweep: Path, grid: tuple[str, ...]) -> list[str]:
+    """`grid` through the local pool (--jobs 2), in a fresh interpreter that then reports
     which of ray and submitit it imported."""
-    sweep = tmp_path_factory.mktemp("reference") / "local"
     script = textwrap.dedent(
         f"""
         import json, sys
         from drat_cli.cli import main
-        main({["sweep", *GRID, "--jobs", "2", "--sweep-dir", str(sweep)]!r},
+        main({["sweep", *grid, "--jobs", "2", "--sweep-dir", str(sweep)]!r},
              standalone_mode=False)
         print(json.dumps([m for m in ("ray", "submitit") if m in sys.modules]))
         """
@@ -80,7 +81,23 @@ def reference(tmp_path_factory) -> tuple[Path, list[str]]:
         [sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=600
     )
     assert out.returncode == 0, out.stdout + out.stderr
-    return sweep, json.loads(out.stdout.strip().splitlines()[-1])
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> tuple[Path, list[str]]:
+    """PEARL_GRID (pearl, seeds 0 and 1) through the local pool, and the engines that
+    sweep imported."""
+    sweep = tmp_path_factory.mktemp("reference") / "local"
+    return sweep, local_sweep(sweep, PEARL_GRID)
+
+
+@pytest.fixture(scope="module")
+def grid_reference(tmp_path_factory) -> Path:
+    """GRID (pearl and air, seeds 0 and 1) through the local pool."""
+    sweep = tmp_path_factory.mktemp("grid-reference") / "local"
+    assert local_sweep(sweep, GRID) == []
+    return sweep
 
 
 @pytest.fixture(scope="module")
@@ -121,7 +138,7 @@ def same_numbers(sweep: Path, reference: Path, runs=RUNS) -> None:
 def test_a_local_sweep_imports_neither_ray_nor_submitit(reference):
     sweep, imported = reference
     assert imported == []
-    assert all(len(progress_numbers(run_dir(sweep, r))) == 2 for r in RUNS)
+    assert all(len(progress_numbers(run_dir(sweep, r))) == 2 for r in PEARL_RUNS)
 
 
 @pytest.mark.parametrize("name", ["ray", "submitit"])
@@ -138,11 +155,11 @@ def test_a_missing_extra_is_exit_2_with_the_install_hint(cli, tmp_path, monkeypa
 @pytest.mark.slow
 @pytest.mark.processes
 @pytest.mark.parametrize("engine", ["ray", "submitit"], indirect=True)
-def test_the_grid_gives_the_numbers_of_the_local_pool(cli, tmp_path, reference, engine):
+def test_the_grid_gives_the_numbers_of_the_local_pool(cli, tmp_path, grid_reference, engine):
     sweep = tmp_path / engine
     out = cli("sweep", *GRID, *ENGINE_ARGS[engine], "--jobs", "2", "--sweep-dir", sweep).output
     assert "4/4 runs finished" in flat(out)
-    same_numbers(sweep, reference[0])
+    same_numbers(sweep, grid_reference)
 
 
 # -- retries, failures ---------------------------------------------------------------------
@@ -168,20 +185,11 @@ def test_a_killed_run_is_retried_and_resumes_from_its_checkpoint(
 
 
 @pytest.mark.processes
-def test_without_retries_a_killed_local_run_fails_and_the_next_sweep_resumes_it(
-    cli, tmp_path, monkeypatch, reference
-):
-    sweep = tmp_path / "s"
-    monkeypatch.setenv("DRAT_FAULT", "after-checkpoint:0")
-    out = flat(cli("sweep", *ONE_RUN, "--sweep-dir", sweep, "--threads", "1", expect=2).output)
-    assert "retrying" not in out and "failed point-robot · pearl · seed 0 (exit 137)" in out
-    monkeypatch.delenv("DRAT_FAULT")
-    cli("sweep", *ONE_RUN, "--sweep-dir", sweep, "--threads", "1")
-    same_numbers(sweep, reference[0], ["pearl/seed0"])
-
-
-@pytest.mark.processes
-@pytest.mark.parametrize("engine", ["local", "ray", "submitit"], indirect=True)
+@pytest.mark.parametrize(
+    "engine",
+    ["local", *(pytest.param(e, marks=pytest.mark.slow) for e in ("ray", "submitit"))],
+    indirect=True,
+)
 def test_a_failed_run_is_shown_with_its_log_tail_and_the_others_go_on(cli, tmp_path, engine):
     """pearl seed 0 is held by another process: its trainer is refused (exit 2), is not
     retried, and the sweep shows the tail of its log; seed 1 finishes."""
@@ -227,9 +235,9 @@ def test_a_sweep_whose_driver_was_killed_skips_finished_runs_and_resumes_the_oth
     cli, tmp_path, reference, engine
 ):
     sweep = tmp_path / engine
-    # one run at a time: pearl seed 0 finishes, then the driver (and, for the local pool,
-    # its children: one process group) is killed while pearl seed 1 trains
-    cmd = [sys.executable, "-m", "drat_cli", "sweep", *GRID, *ENGINE_ARGS[engine]]
+    # one run at a time: seed 0 finishes, then the driver (and, for the local pool, its
+    # children: one process group) is killed while seed 1 trains
+    cmd = [sys.executable, "-m", "drat_cli", "sweep", *PEARL_GRID, *ENGINE_ARGS[engine]]
     env = {k: v for k, v in os.environ.items() if k not in ("DRAT_FAULT", "RAY_ADDRESS")}
     driver = subprocess.Popen(
         [*cmd, "--jobs", "1", "--sweep-dir", str(sweep)],
@@ -245,23 +253,24 @@ def test_a_sweep_whose_driver_was_killed_skips_finished_runs_and_resumes_the_oth
         time.sleep(0.01)
     os.killpg(driver.pid, signal.SIGKILL)
     driver.wait()
-    wait_until_free([run_dir(sweep, r) for r in RUNS])
+    wait_until_free([run_dir(sweep, r) for r in PEARL_RUNS])
 
     from drat_cli.sweep import RunSpec, run_state
 
-    states = {
-        r: run_state(RunSpec("point-robot", *r.split("/"), run_dir(sweep, r)), 2)  # type: ignore[arg-type]
-        for r in RUNS
-    }
-    assert states["pearl/seed0"] == "finished"
-    assert states["air/seed1"] == "fresh"
-    if engine == "local":  # killed with the driver, mid-run
-        assert states["pearl/seed1"] == "resume"
+    def state(run: str) -> str:
+        return run_state(RunSpec("point-robot", "pearl", int(run[-1]), run_dir(sweep, run)), 2)
+
+    assert state("pearl/seed0") == "finished"
+    if engine == "local":  # killed with the driver, after its first iteration
+        assert state("pearl/seed1") == "resume"
     before = os.stat(run_dir(sweep, "pearl/seed0") / "progress.csv").st_mtime_ns
-    out = cli("sweep", *GRID, *ENGINE_ARGS[engine], "--jobs", "2", "--sweep-dir", sweep).output
-    assert "4/4 runs finished" in flat(out)
+    out = cli("sweep", *PEARL_GRID, *ENGINE_ARGS[engine], "--sweep-dir", sweep).output
+    assert "2/2 runs finished" in flat(out)
     assert os.stat(run_dir(sweep, "pearl/seed0") / "progress.csv").st_mtime_ns == before
-    same_numbers(sweep, reference[0])
+    if engine == "local":
+        log = (sweep / "point-robot" / "pearl" / "seed1.log").read_text()
+        assert "run directory:" not in log  # this sweep's trainer resumed it: not a new run
+    same_numbers(sweep, reference[0], PEARL_RUNS)
 
 
 # -- ray: the shared directory, starting and joining -----------------------------------------

@@ -9,6 +9,11 @@ ever deleted. Running it again with more seeds (`--seeds 3-5`) extends the grid.
 The sweep holds a lock on SWEEP_DIR while it runs, and every trainer one on its run
 directory (drat_cli.runlock), so two sweeps (or a sweep and a lone `drat train`) never
 write one run at the same time.
+
+Where the runs execute is an executor (drat_cli.executors: the local pool, Ray tasks,
+SLURM jobs through submitit; docs/scaling.md). The driver here only submits RunJobs,
+waits for any, retries killed runs and draws the display; whether a run is finished, to be
+resumed or new is decided where it starts (`run_state`, called by the job itself).
 """
 
 from __future__ import annotations
