@@ -9,6 +9,7 @@ sweep).
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import signal
@@ -53,6 +54,26 @@ def needs(package: str):
     return pytest.importorskip(
         package, reason=f"the {package} extra is not installed (pip install 'drat-cli[{package}]')"
     )
+
+
+def installed(package: str) -> bool:
+    try:
+        return importlib.util.find_spec(package) is not None
+    except (ImportError, ValueError):  # ValueError: sys.modules[package] is None
+        return False
+
+
+def engines(*names: str, slow: tuple[str, ...] = ()) -> list:
+    """Parameters for the `engine` fixture: an engine whose extra is missing is skipped
+    before the module's fixtures (the reference sweeps) are made for it."""
+    out = []
+    for name in names:
+        marks = [pytest.mark.slow] if name in slow else []
+        if name != "local" and not installed(name):
+            reason = f"the {name} extra is not installed (pip install 'drat-cli[{name}]')"
+            marks.append(pytest.mark.skip(reason=reason))
+        out.append(pytest.param(name, marks=marks))
+    return out
 
 
 def flat(out: str) -> str:
@@ -154,8 +175,8 @@ def test_a_missing_extra_is_exit_2_with_the_install_hint(cli, tmp_path, monkeypa
 # -- the same numbers on every engine ------------------------------------------------------
 @pytest.mark.slow
 @pytest.mark.processes
-@pytest.mark.parametrize("engine", ["ray", "submitit"], indirect=True)
-def test_the_grid_gives_the_numbers_of_the_local_pool(cli, tmp_path, grid_reference, engine):
+@pytest.mark.parametrize("engine", engines("ray", "submitit"), indirect=True)
+def test_the_grid_gives_the_numbers_of_the_local_pool(engine, cli, tmp_path, grid_reference):
     sweep = tmp_path / engine
     out = cli("sweep", *GRID, *ENGINE_ARGS[engine], "--jobs", "2", "--sweep-dir", sweep).output
     assert "4/4 runs finished" in flat(out)
@@ -164,9 +185,9 @@ def test_the_grid_gives_the_numbers_of_the_local_pool(cli, tmp_path, grid_refere
 
 # -- retries, failures ---------------------------------------------------------------------
 @pytest.mark.processes
-@pytest.mark.parametrize("engine", ["local", "ray", "submitit"], indirect=True)
+@pytest.mark.parametrize("engine", engines("local", "ray", "submitit"), indirect=True)
 def test_a_killed_run_is_retried_and_resumes_from_its_checkpoint(
-    cli, tmp_path, monkeypatch, reference, engine
+    engine, cli, tmp_path, monkeypatch, reference
 ):
     sweep = tmp_path / engine
     # the trainer is killed (os._exit(137)) right after its first checkpoint, once: the
@@ -186,9 +207,7 @@ def test_a_killed_run_is_retried_and_resumes_from_its_checkpoint(
 
 @pytest.mark.processes
 @pytest.mark.parametrize(
-    "engine",
-    ["local", *(pytest.param(e, marks=pytest.mark.slow) for e in ("ray", "submitit"))],
-    indirect=True,
+    "engine", engines("local", "ray", "submitit", slow=("ray", "submitit")), indirect=True
 )
 def test_a_failed_run_is_shown_with_its_log_tail_and_the_others_go_on(cli, tmp_path, engine):
     """pearl seed 0 is held by another process: its trainer is refused (exit 2), is not
@@ -228,11 +247,9 @@ def wait_until_free(runs: list[Path], timeout: float = 60.0) -> None:
 
 
 @pytest.mark.processes
-@pytest.mark.parametrize(
-    "engine", ["local", pytest.param("ray", marks=pytest.mark.slow)], indirect=True
-)
+@pytest.mark.parametrize("engine", engines("local", "ray", slow=("ray",)), indirect=True)
 def test_a_sweep_whose_driver_was_killed_skips_finished_runs_and_resumes_the_others(
-    cli, tmp_path, reference, engine
+    engine, cli, tmp_path, reference
 ):
     sweep = tmp_path / engine
     # one run at a time: seed 0 finishes, then the driver (and, for the local pool, its
