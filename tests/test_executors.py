@@ -185,7 +185,9 @@ def test_the_grid_gives_the_numbers_of_the_local_pool(engine, cli, tmp_path, gri
 
 # -- retries, failures ---------------------------------------------------------------------
 @pytest.mark.processes
-@pytest.mark.parametrize("engine", engines("local", "ray", "submitit"), indirect=True)
+@pytest.mark.parametrize(
+    "engine", engines("local", "ray", "submitit", slow=("ray", "submitit")), indirect=True
+)
 def test_a_killed_run_is_retried_and_resumes_from_its_checkpoint(
     engine, cli, tmp_path, monkeypatch, reference
 ):
@@ -247,7 +249,7 @@ def wait_until_free(runs: list[Path], timeout: float = 60.0) -> None:
 
 
 @pytest.mark.processes
-@pytest.mark.parametrize("engine", engines("local", "ray", slow=("ray",)), indirect=True)
+@pytest.mark.parametrize("engine", engines("local", "ray", slow=("local", "ray")), indirect=True)
 def test_a_sweep_whose_driver_was_killed_skips_finished_runs_and_resumes_the_others(
     engine, cli, tmp_path, reference
 ):
@@ -291,6 +293,7 @@ def test_a_sweep_whose_driver_was_killed_skips_finished_runs_and_resumes_the_oth
 
 
 # -- ray: the shared directory, starting and joining -----------------------------------------
+@pytest.mark.slow  # a real Ray instance: tens of seconds to start on a busy 2-core machine
 def test_ray_refuses_a_sweep_directory_its_nodes_cannot_see(
     cli, tmp_path, monkeypatch, ray_instance
 ):
@@ -307,6 +310,7 @@ def test_ray_refuses_a_sweep_directory_its_nodes_cannot_see(
     assert not (sweep / "point-robot").exists()
 
 
+@pytest.mark.slow  # a real Ray instance: tens of seconds to start on a busy 2-core machine
 def test_ray_leaves_no_sentinel_behind(tmp_path, ray_instance):
     from drat_cli.executors.ray import RayExecutor
 
