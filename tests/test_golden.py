@@ -8,7 +8,9 @@ not compared. Only a deliberate change of the numbers refreshes a fixture, in it
 so far the recursive targets' (`ist`, `dr`, `drat`) for equal transferred-row budgets,
 `hfr` when it began to move relabelled trajectories (`relabel.move=true`, its default), and
 every method with transferred rows when they began to train V and the policy too
-(`base.transfer_losses=all`) and AIR began to break ties by advantage (issue 11).
+(`base.transfer_losses=all`) and AIR began to break ties by advantage (issue 11). When
+`drat` took the `drae-mb` target, its fixtures became `drat-paper`'s (AIR + `drae`, the
+same numbers) and `drat` got new ones.
 A fixture `ENV-M.VARIANT.csv` is the same run with the overrides `VARIANTS[VARIANT]`: `hfr.copy`
 holds the numbers `hfr` recorded before moves existed, and `M.before11` the numbers before
 issue 11's baselines, which the keys in `VARIANTS` (and `AIR_BEFORE11`) keep.
@@ -35,9 +37,19 @@ AIR_BEFORE11 = ("relabel.tie_break=return",)
 ALL = sorted(p.stem for p in GOLDEN.glob("*.csv"))
 FAST = {
     "point-robot-goal-params-sparse-drat",
+    "point-robot-goal-params-sparse-drat-paper",
     "point-robot-goal-params-sparse-htr",
     "hopper-params-drat",
 }
+
+
+def split_name(run_name: str) -> tuple[str, str]:
+    """ENV-METHOD → (ENV, METHOD), METHOD the longest registered method name that ends it."""
+    from drat_cli.config import registry_names
+
+    methods = sorted(registry_names("methods"), key=len, reverse=True)
+    method = next(m for m in methods if run_name.endswith(f"-{m}"))
+    return run_name[: -len(method) - 1], method
 
 
 def uses_air(env: str, method: str) -> bool:
@@ -53,7 +65,7 @@ def _case(name: str):
 @pytest.mark.parametrize("name", [_case(n) for n in ALL])
 def test_smoke_run_reproduces_recorded_progress(cli, tmp_path, name):
     run_name, _, variant = name.partition(".")
-    env, method = run_name.rsplit("-", 1)
+    env, method = split_name(run_name)
     run = tmp_path / "run"
     cli(
         "train",

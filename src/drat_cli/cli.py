@@ -18,7 +18,11 @@ from drat_cli import __version__
 console = Console()
 err_console = Console(stderr=True)
 
-DEFAULTS = {"base": "pearl", "relabel": "air (return for shared-reward envs)", "target": "drae"}
+DEFAULTS = {
+    "base": "pearl",
+    "relabel": "air (return for shared-reward envs)",
+    "target": "drae-mb",
+}
 
 
 class UserError(click.ClickException):
@@ -92,7 +96,7 @@ def plugin_options(fn):
     fn = click.option(
         "--method",
         default=None,
-        help="a method (pearl, htr, hfr, air, ist, dr, drat, drat-mb, maml, maml-drat): "
+        help="a method (pearl, htr, hfr, air, ist, dr, drat, drat-paper, maml, maml-drat, mql): "
         "sets --relabel and --target, and the base unless --base is given [drat]",
     )(fn)
     fn = click.option("--preset", default=None, help="registry preset: paper, quick, smoke, ...")(
