@@ -60,6 +60,19 @@ class TransferSettings:
     dynamics_patience: int = 3
     value_error_rows: int = 64  # transferred trajectories the value errors are measured on
 
+    @classmethod
+    def from_config(cls, c: Any) -> TransferSettings:
+        """The settings from a base's config section, which carries them under these names."""
+        return cls(
+            transfer_batch_size=int(c.transfer_batch_size),
+            dynamics_hidden=tuple(int(h) for h in c.dynamics_hidden),
+            dynamics_train_steps=int(c.dynamics_train_steps),
+            dynamics_batch_size=int(c.dynamics_batch_size),
+            dynamics_shared=bool(c.dynamics_shared),
+            dynamics_eval_every=int(c.dynamics_eval_every),
+            dynamics_patience=int(c.dynamics_patience),
+        )
+
 
 # what fit_dynamics logs every iteration (under dynamics/)
 DYNAMICS_METRICS = (

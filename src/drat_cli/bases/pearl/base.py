@@ -211,15 +211,7 @@ class Pearl:
             relabeler,
             target,
             family,
-            TransferSettings(
-                transfer_batch_size=int(c.transfer_batch_size),
-                dynamics_hidden=tuple(int(h) for h in c.dynamics_hidden),
-                dynamics_train_steps=int(c.dynamics_train_steps),
-                dynamics_batch_size=int(c.dynamics_batch_size),
-                dynamics_shared=bool(c.dynamics_shared),
-                dynamics_eval_every=int(c.dynamics_eval_every),
-                dynamics_patience=int(c.dynamics_patience),
-            ),
+            TransferSettings.from_config(c),
             generator=self.gen,
         )
         self.metrics = ("collect/steps", *METRICS, *self.transfer.metrics)
