@@ -6,8 +6,8 @@ For every env × method of SWEEP (a `drat sweep` folder, or one assembled with t
 layout and sweep.json): the test-return scores of `drat plot` (final, mean of the last
 three evaluations, AUC) and, averaged over the last quarter of each run's iterations, the
 median w_d, the fractions of w_d at its lower and upper clip, ρ_l, the between-task spread
-τ, the held-out NLL of p_ψ and the value errors of V_DR and V. Every entry is mean ± std
-over seeds; a dash where the method does not log the key.
+τ, the held-out NLL of p_ψ and the value errors |mean V̂ − MC return| of V_DR and V.
+Every entry is mean ± std over seeds; a dash where the method does not log the key.
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ DIAGNOSTICS = {
     "ρ_l": "target/rho_l",
     "τ": "target/tau_mean",
     "p_ψ held-out NLL": "dynamics/heldout_nll_mean",
-    "|V_DR − MC|": "diag/value_error_dr",
-    "|V − MC|": "diag/value_error_v",
+    "V_DR error": "diag/value_error_dr",
+    "V error": "diag/value_error_v",
 }
 SCORES = {"final": "final", "last 3": "last", "AUC": "auc"}
 
