@@ -66,6 +66,12 @@ def w_d_curves(runs: list[list[dict[str, float]]]) -> dict[str, Any] | None:
     }
 
 
+def _few_ticks() -> Any:
+    from matplotlib.ticker import MaxNLocator
+
+    return MaxNLocator(nbins=4)
+
+
 def _draw_w_d(ax_q: Any, ax_c: Any, c: dict[str, Any], title: str) -> None:
     q = c["quantiles"]
     ax_q.fill_between(c["x"], q[5], q[95], color="C0", alpha=0.15, lw=0, label="5–95 %")
@@ -79,6 +85,7 @@ def _draw_w_d(ax_q: Any, ax_c: Any, c: dict[str, Any], title: str) -> None:
         ax_c.plot(c["x_clips"], values, color=f"C{i + 1}", lw=0.8, label=W_D_CLIPS[key])
     ax_c.set_ylabel("fraction of steps")
     ax_c.set_xlabel("environment steps")
+    ax_c.xaxis.set_major_locator(_few_ticks())  # narrow panels: long step counts overlap
     ax_c.set_ylim(-0.02, 1.02)
     ax_c.grid(alpha=0.3)
     if c["clips"]:
