@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from drat_cli.api import Backend, Relabeler, TaskFamily, TransferMode, TransferRows, ValueTarget
+from drat_cli.bases import evaluation_tasks
 from drat_cli.bases.maml import baseline as bl
 from drat_cli.bases.maml.critic_view import Q_HATS, MamlCritic
 from drat_cli.bases.maml.losses import Samples, adapt
@@ -400,14 +401,7 @@ class Maml:
         tasks as test tasks): the mean return of the pre-update episodes and after each
         inner step, reported separately (the last one is the result)."""
         c, fam = self.c, self.family
-        if split == "test":
-            task_ids = fam.test_ids
-        elif split == "train":
-            task_ids = rng.choice(
-                fam.train_ids, size=min(len(fam.test_ids), len(fam.train_ids)), replace=False
-            )
-        else:
-            raise ValueError(f"unknown task split {split!r}; valid splits: train, test.")
+        task_ids = evaluation_tasks(fam, split, rng)
         n_ep = self.num_evals if episodes is None else int(episodes)
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
         if self.eval_env is None or self.eval_env.n < len(task_ids) * n_ep:

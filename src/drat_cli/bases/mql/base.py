@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from drat_cli.api import Backend, Relabeler, TaskFamily, TransferMode, ValueTarget
+from drat_cli.bases import evaluation_tasks
 from drat_cli.bases.mql import history as hist
 from drat_cli.bases.mql.adapt import BETA_FEATURES, AdaptSettings, adapt
 from drat_cli.bases.mql.networks import Actor, Nets
@@ -286,14 +287,7 @@ class Mql:
         many as test tasks) are evaluated unadapted, as the reference code does, unless
         `adapt_train_split`. Nothing of the meta-trained state changes."""
         fam = self.family
-        if split == "test":
-            task_ids = fam.test_ids
-        elif split == "train":
-            task_ids = rng.choice(
-                fam.train_ids, size=min(len(fam.test_ids), len(fam.train_ids)), replace=False
-            )
-        else:
-            raise ValueError(f"unknown task split {split!r}; valid splits: train, test.")
+        task_ids = evaluation_tasks(fam, split, rng)
         n_ep = self.num_evals if episodes is None else int(episodes)
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
         result: dict[str, Any] = {"split": split, "task_ids": [int(t) for t in task_ids]}

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from drat_cli.api import Backend, Relabeler, TaskFamily, ValueTarget
+from drat_cli.bases import evaluation_tasks
 from drat_cli.bases.pearl.agent import PearlAgent
 from drat_cli.bases.pearl.critic_view import PearlCritic
 from drat_cli.bases.pearl.learner import METRICS, PearlLearner
@@ -329,14 +330,7 @@ class Pearl:
         """oyster's `_do_eval` on every task of `split` ("train": as many as test tasks)."""
         c = self.c
         fam = self.family
-        if split == "test":
-            task_ids = fam.test_ids
-        elif split == "train":
-            task_ids = rng.choice(
-                fam.train_ids, size=min(len(fam.test_ids), len(fam.train_ids)), replace=False
-            )
-        else:
-            raise ValueError(f"unknown task split {split!r}; valid splits: train, test.")
+        task_ids = evaluation_tasks(fam, split, rng)
         repeats = self.num_evals if episodes is None else int(episodes)
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
         phases = [Phase(int(c.num_steps_per_eval), ONLINE, to_encoder=False)]
