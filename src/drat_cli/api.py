@@ -5,6 +5,23 @@ No component imports another component's concrete class: a base sees a `TaskFami
 class carries a `Config` dataclass holding its defaults; the config layer builds the
 plugin's section of the run config from it.
 
+Every member a component uses of another is declared here, with its type and contract;
+`drat check` checks a plugin against these protocols (members, types, signatures). How
+drat builds each kind of plugin:
+
+- a family: `Family(cfg)` with its `env:` section, an omegaconf DictConfig with the keys of
+  its `Config` (read them as attributes: `cfg.n_train_tasks`), and `Family()` with no
+  argument (then it uses its `Config` defaults: `drat envs show` builds it that way);
+  its `Config` must have the keys of `FamilyConfig` (subclass it);
+- a backend: `Backend()`, no argument;
+- a relabeler or value target: `Relabeler(cfg)` / `ValueTarget(cfg)` with its `relabel:`
+  / `target:` section (a DictConfig), and with no argument in tests;
+- a base: `Base(cfg, family, backend, relabeler, target)`, `cfg` the whole run config.
+
+Every `Config` has a `name: str` key (drat sets it to the name the plugin was chosen by).
+The classes and helpers a plugin may build on are exported, as public API, from
+`drat_cli.plugin`.
+
 Array conventions: environments and reward functions speak numpy (float64 states and
 observations, float32 is accepted); learners speak torch. Actions are always normalised to
 [-1, 1] per dimension; a family scales them to its actuators.
@@ -64,18 +81,18 @@ class TaskFamily(Protocol):
     tasks, `n_train..n_train+n_test-1` the test tasks (disjoint, from `task_seed`).
     """
 
-    Config: ClassVar[type]
-    name: str
-    obs_dim: int
-    state_dim: int
-    action_dim: int
-    max_path_length: int
-    sparse: bool
+    Config: ClassVar[type]  # a dataclass with FamilyConfig's keys (subclass it)
+    name: str  # the family's registered name
+    obs_dim: int  # size of the observation the policy sees
+    state_dim: int  # size of the state `reward` and `terminated` read (StepOut.state)
+    action_dim: int  # size of the action, each element in [-1, 1]
+    max_path_length: int  # T: steps per episode (episodes end early only on `terminated`)
+    sparse: bool  # True when `reward` is sparse and `reward(..., dense=True)` differs
     shared_reward: bool  # True when tasks differ only in dynamics
     backends: tuple[str, ...]  # supported backend names; the first is the default
-    tasks: TaskSet
-    train_ids: np.ndarray
-    test_ids: np.ndarray
+    tasks: TaskSet  # every task, train and test, as arrays indexed by task id
+    train_ids: np.ndarray  # [n_train] int ids of the train tasks
+    test_ids: np.ndarray  # [n_test] int ids of the test tasks (disjoint from train_ids)
 
     def reward(
         self,
@@ -85,7 +102,10 @@ class TaskFamily(Protocol):
         next_state: np.ndarray,
         dense: bool = False,
     ) -> np.ndarray:
-        """Reward of task(s) `task_ids` (broadcast against `state.shape[:-1]`) for transitions."""
+        """Reward `[...]` of task(s) `task_ids` (broadcast against `state.shape[:-1]`) for
+        transitions `[..., state_dim]`; `dense=True` asks for the dense shaping reward
+        (the same as the reward in dense families). Relabelers call it with task ids
+        `[K, 1, 1]` against states `[1, M, T, state_dim]`."""
         ...
 
     def terminated(self, next_state: np.ndarray) -> np.ndarray:
@@ -117,6 +137,73 @@ class GoalFamily(TaskFamily, Protocol):
         ...
 
 
+class TaskFamilyOptions(Protocol):
+    """Members of a family drat reads only where present (`TaskFamilyBase` has them)."""
+
+    def split_ids(self, split: str) -> np.ndarray:
+        """The task ids of split "train" or "test" (the gymnasium adapter reads them)."""
+        ...
+
+
+@runtime_checkable
+class AnalyticFamily(TaskFamily, Protocol):
+    """What the `analytic` backend calls: closed-form dynamics as numpy functions."""
+
+    def initial_state(self, task_ids: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """`[len(task_ids), state_dim]` start states of fresh episodes of these tasks."""
+        ...
+
+    def analytic_step(
+        self, task_ids: np.ndarray, state: np.ndarray, action: np.ndarray
+    ) -> np.ndarray:
+        """`[n, state_dim]` next states of `state[n]` under `action[n]` in tasks `task_ids[n]`."""
+        ...
+
+    def observe(self, state: np.ndarray) -> np.ndarray:
+        """`[n, obs_dim]` the observations of states `[n, state_dim]`."""
+        ...
+
+
+@runtime_checkable
+class MujocoFamily(TaskFamily, Protocol):
+    """What the `mujoco` and `dm-control` backends call (`drat_cli.envs.mujoco_family.
+    MujocoTaskFamily` implements it from an MJCF model; its state is qpos then qvel)."""
+
+    frame_skip: int  # simulator steps per environment step
+    n_obs_extra: int  # size of the extra per-step readings `obs_extra` writes (0: none)
+    nominal: Any  # the nominal model values the task multipliers scale (rand_params)
+    nq: int  # qpos size
+    nv: int  # qvel size
+
+    def model_xml(self) -> str:
+        """The MJCF text of the nominal model."""
+        ...
+
+    def model_assets(self) -> dict[str, bytes]:
+        """Files the MJCF refers to, by name (meshes); empty when none."""
+        ...
+
+    def task_params(self, task_id: int) -> dict[str, np.ndarray]:
+        """Task `task_id`'s multipliers per physics field (`TaskSet.params`)."""
+        ...
+
+    def action_to_ctrl(self, action: np.ndarray) -> np.ndarray:
+        """`[n, nu]` actuator controls for actions `[n, action_dim]` in [-1, 1]."""
+        ...
+
+    def initial_qpos_qvel(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """`n` start configurations: qpos `[n, nq]` and qvel `[n, nv]`."""
+        ...
+
+    def obs_extra(self, model: Any, data: Any, out: np.ndarray) -> None:
+        """Write the extra readings (`n_obs_extra` of them) of one simulator into `out`."""
+        ...
+
+    def observe(self, state: np.ndarray, extra: np.ndarray) -> np.ndarray:
+        """`[n, obs_dim]` observations of states `[n, state_dim]` with their extra readings."""
+        ...
+
+
 @runtime_checkable
 class VecEnv(Protocol):
     """`n` environment slots stepped together; each slot runs one task at a time."""
@@ -143,12 +230,20 @@ class VecEnv(Protocol):
 
 @runtime_checkable
 class Backend(Protocol):
-    """A simulator that builds batched environments for a family."""
+    """A simulator that builds batched environments for a family. Built with no argument.
 
-    Config: ClassVar[type]
-    name: str
+    Optional: `family_protocol`, a class attribute naming the protocol (such as
+    `AnalyticFamily`) a family must implement to run on it; `drat check` checks every
+    family against the protocols of the backends it lists.
+    """
 
-    def make(self, family: TaskFamily, n_slots: int) -> VecEnv: ...
+    Config: ClassVar[type]  # a dataclass (no keys today: backends take no settings)
+    name: str  # the backend's registered name
+
+    def make(self, family: TaskFamily, n_slots: int) -> VecEnv:
+        """`n_slots` environments of `family` stepped together (raise ValueError when the
+        family cannot run here)."""
+        ...
 
 
 # -- the one trajectory store -------------------------------------------------------------
@@ -339,9 +434,9 @@ class Relabeler(Protocol):
     small (HFR's decisions), and goes into `state_dict`.
     """
 
-    Config: ClassVar[type]
-    name: str
-    mode: TransferMode
+    Config: ClassVar[type]  # a dataclass of its `relabel:` keys, with `name`
+    name: str  # the relabeler's registered name
+    mode: TransferMode  # what the transfer component does with `select`'s result (required)
 
     def check_family(self, family: TaskFamily) -> None:
         """Raise ValueError when the family cannot be relabelled this way (HTR needs goals);
@@ -370,9 +465,14 @@ class Relabeler(Protocol):
         next_obs; RL batch fields as the base names them). A no-op except in HINDSIGHT mode."""
         ...
 
-    def state_dict(self) -> dict[str, Any]: ...
+    def state_dict(self) -> dict[str, Any]:
+        """What a resume needs of it: tensors and plain Python values only (no numpy),
+        since checkpoints load with `torch.load(weights_only=True)`."""
+        ...
 
-    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what `state_dict` returned (after a weights-only round trip)."""
+        ...
 
 
 # -- value targets -----------------------------------------------------------------------
@@ -444,10 +544,17 @@ class DynamicsModel(Protocol):
 
 @runtime_checkable
 class ValueTarget(Protocol):
-    """Turns transferred windows into critic targets plus diagnostics (pure, no state)."""
+    """Turns transferred windows into critic targets plus diagnostics (pure, no state).
 
-    Config: ClassVar[type]
-    name: str
+    The transfer component reads `horizon` for every target: a multi-step target sets it
+    from its config (`cfg.horizon`) whatever `needs_critic` says, and gets windows of that
+    length even when it reads only `v_target_next` (TD(λ) needs no V, Q or π).
+    Optional: `rho_l_mode: str` ("mean" or "clipped_mean", default "clipped_mean"), how
+    ρ_l follows ρ_var when `updates_rho_l`.
+    """
+
+    Config: ClassVar[type]  # a dataclass of its `target:` keys, with `name`
+    name: str  # the target's registered name
     horizon: int  # window length H the transfer component samples (1: single steps)
     needs_critic: bool  # whether windows need V, Q and log π (else zeros are passed)
     needs_dynamics: bool  # whether dynamics_weights needs a fitted p_ψ
@@ -480,9 +587,13 @@ class ValueTarget(Protocol):
         """The estimates V̂(s_t) `[B, H]` themselves (None: the target has no estimator)."""
         ...
 
-    def state_dict(self) -> dict[str, Any]: ...
+    def state_dict(self) -> dict[str, Any]:
+        """Its state for a checkpoint: tensors and plain Python values only (no numpy)."""
+        ...
 
-    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what `state_dict` returned (after a weights-only round trip)."""
+        ...
 
 
 # -- the transfer component and a base ---------------------------------------------------
@@ -554,24 +665,44 @@ class TransferRows:
 
 @runtime_checkable
 class Base(Protocol):
-    """A meta-RL learner: owns its networks, buffers and RNG-driven collection."""
+    """A meta-RL learner: owns its networks, buffers and RNG-driven collection.
 
-    Config: ClassVar[type]
-    name: str
+    Built as `Base(cfg, family, backend, relabeler, target)` with the whole run config;
+    it makes its environments with `backend.make(family, n)` and runs the sample transfer
+    through `drat_cli.transfer.SampleTransfer(relabeler, target, family, ...)`.
+    """
+
+    Config: ClassVar[type]  # a dataclass of its `base:` keys, with `name`
+    name: str  # the base's registered name
     num_evals: int  # evaluation repeats per task when `evaluate` is given no count
     metrics: tuple[str, ...]  # progress keys `train_iteration` reports (the transfer's too)
     display: tuple[str, ...]  # the ones the live display shows beside returns
 
-    def initial_collection(self) -> dict[str, float]: ...
+    def initial_collection(self) -> dict[str, float]:
+        """Collect the data training starts from (called once, before iteration 0)."""
+        ...
 
-    def train_iteration(self, iteration: int) -> dict[str, float]: ...
+    def train_iteration(self, iteration: int) -> dict[str, float]:
+        """One iteration: collect, transfer, update; its metrics (`loss/*` are guarded
+        against NaN and inf)."""
+        ...
 
     def evaluate(
         self, split: str, episodes: int | None, rng: np.random.Generator
-    ) -> dict[str, Any]: ...
+    ) -> dict[str, Any]:
+        """Returns on the "test" or "train" tasks: `mean`, `std`, `task_ids`, `per_task`
+        and optionally `returns` (stage -> mean), drawing only from `rng`."""
+        ...
 
-    def env_steps(self) -> int: ...
+    def env_steps(self) -> int:
+        """Environment steps collected so far."""
+        ...
 
-    def state_dict(self, buffers: bool = True) -> dict[str, Any]: ...
+    def state_dict(self, buffers: bool = True) -> dict[str, Any]:
+        """Everything a resume needs (`buffers=False`: what evaluation needs), tensors and
+        plain Python values only; the transfer component's state under it."""
+        ...
 
-    def load_state_dict(self, state: dict[str, Any], weights_only: bool = False) -> None: ...
+    def load_state_dict(self, state: dict[str, Any], weights_only: bool = False) -> None:
+        """Restore `state_dict(buffers=not weights_only)`."""
+        ...

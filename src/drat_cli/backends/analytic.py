@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drat_cli.api import StepOut
+from drat_cli.api import AnalyticFamily, StepOut
 
 
 @dataclass
@@ -58,6 +58,7 @@ class AnalyticVecEnv:
 class AnalyticBackend:
     Config = AnalyticConfig
     name = "analytic"
+    family_protocol = AnalyticFamily  # what a family must implement to run here
 
     def __init__(self, cfg: AnalyticConfig | None = None) -> None:
         self.cfg = cfg or AnalyticConfig()

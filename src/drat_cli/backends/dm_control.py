@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from drat_cli.api import MujocoFamily
 from drat_cli.backends.slots import SlotVecEnv, check_pairing
 from drat_cli.envs.rand_params import apply_params
 
@@ -117,6 +118,7 @@ class DmControlBackend:
 
     Config = DmControlConfig
     name = "dm-control"
+    family_protocol = MujocoFamily  # what a family must implement to run here
 
     def __init__(self, cfg: DmControlConfig | None = None) -> None:
         self.cfg = cfg or DmControlConfig()

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from drat_cli.api import MujocoFamily
 from drat_cli.backends.slots import SlotVecEnv, check_pairing
 from drat_cli.envs.rand_params import apply_params
 
@@ -89,6 +90,7 @@ class MujocoBackend:
 
     Config = MujocoConfig
     name = "mujoco"
+    family_protocol = MujocoFamily  # what a family must implement to run here
 
     def __init__(self, cfg: MujocoConfig | None = None) -> None:
         self.cfg = cfg or MujocoConfig()
