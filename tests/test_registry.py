@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from drat_cli import registry
@@ -85,14 +87,40 @@ def test_broken_plugin_is_reported_and_does_not_break_others(broken_dist, cli, t
     cli("train", "--env", "fine-env", "--preset", "smoke", "--quiet", "--run-dir", tmp_path / "ok")
 
 
-def test_duplicate_name_is_an_error_naming_both(rival_dist, cli, tmp_path):
+@pytest.fixture
+def second_rival_dist(tmp_path, monkeypatch):
+    """A second third-party distribution registering a name the first one registers."""
+    for name in ("rivalplug", "otherplug"):
+        install_fake_dist(
+            tmp_path / f"site_{name}",
+            monkeypatch,
+            name,
+            "[drat.relabelers]\ntwin = drat_cli.relabel.none:NoRelabel\n",
+        )
+    yield
+    registry._entry_points.cache_clear()
+
+
+def test_a_plugin_never_takes_a_builtins_name(rival_dist, cli, tmp_path):
+    # the plain name stays the built-in's
+    ep = registry.entry_point("relabelers", "none")
+    assert ep.dist.name == "drat-cli"
+    # the plugin's entry is chosen as DISTRIBUTION:NAME
+    assert registry.entry_point("relabelers", "rivalplug:none").dist.name == "rivalplug"
+    assert registry.entry_point("relabelers", "RivalPlug:none").dist.name == "rivalplug"
+    rows = {r.name: r for r in registry.list_plugins("relabelers")}
+    assert rows["none"].distribution == "drat-cli" and rows["none"].status == "ok"
+    assert rows["rivalplug:none"].status == (
+        "shadowed: the built-in 'none' keeps the name; choose this as 'rivalplug:none'"
+    )
     with pytest.raises(registry.PluginError) as err:
-        registry.load("relabelers", "none")
-    msg = str(err.value)
-    assert "registered twice" in msg and "drat-cli" in msg and "rivalplug" in msg
-    statuses = [r.status for r in registry.list_plugins("relabelers") if r.name == "none"]
-    assert len(statuses) == 2 and all("also registered" in s for s in statuses)
-    out = cli(
+        registry.entry_point("relabelers", "nosuchdist:none")
+    assert str(err.value) == (
+        "no distribution 'nosuchdist' registers 'none' in drat.relabelers; it is registered "
+        "as drat-cli:none, rivalplug:none."
+    )
+    # the built-in keeps working for everyone in this environment
+    cli(
         "train",
         "--env",
         "point-robot",
@@ -100,11 +128,90 @@ def test_duplicate_name_is_an_error_naming_both(rival_dist, cli, tmp_path):
         "pearl",
         "--preset",
         "smoke",
+        "--quiet",
+        "--run-dir",
+        tmp_path / "builtin",
+    )
+    # and the plugin runs when chosen by its qualified name
+    cli(
+        "train",
+        "--env",
+        "point-robot",
+        "--relabel",
+        "rivalplug:none",
+        "--target",
+        "td",
+        "--preset",
+        "smoke",
+        "--quiet",
+        "--run-dir",
+        tmp_path / "plugin",
+    )
+    meta = json.loads((tmp_path / "plugin" / "metadata.json").read_text())
+    assert meta["plugins"]["relabel"]["distribution"] == "rivalplug"
+    assert meta["plugins"]["relabel"]["name"] == "rivalplug:none"
+
+
+def test_two_third_party_plugins_with_one_name_are_an_error(second_rival_dist, cli, tmp_path):
+    with pytest.raises(registry.PluginError) as err:
+        registry.load("relabelers", "twin")
+    msg = str(err.value)
+    assert msg == (
+        "the name 'twin' in drat.relabelers is registered twice, by otherplug 1.0 "
+        "(drat_cli.relabel.none:NoRelabel) and rivalplug 1.0 (drat_cli.relabel.none:NoRelabel); "
+        "choose one as 'otherplug:twin' or 'rivalplug:twin', or uninstall one of these "
+        "distributions."
+    )
+    statuses = {r.name: r.status for r in registry.list_plugins("relabelers")}
+    assert statuses["rivalplug:twin"] == (
+        "error: name also registered by otherplug; choose this as 'rivalplug:twin'"
+    )
+    out = cli(
+        "train",
+        "--env",
+        "point-robot",
+        "--relabel",
+        "twin",
+        "--target",
+        "td",
+        "--preset",
+        "smoke",
         "--run-dir",
         tmp_path / "r",
         expect=2,
     ).output
-    assert "registered twice" in out
+    assert "registered twice" in out and not (tmp_path / "r").exists()
+    assert registry.entry_point("relabelers", "otherplug:twin").dist.name == "otherplug"
+
+
+@pytest.fixture
+def stray_dist(tmp_path, monkeypatch):
+    install_fake_dist(
+        tmp_path / "site_stray",
+        monkeypatch,
+        "strayplug",
+        "[drat.relabeler]\nmyrel = drat_cli.relabel.none:NoRelabel\n",
+    )
+    registry.clear_cache()
+    yield
+    registry.clear_cache()
+
+
+def test_entry_points_in_a_misspelt_group_are_warned_about(stray_dist, cli, tmp_path):
+    warning = (
+        "strayplug 1.0 registers 'myrel' in the entry-point group 'drat.relabeler', which "
+        "drat does not read (did you mean 'drat.relabelers'?); drat's groups are drat.envs, "
+        "drat.backends, drat.bases, drat.relabelers, drat.targets."
+    )
+    assert [s.warning() for s in registry.stray_entry_points()] == [warning]
+    out = cli("list").output
+    assert "warning: " + warning in " ".join(out.split())
+    with pytest.raises(registry.PluginError) as err:
+        registry.load("relabelers", "myrel")
+    assert str(err.value).endswith(
+        "(strayplug 1.0 registers 'myrel' in the group 'drat.relabeler', which drat does not "
+        "read; it belongs in 'drat.relabelers')"
+    )
 
 
 def test_list_table_columns(cli):

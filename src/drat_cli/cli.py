@@ -288,9 +288,24 @@ def list_cmd(group):
     for col in ("name", "group", "distribution", "version", "status"):
         table.add_column(col, overflow="fold")
     for r in rows:
-        style = "" if r.status == "ok" else "red"
-        table.add_row(r.name, r.group, r.distribution, r.version, r.status, style=style)
+        style = status_style(r.status)
+        table.add_row(r.name, r.group, r.distribution, r.version, escape(r.status), style=style)
     console.print(table)
+    warn_stray_entry_points()
+
+
+def status_style(status: str) -> str:
+    return "" if status == "ok" else "yellow" if status.startswith("shadowed") else "red"
+
+
+def warn_stray_entry_points() -> None:
+    """One warning per entry point in a `drat.*` group drat does not read (a typo)."""
+    from drat_cli.registry import stray_entry_points
+
+    for stray in stray_entry_points():
+        err_console.print(
+            f"[bold yellow]warning:[/] {escape(stray.warning())}", highlight=False, soft_wrap=True
+        )
 
 
 @main.group("config")

@@ -3,19 +3,31 @@
 Built-ins are registered in pyproject.toml exactly like a third-party package registers
 its plugins, so there is one discovery path for both. Nothing is imported until a command
 asks for it by name (or `drat list` asks for everything).
+
+Names: a plugin is chosen by its entry point's name, or as `DISTRIBUTION:NAME` (such as
+`drat-example:example-line`), which picks that distribution's entry. When a plugin
+registers the name of a built-in, the plain name keeps meaning the built-in and the plugin
+is listed as shadowed (choose it as `DISTRIBUTION:NAME`); two third-party distributions
+registering one name make the plain name an error naming both.
+
+Entry points in a group that starts with `drat.` but is none of the five (`drat.relabeler`
+for `drat.relabelers`) are never loaded; `stray_entry_points` finds them so that commands
+can warn about them.
 """
 
 from __future__ import annotations
 
 import difflib
+import re
 from dataclasses import dataclass
 from functools import cache
-from importlib.metadata import EntryPoint, entry_points
+from importlib.metadata import EntryPoint, distributions, entry_points
 from typing import Any
 
 from drat_cli.api import PLUGIN_GROUPS
 
 SHORT_GROUPS = {g.split(".", 1)[1]: g for g in PLUGIN_GROUPS}
+BUILTIN_DISTRIBUTION = "drat-cli"  # the distribution whose entry points are the built-ins
 
 
 # What importing a plugin may raise that makes it a failed plugin rather than the end of
@@ -30,11 +42,29 @@ class PluginError(Exception):
 
 @dataclass(frozen=True)
 class PluginInfo:
-    name: str
+    name: str  # the name that selects it: NAME, or DISTRIBUTION:NAME when shadowed
     group: str
     distribution: str
     version: str
-    status: str  # "ok" or "error: ..."
+    status: str  # "ok", "shadowed: ..." or "error: ..."
+
+
+@dataclass(frozen=True)
+class StrayEntryPoint:
+    """An entry point in a `drat.*` group that drat does not read."""
+
+    group: str
+    name: str
+    distribution: str
+    version: str
+
+    def warning(self) -> str:
+        hint = closest_hint(self.group, PLUGIN_GROUPS)
+        return (
+            f"{self.distribution} {self.version} registers {self.name!r} in the entry-point "
+            f"group {self.group!r}, which drat does not read{hint}; drat's groups are "
+            f"{', '.join(PLUGIN_GROUPS)}."
+        )
 
 
 def normalise_group(group: str) -> str:
@@ -60,38 +90,110 @@ def _dist_of(ep: EntryPoint) -> tuple[str, str]:
     return dist.metadata["Name"] or dist.name, dist.version
 
 
+def normalise_distribution(name: str) -> str:
+    """A distribution name as packaging compares them: `Drat_Example` is `drat-example`."""
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def is_builtin(ep: EntryPoint) -> bool:
+    return normalise_distribution(_dist_of(ep)[0]) == BUILTIN_DISTRIBUTION
+
+
+def qualified_name(ep: EntryPoint) -> str:
+    """`DISTRIBUTION:NAME`, the spelling that always selects this entry point."""
+    return f"{normalise_distribution(_dist_of(ep)[0])}:{ep.name}"
+
+
+def split_name(name: str) -> tuple[str | None, str]:
+    """(distribution or None, plain name) of `NAME` or `DISTRIBUTION:NAME`."""
+    dist, sep, plain = name.rpartition(":")
+    return (normalise_distribution(dist), plain) if sep else (None, name)
+
+
 @cache
 def _entry_points(group: str) -> dict[str, tuple[EntryPoint, ...]]:
     found: dict[str, dict[tuple[str, str], EntryPoint]] = {}
     for ep in entry_points(group=group):
         found.setdefault(ep.name, {})[(_dist_of(ep)[0], ep.value)] = ep
-    return {name: tuple(eps.values()) for name, eps in sorted(found.items())}
+    return {name: tuple(sorted(eps.values(), key=_order)) for name, eps in sorted(found.items())}
+
+
+def _order(ep: EntryPoint) -> tuple[bool, str]:
+    """The built-in first, then by distribution: messages list clashing entries alike."""
+    return (not is_builtin(ep), normalise_distribution(_dist_of(ep)[0]))
+
+
+@cache
+def stray_entry_points() -> tuple[StrayEntryPoint, ...]:
+    """Entry points in groups that start with `drat.` but are not one of the five."""
+    out = []
+    for dist in distributions():
+        for ep in dist.entry_points:
+            if ep.group.startswith("drat.") and ep.group not in PLUGIN_GROUPS:
+                name = dist.metadata["Name"] or dist.name
+                out.append(StrayEntryPoint(ep.group, ep.name, name, dist.version))
+    return tuple(sorted(set(out), key=lambda s: (s.group, s.name, s.distribution)))
+
+
+def clear_cache() -> None:
+    """Forget discovered entry points (after installing a plugin into this process)."""
+    _entry_points.cache_clear()
+    stray_entry_points.cache_clear()
 
 
 def names(group: str) -> list[str]:
     return list(_entry_points(normalise_group(group)))
 
 
+def _kind(group: str) -> str:
+    short = group.split(".", 1)[1]
+    return short[:-1] if short.endswith("s") else short
+
+
+def _stray_hint(group: str, name: str) -> str:
+    """Where an unknown name is registered in a misspelt group, if it is."""
+    stray = [s for s in stray_entry_points() if s.name == name]
+    if not stray:
+        return ""
+    s = stray[0]
+    return (
+        f" ({s.distribution} {s.version} registers {name!r} in the group {s.group!r}, which "
+        f"drat does not read; it belongs in {group!r})"
+    )
+
+
 def entry_point(group: str, name: str) -> EntryPoint:
+    """The entry point `name` (NAME or DISTRIBUTION:NAME) selects in `group`."""
     group = normalise_group(group)
     eps = _entry_points(group)
-    if name not in eps:
-        short = group.split(".", 1)[1]
+    dist, plain = split_name(name)
+    if plain not in eps:
         valid = ", ".join(eps) or "(none installed)"
         raise PluginError(
-            f"unknown {short[:-1] if short.endswith('s') else short} {name!r}"
-            f"{closest_hint(name, eps)}; valid names in {group}: {valid}."
+            f"unknown {_kind(group)} {name!r}{closest_hint(plain, eps)}; valid names in "
+            f"{group}: {valid}.{_stray_hint(group, plain)}"
         )
-    candidates = eps[name]
-    if len(candidates) > 1:
-        owners = " and ".join(
-            f"{_dist_of(ep)[0]} {_dist_of(ep)[1]} ({ep.value})" for ep in candidates
-        )
-        raise PluginError(
-            f"the name {name!r} in {group} is registered twice, by {owners}; "
-            "uninstall one of these distributions or rename its entry point."
-        )
-    return candidates[0]
+    candidates = eps[plain]
+    if dist is not None:
+        chosen = [ep for ep in candidates if normalise_distribution(_dist_of(ep)[0]) == dist]
+        if not chosen:
+            owners = ", ".join(qualified_name(ep) for ep in candidates)
+            raise PluginError(
+                f"no distribution {dist!r} registers {plain!r} in {group}; it is registered "
+                f"as {owners}."
+            )
+        return chosen[0]
+    if len(candidates) == 1:
+        return candidates[0]
+    builtins = [ep for ep in candidates if is_builtin(ep)]
+    if builtins:  # a plugin never takes a built-in's name away
+        return builtins[0]
+    owners = " and ".join(f"{_dist_of(ep)[0]} {_dist_of(ep)[1]} ({ep.value})" for ep in candidates)
+    spellings = " or ".join(repr(qualified_name(ep)) for ep in candidates)
+    raise PluginError(
+        f"the name {plain!r} in {group} is registered twice, by {owners}; choose one as "
+        f"{spellings}, or uninstall one of these distributions."
+    )
 
 
 def load(group: str, name: str) -> Any:
@@ -113,16 +215,30 @@ def list_plugins(group: str | None = None) -> list[PluginInfo]:
     rows: list[PluginInfo] = []
     for g in groups:
         for name, eps in _entry_points(g).items():
+            builtin = next((ep for ep in eps if is_builtin(ep)), None)
             for ep in eps:
                 dist, version = _dist_of(ep)
-                if len(eps) > 1:
+                shown = name if len(eps) == 1 or ep is builtin else qualified_name(ep)
+                if builtin is not None and ep is not builtin:
+                    status = (
+                        f"shadowed: the built-in {name!r} keeps the name; choose this as {shown!r}"
+                    )
+                elif builtin is None and len(eps) > 1:
                     others = [_dist_of(o)[0] for o in eps if o is not ep]
-                    status = f"error: name also registered by {', '.join(others)}"
+                    status = (
+                        f"error: name also registered by {', '.join(others)}; choose this "
+                        f"as {shown!r}"
+                    )
                 else:
-                    try:
-                        ep.load()
-                        status = "ok"
-                    except LOAD_ERRORS as exc:
-                        status = f"error: {type(exc).__name__}: {exc}"
-                rows.append(PluginInfo(name, g, dist, version, status))
+                    status = load_status(ep)
+                rows.append(PluginInfo(shown, g, dist, version, status))
     return rows
+
+
+def load_status(ep: EntryPoint) -> str:
+    """ "ok" when the entry point imports, else "error: ..." with the exception."""
+    try:
+        ep.load()
+        return "ok"
+    except LOAD_ERRORS as exc:
+        return f"error: {type(exc).__name__}: {exc}"
