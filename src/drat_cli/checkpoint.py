@@ -7,9 +7,12 @@ unpickling arbitrary objects. It embeds the resolved config as YAML text, which 
 
 from __future__ import annotations
 
+import collections
+import io
 import math
 import os
 import pickle
+import re
 import tempfile
 import warnings
 from collections.abc import Mapping
@@ -37,6 +40,71 @@ def _unreadable(path: Path, exc: BaseException) -> str:
         f"{str(path)!r} is not a readable drat checkpoint (truncated or a different kind of "
         f"file): {type(exc).__name__}: {first}"
     )
+
+
+# -- what `torch.load(weights_only=True)` accepts --------------------------------------------
+# exact types (a subclass such as numpy.float64 or an Enum is refused), besides tensors
+SAFE_LEAVES = (bool, int, float, complex, str, bytes, type(None), torch.Size, torch.dtype)
+SAFE_CONTAINERS = (dict, collections.OrderedDict, list, tuple, set)
+_ESCAPES = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+def plain_text(text: str) -> str:
+    """`text` without terminal escape codes (torch's messages carry bold markers)."""
+    return _ESCAPES.sub("", text)
+
+
+def unsafe_values(tree: Any, prefix: str) -> list[str]:
+    """Paths (with their types) of the values in `tree` that a weights-only load refuses."""
+    if isinstance(tree, torch.Tensor) or type(tree) in SAFE_LEAVES:
+        return []
+    if isinstance(tree, torch.device):
+        return []
+    if type(tree) not in SAFE_CONTAINERS:
+        kind = type(tree)
+        return [f"{prefix} is a {kind.__module__}.{kind.__qualname__}".replace("builtins.", "")]
+    out: list[str] = []
+    if isinstance(tree, Mapping):
+        for key, value in tree.items():
+            if not (isinstance(key, torch.Tensor) or type(key) in SAFE_LEAVES):
+                out.append(f"{prefix} has a key {key!r} of type {type(key).__qualname__}")
+            out.extend(unsafe_values(value, f"{prefix}[{key!r}]"))
+    else:
+        for i, value in enumerate(tree):
+            out.extend(unsafe_values(value, f"{prefix}[{i}]"))
+    return out
+
+
+def weights_only_reason(exc: BaseException) -> str:
+    """The line of torch's weights-only refusal that names the cause, without its advice
+    to unpickle anyway (wrong for a file of unknown origin) and without escape codes."""
+    text = plain_text(str(exc))
+    found = re.search(r"WeightsUnpickler error:\s*(.*?)(?: was not an allowed global|\n|$)", text)
+    if found:
+        return found.group(1).strip().rstrip(".")
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    return lines[-1] if lines else type(exc).__name__
+
+
+def weights_only_problem(state: Any, what: str) -> str | None:
+    """Why `state` would not survive a checkpoint (`torch.save`, then `torch.load` with
+    `weights_only=True`), naming the values at fault; None when it round-trips."""
+    buf = io.BytesIO()
+    try:
+        torch.save(state, buf)
+        buf.seek(0)
+        torch.load(buf, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types; every one means the state is unfit
+        found = unsafe_values(state, what)
+        if found:
+            more = f" (and {len(found) - 1} more)" if len(found) > 1 else ""
+            return (
+                f"{found[0]}{more}, which checkpoints cannot hold: they load with "
+                "torch.load(weights_only=True), which takes tensors and plain Python values "
+                "only (use torch.as_tensor(x) or x.tolist())"
+            )
+        return f"{what} does not survive torch.load(weights_only=True): {weights_only_reason(exc)}"
+    return None
 
 
 def save(path: str | Path, payload: dict[str, Any]) -> None:

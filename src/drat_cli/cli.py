@@ -294,6 +294,35 @@ def list_cmd(group):
     warn_stray_entry_points()
 
 
+@main.command("check")
+@click.argument("names", nargs=-1)
+@friendly_errors
+def check_cmd(names):
+    """Check plugins against drat's protocols (every plugin when no NAME is given).
+
+    Each plugin is built from its Config's defaults and checked: its members, their types
+    and signatures (drat_cli.api), a family's config keys and its reward(..., dense=True),
+    a target's targets on small windows, and a state_dict() round trip through
+    torch.load(weights_only=True). One line per problem; exit code 1 when there is one.
+    """
+    from drat_cli.plugincheck import check_names
+
+    results = check_names(list(names))
+    table = Table(title="drat check")
+    for col in ("name", "group", "distribution", "version", "problem"):
+        table.add_column(col, overflow="fold")
+    for r in results:
+        for problem in r.problems or ("ok",):
+            style = "" if problem == "ok" else "red"
+            table.add_row(r.name, r.group, r.distribution, r.version, escape(problem), style=style)
+    console.print(table)
+    warn_stray_entry_points()
+    failed = sum(1 for r in results if r.problems)
+    if failed:
+        click.echo(f"{failed} of {len(results)} plugin(s) have problems.", err=True)
+        sys.exit(1)
+
+
 def status_style(status: str) -> str:
     return "" if status == "ok" else "yellow" if status.startswith("shadowed") else "red"
 

@@ -395,6 +395,13 @@ def compose(
             classes[section] = registry.load(PLUGIN_GROUP_OF[section], name)
         except registry.PluginError as exc:
             raise ConfigError(str(exc)) from None
+    from drat_cli.plugincheck import composition_problems, refusal
+
+    problems = composition_problems(
+        {s: ("drat." + PLUGIN_GROUP_OF[s], chosen[s], classes[s]) for s in chosen}
+    )
+    if problems:  # before any key is merged: a bad Config would give misleading key errors
+        raise ConfigError(refusal(problems))
     schema = OmegaConf.create({"run": OmegaConf.structured(RunConfig)})
     for section in ("env", "base", "relabel", "target"):
         schema[section] = _schema_node(classes[section], chosen[section])

@@ -81,10 +81,12 @@ class Components:
     cfg: Any = None  # the config they were built from
 
 
-def build(cfg: DictConfig) -> Components:
-    """Instantiate the plugins a config names, checking the family/backend pairing."""
+def build(cfg: DictConfig, check: bool = True) -> Components:
+    """Instantiate the plugins a config names, checking the family/backend pairing and,
+    with `check`, each plugin against its protocol (drat check's checks) before the base
+    is built on them: a plugin that would fail inside a run is refused here."""
     try:
-        family = registry.load("envs", cfg.env.name)(cfg.env)
+        family = construct("envs", cfg.env.name, cfg.env)
         backend_name = cfg.env.backend or family.backends[0]
         if backend_name not in family.backends:
             registry.entry_point("backends", backend_name)  # unknown names get the usual error
@@ -92,16 +94,56 @@ def build(cfg: DictConfig) -> Components:
                 f"env {family.name!r} does not run on backend {backend_name!r}; "
                 f"its backends: {', '.join(family.backends)}."
             )
-        backend = registry.load("backends", backend_name)()
-        relabeler = registry.load("relabelers", cfg.relabel.name)(cfg.relabel)
+        backend = construct("backends", backend_name)
+        relabeler = construct("relabelers", cfg.relabel.name, cfg.relabel)
         relabeler.check_family(family)
-        target = registry.load("targets", cfg.target.name)(cfg.target)
-        base = registry.load("bases", cfg.base.name)(cfg, family, backend, relabeler, target)
+        target = construct("targets", cfg.target.name, cfg.target)
+        parts = [
+            ("drat.envs", str(cfg.env.name), family),
+            ("drat.backends", str(backend_name), backend),
+            ("drat.relabelers", str(cfg.relabel.name), relabeler),
+            ("drat.targets", str(cfg.target.name), target),
+        ]
+        if check:
+            refuse_problems(cfg, parts)
+        base = construct("bases", cfg.base.name, cfg, family, backend, relabeler, target)
+        if check:
+            refuse_problems(cfg, [("drat.bases", str(cfg.base.name), base)])
     except registry.PluginError as exc:
         raise ConfigError(str(exc)) from None
     except ValueError as exc:  # plugins reject bad config values with ValueError
         raise ConfigError(str(exc)) from None
     return Components(family, backend, relabeler, target, base, cfg)
+
+
+def construct(group: str, name: str, *args: Any) -> Any:
+    """A plugin built from `args`; a third-party plugin's own failure (not a ValueError,
+    the way plugins reject config values) becomes a PluginError naming it."""
+    cls = registry.load(group, name)
+    try:
+        return cls(*args)
+    except ValueError:
+        raise
+    except Exception as exc:
+        ep = registry.entry_point(group, name)
+        if registry.is_builtin(ep):
+            raise
+        dist, version = registry._dist_of(ep)
+        first = checkpoint.plain_text(str(exc)).strip().splitlines()
+        raise registry.PluginError(
+            f"{registry._kind(registry.normalise_group(group))} {name!r} ({dist} {version}) "
+            f"failed to build from its config: {type(exc).__name__}: {first[0] if first else ''}"
+            f"; `drat check {name}` checks it on its own."
+        ) from None
+
+
+def refuse_problems(cfg: DictConfig, parts: list[tuple[str, str, Any]]) -> None:
+    """A PluginError when built plugins fail drat check's checks."""
+    from drat_cli.plugincheck import refusal, run_problems
+
+    problems = run_problems(cfg, parts)
+    if problems:
+        raise registry.PluginError(refusal(problems))
 
 
 def eval_rng(seed: int, iteration: int, split: str) -> np.random.Generator:
@@ -411,7 +453,9 @@ def evaluate_checkpoint(
     if backend:
         cfg.env.backend = backend
     torch.set_num_threads(int(cfg.run.threads))
-    comps = build(cfg)
+    # unchecked: the weights of a run whose relabeler state a checkpoint cannot hold
+    # (written before drat checked it) still evaluate
+    comps = build(cfg, check=False)
     restore(comps, payload, weights_only=True, path=path)
     rng = np.random.default_rng(int(seed))
     result = comps.base.evaluate(split, episodes, rng)
