@@ -33,6 +33,7 @@ no-dense-env = "drat_throwaway.families:NoDenseLine"
 no-mode = "drat_throwaway.relabelers:NoMode"
 bad-select = "drat_throwaway.relabelers:BadSelect"
 numpy-state = "drat_throwaway.relabelers:NumpyState"
+numpy-later = "drat_throwaway.relabelers:NumpyLater"
 
 [project.entry-points."drat.relabeler"]
 typo-rel = "drat_throwaway.relabelers:Good"
@@ -143,6 +144,19 @@ class BadSelect(Good):
 class NumpyState(Good):
     def state_dict(self):
         return {"seen": np.zeros(3)}
+
+
+class NumpyLater(Good):
+    # passes every check at build time; its state gains a numpy array once it selects
+
+    seen = None
+
+    def select(self, family, store, train_ids, rng, critic):
+        self.seen = np.asarray(train_ids)
+        return None
+
+    def state_dict(self):
+        return {} if self.seen is None else {"seen": self.seen}
 """
 
 TARGETS = """\
@@ -317,6 +331,64 @@ def test_a_good_plugin_passes_and_trains(throwaway, cli, tmp_path):
         run,
     )
     assert (run / "progress.csv").is_file()
+
+
+def test_state_a_checkpoint_cannot_hold_stops_the_run_at_its_first_checkpoint(
+    throwaway, cli, tmp_path
+):
+    run = tmp_path / "run"
+    args = ["--env", "good-line", "--relabel", "numpy-later", "--target", "td"]
+    cli("check", "numpy-later")  # nothing to see before it has selected
+    out = cli("train", *args, "--preset", "smoke", "--quiet", "--run-dir", run, expect=2).output
+    assert one_line(out) == one_line(
+        f"run directory: {run} error: training stopped at iteration 0, before its checkpoint "
+        "was written: the "
+        f"relabeler 'numpy-later' {WHO} keeps state a checkpoint cannot hold: "
+        "relabel.state_dict()['seen'] is a numpy.ndarray, which checkpoints cannot hold: they "
+        "load with torch.load(weights_only=True), which takes tensors and plain Python values "
+        "only (use torch.as_tensor(x) or x.tolist()). `drat eval` and `--resume` could never "
+        "read such a checkpoint, so the run stops now rather than at its end; fix the "
+        "plugin's state_dict and start the run again."
+    )
+    assert not (run / "checkpoints" / "latest.pt").exists()
+    assert not (run / "progress.csv").exists()
+
+
+def test_a_checkpoint_a_weights_only_load_refuses_names_the_component(throwaway, cli, tmp_path):
+    import numpy as np
+    import torch
+
+    run = tmp_path / "run"
+    cli(
+        "train",
+        "--env",
+        "good-line",
+        "--method",
+        "pearl",
+        "--preset",
+        "smoke",
+        "--quiet",
+        "--run-dir",
+        run,
+    )
+    latest = run / "checkpoints" / "latest.pt"
+    payload = torch.load(latest, weights_only=True)
+    payload["base"]["transfer"]["relabeler"]["seen"] = np.zeros(3)  # as a plugin once wrote
+    torch.save(payload, latest)
+    expected = (
+        f"error: {str(latest)!r} cannot be loaded: the relabeler's state holds objects a "
+        "weights-only load refuses, at base.transfer.relabeler.seen "
+        "(numpy._core.multiarray._reconstruct); torch: Unsupported global: GLOBAL "
+        "numpy._core.multiarray._reconstruct. drat never unpickles such objects, since "
+        "unpickling a file can run arbitrary code. The iter_NNNNNN.pt snapshots beside it "
+        "hold no relabeler, target or transfer state and still evaluate; `drat check` finds "
+        "such a plugin before a run starts."
+    )
+    for args in (("eval", latest), ("train", "--resume", run, "run.iterations=3")):
+        out = cli(*args, expect=2).output
+        assert "\x1b" not in out
+        assert one_line(out) == one_line(expected)
+    cli("eval", run / "checkpoints" / "iter_000001.pt")  # the snapshot still evaluates
 
 
 def test_every_builtin_passes_check(cli):

@@ -34,8 +34,41 @@ class CheckpointError(Exception):
     does not fit the run it is used for."""
 
 
+def _refused(path: Path, exc: BaseException) -> str:
+    """Why a weights-only load refused `path`, and, for a drat checkpoint, which
+    component's state holds what (torch's own text advises weights_only=False: wrong
+    advice for a file of unknown origin, so it is not repeated)."""
+    from drat_cli.checkpoint_inspect import component_of, refused_entries
+
+    reason = weights_only_reason(exc)
+    never = "drat never unpickles such objects, since unpickling a file can run arbitrary code"
+    marker, entries = refused_entries(path)
+    if marker != FORMAT:
+        return (
+            f"{str(path)!r} is not a drat checkpoint: it is a pickle that needs Python "
+            f"objects other than tensors and plain values to load ({reason}). {never}; pass "
+            "a checkpoint written by `drat train` (RUN_DIR/checkpoints/latest.pt)."
+        )
+    if not entries:
+        return f"{str(path)!r} holds objects a weights-only load refuses ({reason}); {never}."
+    where, name = entries[0]
+    more = f" (and {len(entries) - 1} more entries)" if len(entries) > 1 else ""
+    advice = ""
+    if where.startswith("base.transfer"):
+        advice = (
+            " The iter_NNNNNN.pt snapshots beside it hold no relabeler, target or transfer "
+            "state and still evaluate; `drat check` finds such a plugin before a run starts."
+        )
+    return (
+        f"{str(path)!r} cannot be loaded: {component_of(where)} holds objects a "
+        f"weights-only load refuses, at {where} ({name}){more}; torch: {reason}. {never}."
+        f"{advice}"
+    )
+
+
 def _unreadable(path: Path, exc: BaseException) -> str:
-    first = str(exc).splitlines()[0] if str(exc) else ""
+    text = plain_text(str(exc))
+    first = text.splitlines()[0] if text else ""
     return (
         f"{str(path)!r} is not a readable drat checkpoint (truncated or a different kind of "
         f"file): {type(exc).__name__}: {first}"
@@ -141,14 +174,7 @@ def load(path: str | Path) -> dict[str, Any]:
             data = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         if "weights only load failed" in str(exc).lower():
-            # torch's own text advises weights_only=False: wrong advice for a file of
-            # unknown origin, so it is not repeated
-            raise CheckpointError(
-                f"{str(path)!r} is not a drat checkpoint: it is a pickle that needs Python "
-                "objects other than tensors and plain values to load. drat never unpickles "
-                "such files, since unpickling an untrusted file can run arbitrary code; pass "
-                "a checkpoint written by `drat train` (RUN_DIR/checkpoints/latest.pt)."
-            ) from None
+            raise CheckpointError(_refused(path, exc)) from None
         raise CheckpointError(_unreadable(path, exc)) from None
     except Exception as exc:  # torch raises many types for a bad file; all mean the same here
         raise CheckpointError(_unreadable(path, exc)) from None

@@ -333,6 +333,28 @@ def write_missing_snapshot(cfg: DictConfig, comps: Components, run_dir: Path, it
         checkpoint.save(path, checkpoint_payload(cfg, comps, it, buffers=False))
 
 
+def check_checkpointable(cfg: DictConfig, comps: Components, it: int) -> None:
+    """The relabeler's and the target's state through a checkpoint's round trip (`torch.save`
+    then `torch.load(weights_only=True)`), before iteration `it` is written: state that a
+    checkpoint cannot hold would otherwise surface only when `drat eval` or `--resume`
+    reads the run's checkpoint, after the whole run."""
+    for group, section, obj in (
+        ("relabelers", "relabel", comps.relabeler),
+        ("targets", "target", comps.target),
+    ):
+        problem = checkpoint.weights_only_problem(obj.state_dict(), f"{section}.state_dict()")
+        if problem:
+            name = str(cfg[section].name)
+            dist, version = registry._dist_of(registry.entry_point(group, name))
+            raise RunError(
+                f"training stopped at iteration {it}, before its checkpoint was written: "
+                f"the {registry._kind('drat.' + group)} {name!r} ({dist} {version}) keeps "
+                f"state a checkpoint cannot hold: {problem}. `drat eval` and `--resume` could "
+                "never read such a checkpoint, so the run stops now rather than at its end; "
+                "fix the plugin's state_dict and start the run again."
+            )
+
+
 def diverged(run_dir: Path, it: int, start: int, what: str) -> DivergedError:
     latest = run_dir / CHECKPOINTS / LATEST
     if latest.is_file() and it > 0:
@@ -416,6 +438,8 @@ def run_loop(
                 row["time/eval_s"] = time.perf_counter() - t1
                 row["time/iteration_s"] = time.perf_counter() - t0
                 state = checkpoint_payload(cfg, comps, it, buffers=True)
+                if it == start:  # this process's first checkpoint: fail now, not at the end
+                    check_checkpointable(cfg, comps, it)
                 bad = checkpoint.nonfinite(state["base"], "base")
                 if bad:  # parameters or optimiser state: checked before anything is written
                     what = f"the agent's state in {checkpoint.summarise(bad)}"
