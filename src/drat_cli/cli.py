@@ -114,7 +114,17 @@ def plugin_options(fn):
 
 
 def compose_from_options(
-    env, base, relabel, target, method, preset, config_file, backend, overrides, seed=None
+    env,
+    base,
+    relabel,
+    target,
+    method,
+    preset,
+    config_file,
+    backend,
+    overrides,
+    seed=None,
+    sources=None,
 ):
     from drat_cli.config import ConfigError, compose, parse_overrides, resolve_run_plugins
 
@@ -141,6 +151,7 @@ def compose_from_options(
         config_file=config_file,
         overrides=overrides,
         backend=backend,
+        sources=sources,
     )
 
 
@@ -345,15 +356,34 @@ def config_group():
 @config_group.command("show")
 @plugin_options
 @click.option("--seed", type=int, default=None)
+@click.option(
+    "--sources", is_flag=True, help="first list the layers applied, in order (later wins)"
+)
 @click.argument("overrides", nargs=-1)
 @friendly_errors
-def config_show(env, base, relabel, target, method, preset, config_file, backend, seed, overrides):
+def config_show(
+    env, base, relabel, target, method, preset, config_file, backend, seed, sources, overrides
+):
     """Print the resolved YAML for these choices."""
     from drat_cli.config import to_yaml
 
+    applied: list[str] = []
     cfg = compose_from_options(
-        env, base, relabel, target, method, preset, config_file, backend, overrides, seed
+        env,
+        base,
+        relabel,
+        target,
+        method,
+        preset,
+        config_file,
+        backend,
+        overrides,
+        seed,
+        sources=applied,
     )
+    if sources:
+        lines = ["# composed from the plugins' Config defaults, then (later wins):"]
+        click.echo("\n".join([*lines, *(f"#   {s}" for s in applied)]))
     click.echo(to_yaml(cfg), nl=False)
 
 

@@ -6,6 +6,12 @@ Layers, later wins:
     ← relabeler YAML ← target YAML ← --preset (its generic part and its `bases.<base>`
     section, then `envs.<env>` and its `bases.<base>`) ← --config FILE ← key=value overrides
 
+A plugin's YAML comes from its own distribution (`drat_registry/`, see
+`drat_cli.plugin_registry`) in the place drat's file has for a built-in, and a plugin
+family's preset sections (its distribution's `drat_registry/presets/PRESET.yaml`) are
+applied right after drat's preset layer of that name (before its `extends` child).
+`drat config show --sources` lists the layers a config was composed of, in order.
+
 Bases have different keys (PEARL's `net_size` is no MAML key), so a preset gives base keys
 per base, under `bases: <base>:`; a plain `base:` section in a preset applies to every base.
 
@@ -344,6 +350,39 @@ def _check_env_names(per_env: dict[str, Any], where: str) -> None:
             )
 
 
+def plugin_yaml(kind: str, name: str) -> tuple[str, dict[str, Any] | None]:
+    """(where, data) of the registry YAML of the plugin `name` of `kind` (envs, bases,
+    relabelers, targets): drat's file for a built-in, the plugin's own for a plugin."""
+    from drat_cli import plugin_registry
+
+    group = "drat." + kind
+    if plugin_registry.is_plugin(group, name):
+        found = plugin_registry.plugin_file(kind, group, name)
+        if found is None:
+            return f"{kind}/{name}.yaml", None
+        return found[0], _parse_yaml(found[1], found[0])
+    return f"registry/{kind}/{name}.yaml", read_registry_yaml(kind, name)
+
+
+def plugin_preset_envs(preset: str, env: str) -> tuple[str, dict[str, Any]] | None:
+    """(where, section) of the plugin family `env`'s own settings for the preset layer
+    `preset`, from its distribution's preset file; None when it has none."""
+    from drat_cli import plugin_registry
+
+    found = plugin_registry.preset_section(preset, env)
+    if found is None:
+        return None
+    where, text, plain = found
+    try:
+        envs = plugin_registry.check_preset_layer(
+            _parse_yaml(text, where), where, plugin_registry.own_families(env)
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    section = envs.get(plain)
+    return None if section is None else (where, section)
+
+
 def read_named_yaml(kind: str, what: str, name: str) -> dict[str, Any]:
     """registry/KIND/NAME.yaml, or a ConfigError naming the closest and the valid names."""
     data = read_registry_yaml(kind, name)
@@ -385,9 +424,11 @@ def compose(
     overrides: list[str] | tuple[str, ...] = (),
     backend: str | None = None,
     check: bool = True,
+    sources: list[str] | None = None,
 ) -> DictConfig:
     """The resolved run config for these plugins (see the module docstring for the order),
-    range-checked unless `check` is False."""
+    range-checked unless `check` is False; the layers applied are appended to `sources`."""
+    applied: list[str] = [] if sources is None else sources
     chosen = {"env": env, "base": base, "relabel": relabel, "target": target}
     classes = {}
     for section, name in chosen.items():
@@ -408,44 +449,57 @@ def compose(
     OmegaConf.set_struct(schema, True)
     cfg = schema
 
-    env_yaml = read_registry_yaml("envs", env) or {}
-    env_yaml, env_bases = _split_section(env_yaml, "bases", f"registry/envs/{env}.yaml")
-    cfg = _merge(cfg, env_yaml, f"registry/envs/{env}.yaml")
-    base_yaml = read_registry_yaml("bases", base)
+    def apply(layer: Any, where: str) -> None:
+        nonlocal cfg
+        cfg = _merge(cfg, layer, where)
+        applied.append(where)
+
+    env_where, env_data = plugin_yaml("envs", env)
+    env_yaml, env_bases = _split_section(env_data or {}, "bases", env_where)
+    if env_data is not None:
+        apply(env_yaml, env_where)
+    base_where, base_yaml = plugin_yaml("bases", base)
     if base_yaml:
-        cfg = _merge(cfg, base_yaml, f"registry/bases/{base}.yaml")
+        apply(base_yaml, base_where)
     if base in env_bases:
-        cfg = _merge(cfg, {"base": env_bases[base]}, f"registry/envs/{env}.yaml (bases.{base})")
+        apply({"base": env_bases[base]}, f"{env_where} (bases.{base})")
     for section, kind in (("relabel", "relabelers"), ("target", "targets")):
-        layer = read_registry_yaml(kind, chosen[section])
+        where, layer = plugin_yaml(kind, chosen[section])
         if layer:
-            cfg = _merge(cfg, layer, f"registry/{kind}/{chosen[section]}.yaml")
+            apply(layer, where)
     if preset:
         for name, data in preset_layers(preset):
             where = f"registry/presets/{name}.yaml"
             generic, per_env = _split_section(data, "envs", where)
             _check_env_names(per_env, where)
-            for part, label in ((generic, ""), (per_env.get(env), f"envs.{env}")):
+            # (layer, its file, what errors call it, the section's dotted label)
+            parts = [
+                (generic, where, f"preset {name!r}", ""),
+                (per_env.get(env), where, f"preset {name!r}", f"envs.{env}"),
+            ]
+            own = plugin_preset_envs(name, env)  # a plugin family's own, after drat's
+            if own is not None:
+                parts.append((own[1], own[0], own[0], f"envs.{env}"))
+            for part, source, origin, label in parts:
                 if part is None:
                     continue
                 if not isinstance(part, dict):
-                    raise ConfigError(f"{where}: `{label}` must be a mapping.")
-                part, per_base = _split_section(part, "bases", where)
-                at = f" ({label})" if label else ""
-                cfg = _merge(cfg, part, f"preset {name!r}{at}")
+                    raise ConfigError(f"{source}: `{label}` must be a mapping.")
+                part, per_base = _split_section(part, "bases", source)
+                apply(part, f"{origin} ({label})" if label else origin)
                 if base in per_base:  # this base's own keys (each base has its own schema)
                     dotted = f"{label}.bases.{base}" if label else f"bases.{base}"
-                    cfg = _merge(cfg, {"base": per_base[base]}, f"preset {name!r} ({dotted})")
+                    apply({"base": per_base[base]}, f"{origin} ({dotted})")
     if config_file:
         path = Path(config_file)
         if not path.is_file():
             raise ConfigError(f"config file {str(path)!r} does not exist.")
         text = read_text_file(path, "config file")
-        cfg = _merge(cfg, _parse_yaml(text, str(path)), f"config file {path}")
+        apply(_parse_yaml(text, str(path)), f"config file {path}")
     if backend:
-        cfg = _merge(cfg, {"env": {"backend": backend}}, "--backend")
+        apply({"env": {"backend": backend}}, "--backend")
     if overrides:
-        cfg = _merge(cfg, parse_overrides(list(overrides)), "the command-line overrides")
+        apply(parse_overrides(list(overrides)), "the command-line overrides")
     for section, name in chosen.items():
         if "name" in cfg[section] and cfg[section].name != name:
             raise ConfigError(
