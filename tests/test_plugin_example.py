@@ -94,3 +94,140 @@ def test_train_uses_the_plugin_family_and_relabeler(cli, plugin_in_process, tmp_
     assert "drat-example" in meta
     out = cli("envs", "show", "example-line").output
     assert "-|s' - g|" in out
+
+
+def test_the_value_target_passes_check_and_trains(cli, plugin_in_process):
+    from drat_cli.plugincheck import check_plugin
+
+    assert check_plugin("drat.targets", "td-lambda").problems == ()
+    assert "td-lambda" in cli("check", "td-lambda", "example-line", "random").output
+
+
+def random_windows(B: int = 6, H: int = 5, seed: int = 0):
+    import torch
+
+    from drat_cli.api import TransferWindows
+
+    g = torch.Generator().manual_seed(seed)
+    lengths = torch.tensor([5, 3, 1, 5, 4, 2])
+    valid = torch.arange(H)[None, :] < lengths[:, None]
+    done = torch.zeros(B, H, dtype=torch.bool)
+    done[1, 2] = done[4, 3] = True  # two windows end on a terminal step
+    r = torch.randn(B, H, generator=g)
+    return TransferWindows(
+        reward=r,
+        done=done,
+        valid=valid,
+        v=torch.randn(B, H, generator=g),
+        q=torch.randn(B, H, generator=g),
+        v_next=torch.randn(B, H, generator=g),
+        v_target_next=torch.where(valid, torch.randn(B, H, generator=g), float("nan")),
+        log_pi=torch.zeros(B, H),
+        behaviour_logp=torch.zeros(B, H),
+        w_d=torch.ones(B, H),
+        source_task=torch.zeros(B, dtype=torch.long),
+        target_task=torch.ones(B, dtype=torch.long),
+    )
+
+
+def test_td_lambda_with_lambda_zero_is_td_exactly(plugin_in_process):
+    import torch
+    from drat_example.td_lambda import TDLambda, TDLambdaConfig
+    from omegaconf import OmegaConf
+
+    from drat_cli.targets.td import TDTarget
+
+    w = random_windows()
+    zero = TDLambda(OmegaConf.structured(TDLambdaConfig(lam=0.0, horizon=5)))
+    td = TDTarget().targets(w, 0.9)
+    out = zero.targets(w, 0.9)
+    assert torch.equal(out.targets, td.targets) and out.diagnostics == td.diagnostics
+    # λ = 1: the window's discounted return bootstrapped at its end (a direct computation)
+    one = TDLambda(OmegaConf.structured(TDLambdaConfig(lam=1.0, horizon=5))).targets(w, 0.9)
+    row = 1  # 3 valid steps, terminal after the third
+    r = w.reward[row]
+    expected = torch.tensor([r[0] + 0.9 * r[1] + 0.81 * r[2], r[1] + 0.9 * r[2], r[2], 0, 0])
+    assert torch.allclose(one.targets[row], expected)
+    row = 0  # 5 valid steps, bootstrapped with V̄ after the last
+    tail = w.v_target_next[row, 4]
+    assert torch.allclose(
+        one.targets[row, 3], w.reward[row, 3] + 0.9 * (w.reward[row, 4] + 0.9 * tail)
+    )
+
+
+def test_td_lambda_zero_over_single_steps_trains_exactly_as_td(cli, plugin_in_process, tmp_path):
+    from conftest import progress_numbers
+
+    runs = {}
+    for label, target in (
+        ("td", ["--target", "td"]),
+        ("lam0", ["--target", "td-lambda", "target.lam=0.0", "target.horizon=1"]),
+    ):
+        runs[label] = tmp_path / label
+        cli(
+            "train",
+            "--env",
+            "example-line",
+            "--relabel",
+            "random",
+            *target[:2],
+            "--preset",
+            "smoke",
+            "--quiet",
+            "--run-dir",
+            runs[label],
+            *target[2:],
+        )
+    assert progress_numbers(runs["td"]) == progress_numbers(runs["lam0"])
+
+
+def test_the_plugin_ships_its_family_settings_and_preset_section(cli, plugin_in_process):
+    import yaml
+
+    out = cli(
+        "config",
+        "show",
+        "--env",
+        "example-line",
+        "--method",
+        "pearl",
+        "--preset",
+        "quick",
+        "--sources",
+    ).output
+    where = "drat-example 0.1.0: drat_example/drat_registry"
+    assert f"#   {where}/envs/example-line.yaml\n" in out
+    assert f"#   {where}/envs/example-line.yaml (bases.pearl)\n" in out
+    assert f"#   {where}/presets/quick.yaml (envs.example-line.bases.pearl)\n" in out
+    cfg = yaml.safe_load(out)
+    assert cfg["base"]["reward_scale"] == 10.0  # the family's own settings
+    assert cfg["base"]["num_train_steps_per_itr"] == 100  # its quick preset section
+    assert cfg["run"]["iterations"] == 10
+    plain = yaml.safe_load(
+        cli("config", "show", "--env", "example-line", "--method", "pearl").output
+    )
+    assert plain["base"]["num_train_steps_per_itr"] == 200
+    # a built-in family never sees a plugin's preset file
+    builtin = yaml.safe_load(
+        cli(
+            "config", "show", "--env", "point-robot", "--method", "pearl", "--preset", "quick"
+        ).output
+    )
+    assert builtin["base"]["num_train_steps_per_itr"] == 400
+
+
+def test_a_plugin_preset_file_holds_only_its_own_families():
+    from drat_cli.plugin_registry import check_preset_layer
+
+    with pytest.raises(ValueError) as err:
+        check_preset_layer({"base": {"meta_batch": 2}}, "P", ["example-line"])
+    assert str(err.value) == (
+        "P: a plugin's preset file may hold only `envs:` sections of its own families "
+        "(example-line), not `base:`; a preset's generic settings are drat's."
+    )
+    with pytest.raises(ValueError) as err:
+        check_preset_layer({"envs": {"point-robot": {}}}, "P", ["example-line"])
+    assert str(err.value) == (
+        "P: `envs.point-robot` is not a family of this distribution; a plugin's preset file "
+        "may set only its own families (example-line)."
+    )

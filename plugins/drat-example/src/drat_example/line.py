@@ -2,7 +2,8 @@
 
 A task family is a class with a `Config` dataclass (its keys under `env:`), the attributes
 drat reads (sizes, horizon, backends) and a vectorised reward that works for any task id.
-Subclassing drat's `TaskFamilyBase` gives the seeded, disjoint train/test split for free.
+Subclassing drat's `TaskFamilyBase` (public API: `drat_cli.plugin`) gives the seeded,
+disjoint train/test split for free.
 """
 
 from __future__ import annotations
@@ -11,8 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drat_cli.api import TaskSet
-from drat_cli.envs.common import FamilyConfig, TaskFamilyBase
+from drat_cli.plugin import FamilyConfig, TaskFamilyBase, TaskSet
 
 
 @dataclass

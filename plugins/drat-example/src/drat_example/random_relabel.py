@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from drat_cli.api import (
+from drat_cli.plugin import (
     Batch,
     CriticView,
     EpisodeStore,

@@ -1,0 +1,96 @@
+"""`td-lambda`: the λ-return over transferred windows, a value target written as a plugin.
+
+    G_t = r_t + γ (1 − d_t) [(1 − λ) V̄(s_{t+1}) + λ G_{t+1}],
+
+with G at the step after a window's last valid step taken as V̄ there. λ = 0 is the
+built-in `td` target exactly (`r + γ (1 − d) V̄(s')`); λ = 1 the window's discounted
+return bootstrapped at its end. No importance weights: like `td`, it treats transferred
+steps as if they had been collected in the target task.
+
+A value target's `horizon` is the window length the transfer component samples; it is
+read whatever `needs_critic` says, so a multi-step target that needs only V̄
+(`needs_critic = False`, no V, Q or π evaluated) still gets windows of `horizon` steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import torch
+
+from drat_cli.plugin import DynamicsModel, PreparedWindows, TargetOutput, TransferWindows
+
+
+@dataclass
+class TDLambdaConfig:
+    """Keys under `target:` for `td-lambda`."""
+
+    name: str = "td-lambda"
+    horizon: int = 10  # window length H (the λ-return looks at most H − 1 steps ahead)
+    lam: float = 0.9  # λ: 0 is one-step TD, 1 the window's return
+
+    RANGES: ClassVar[dict[str, str]] = {"horizon": ">= 1", "lam": "[0, 1]"}
+
+
+class TDLambda:
+    """λ-returns of transferred windows; stateless."""
+
+    Config: ClassVar[type] = TDLambdaConfig
+    name = "td-lambda"
+    needs_critic: bool = False  # only V̄(s_{t+1}) is read, never V, Q or log π
+    needs_dynamics: bool = False
+    updates_rho_l: bool = False
+    needs_model_next: bool = False
+    metrics: tuple[str, ...] = ("target_mean", "target_std")
+    plots: ClassVar[dict[str, str]] = {}
+
+    def __init__(self, cfg: Any = None) -> None:
+        self.cfg = cfg if cfg is not None else TDLambdaConfig()
+        self.name = str(self.cfg.name)
+        self.horizon = int(self.cfg.horizon)
+        self.lam = float(self.cfg.lam)
+        if not 0.0 <= self.lam <= 1.0:
+            raise ValueError(f"target {self.name}: lam must lie in [0, 1] (got {self.lam}).")
+
+    def dynamics_weights(
+        self,
+        source_task: torch.Tensor,
+        target_task: torch.Tensor,
+        obs: torch.Tensor,
+        act: torch.Tensor,
+        next_obs: torch.Tensor,
+        dynamics: DynamicsModel | None = None,
+        rho_l: float = 0.0,
+        valid: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """All ones `[M, T]`: no dynamics weight."""
+        return torch.ones(tuple(torch.as_tensor(obs).shape[:2]), dtype=torch.float32), {}
+
+    @torch.no_grad()
+    def targets(self, windows: TransferWindows, gamma: float, rho_l: float = 0.0) -> TargetOutput:
+        """The λ-return of every step `[B, H]`, backwards over each window; padded steps 0."""
+        p = PreparedWindows(windows, max_log_rho_pi=0.0)
+        not_done = (~p.done).to(p.reward.dtype)
+        H = p.reward.shape[1]
+        y = torch.zeros_like(p.reward)
+        after = p.v_target_next[:, H - 1]  # G after the window: V̄ at its end
+        for t in range(H - 1, -1, -1):
+            has_next = p.valid[:, t + 1] if t + 1 < H else torch.zeros_like(p.valid[:, t])
+            g_next = torch.where(has_next, after, p.v_target_next[:, t])
+            mix = (1.0 - self.lam) * p.v_target_next[:, t] + self.lam * g_next
+            y[:, t] = p.reward[:, t] + gamma * not_done[:, t] * mix
+            after = y[:, t]
+        y = torch.where(p.valid, y, 0.0)
+        mean, std = p.masked_stats(y)
+        return TargetOutput(y, {"target_mean": mean, "target_std": std}, None, None)
+
+    def values(self, windows: TransferWindows, gamma: float) -> None:
+        """No estimator of V of its own."""
+        return None
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        del state
