@@ -4,6 +4,7 @@ runs on a sparse-goal family and a shared-reward family (the rest of the grid is
 from __future__ import annotations
 
 import csv
+import importlib.util
 import math
 
 import pytest
@@ -12,7 +13,21 @@ from drat_cli import registry
 from drat_cli.config import method_base, registry_names
 
 FAMILIES = [n for n in registry.names("envs")]
-PAIRS = [(f, b) for f in FAMILIES for b in registry.load("envs", f).backends]
+HAVE_MJX = all(importlib.util.find_spec(m) is not None for m in ("jax", "mujoco.mjx"))
+# mjx compiles each model first (15-60 s here): one family in the fast tests, the rest slow
+MJX_FAST = ("point-robot-params",)
+
+
+def pair(family: str, backend: str):
+    if backend != "mjx":
+        return (family, backend)
+    marks = [pytest.mark.skipif(not HAVE_MJX, reason="the [jax] extra is not installed")]
+    if family not in MJX_FAST:
+        marks.append(pytest.mark.slow)
+    return pytest.param(family, backend, marks=marks)
+
+
+PAIRS = [pair(f, b) for f in FAMILIES for b in registry.load("envs", f).backends]
 METHODS = registry_names("methods")
 # the smoke preset made smaller where these tests look only at whether a family (or method)
 # runs: fewer tasks and gradient steps, one evaluation at the end; every phase of

@@ -248,6 +248,8 @@ class HumanoidGoalParamsSparse(_GoalParams):
     Config = HumanoidGoalParamsSparseConfig
     name = "humanoid-goal-params-sparse"
     obs_dim, state_dim, action_dim = 350, 47, 17
+    # not mjx: MJX implements no PGS solver (humanoid.xml's), nor the observation extras
+    backends = ("mujoco", "dm-control")
     reset_noise_scale = 1e-2
     n_obs_extra = 303
     healthy_z: ClassVar[tuple[float, float]] = (1.0, 2.0)

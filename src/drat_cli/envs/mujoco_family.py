@@ -94,7 +94,7 @@ class MujocoTaskFamily(TaskFamilyBase):
     """
 
     Config: ClassVar[type] = MujocoFamilyConfig
-    backends: ClassVar[tuple[str, ...]] = ("mujoco", "dm-control")
+    backends: ClassVar[tuple[str, ...]] = ("mujoco", "dm-control", "mjx")
     frame_skip: ClassVar[int] = 1
     reset_noise_scale: ClassVar[float] = 0.0
     n_obs_extra: ClassVar[int] = 0
