@@ -79,11 +79,22 @@ def trajectories_match(name: str, precision: str) -> None:
     run_both(fam, envs, actions, RESET_SEED, lambda a, b: assert_close(a, b, tol))
 
 
+def compare(name: str, precision: str) -> None:
+    """float64 here; float32 in a process of its own (a process runs one precision)."""
+    if precision == "float64":
+        trajectories_match(name, precision)
+        return
+    done = subprocess.run(
+        [sys.executable, __file__, name, precision], capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
 @needs_mjx
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 @pytest.mark.parametrize("name", FAST)
 def test_same_observations_and_rewards_as_mujoco(name, precision):
-    trajectories_match(name, precision)
+    compare(name, precision)
 
 
 @needs_mjx
@@ -91,7 +102,15 @@ def test_same_observations_and_rewards_as_mujoco(name, precision):
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 @pytest.mark.parametrize("name", SLOW)
 def test_same_observations_and_rewards_as_mujoco_on_locomotion(name, precision):
-    trajectories_match(name, precision)
+    compare(name, precision)
+
+
+@needs_mjx
+def test_a_process_runs_one_precision():
+    fam = family("point-robot-params")
+    mjx_env(fam, 1, "float64")
+    with pytest.raises(ValueError, match="one precision per process"):
+        mjx_env(fam, 1, "float32")
 
 
 @needs_mjx
@@ -157,3 +176,7 @@ def test_importing_the_backend_does_not_import_jax():
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+if __name__ == "__main__":  # `python tests/test_mjx.py FAMILY PRECISION`: one comparison
+    trajectories_match(sys.argv[1], sys.argv[2])

@@ -48,7 +48,8 @@ class MissingExtraError(ValueError):
 
 @dataclass
 class MjxConfig:
-    # float64 matches the `mujoco` backend to 1e-9; float32 (1e-4) is the fast choice on GPUs
+    # float64 matches the `mujoco` backend to 1e-9; float32 (1e-4) is the fast choice on
+    # GPUs; one precision per process (JAX's 64-bit switch is process-wide)
     precision: str = "float64"
     cache_dir: str = ""  # empty: $JAX_COMPILATION_CACHE_DIR, else ~/.cache/drat/jax
 
@@ -66,6 +67,28 @@ def require_mjx() -> tuple[Any, Any]:
     except ImportError:
         raise MissingExtraError(EXTRA_MESSAGE) from None
     return jax, mjx
+
+
+_PRECISION: list[bool] = []  # the process's x64 setting, once the first env chose it
+
+
+def set_precision(jax: Any, precision: str) -> bool:
+    """Switch JAX's 64-bit mode for `precision`, once per process; returns x64.
+
+    JAX's x64 switch is process-wide, and programs traced under one setting must not meet
+    the other (MJX's RK4 step fails to lower when they do), so a process runs one precision.
+    """
+    x64 = precision == "float64"
+    if _PRECISION and _PRECISION[0] != x64:
+        raise ValueError(
+            f"the mjx backend runs one precision per process, and this process already "
+            f"runs {PRECISIONS[0] if _PRECISION[0] else PRECISIONS[1]}; start another "
+            f"process for {precision}."
+        )
+    if not _PRECISION:
+        jax.config.update("jax_enable_x64", x64)
+        _PRECISION.append(x64)
+    return x64
 
 
 def enable_compilation_cache(jax: Any, cache_dir: str = "") -> None:
@@ -155,26 +178,23 @@ class Programs:
     dtypes: dict[str, Any]
 
     @classmethod
-    def build(
-        cls, family: Any, base: Any, fields: list[str], x64: bool, jax: Any, mjx: Any
-    ) -> Programs:
-        with jax.enable_x64(x64):
-            try:
-                mjx_model = mjx.put_model(base)
-            except NotImplementedError as exc:
-                raise ValueError(
-                    f"MJX cannot simulate env {family.name!r}: its model uses a feature MJX "
-                    f"does not implement ({exc}); use --backend mujoco."
-                ) from None
-            missing = [n for n in fields if not hasattr(mjx_model, n)]
-            if missing:
-                raise ValueError(
-                    f"env {family.name!r}: its tasks change model fields that MJX keeps "
-                    f"elsewhere ({', '.join(missing)}); use --backend mujoco."
-                )
-            step, reset = batched_programs(mjx_model, int(family.frame_skip), jax, mjx)
-            dtypes = {n: getattr(mjx_model, n).dtype for n in fields}
-            return cls(step, reset, mjx.make_data(mjx_model), dtypes)
+    def build(cls, family: Any, base: Any, fields: list[str], jax: Any, mjx: Any) -> Programs:
+        try:
+            mjx_model = mjx.put_model(base)
+        except NotImplementedError as exc:
+            raise ValueError(
+                f"MJX cannot simulate env {family.name!r}: its model uses a feature MJX "
+                f"does not implement ({exc}); use --backend mujoco."
+            ) from None
+        missing = [n for n in fields if not hasattr(mjx_model, n)]
+        if missing:
+            raise ValueError(
+                f"env {family.name!r}: its tasks change model fields that MJX keeps "
+                f"elsewhere ({', '.join(missing)}); use --backend mujoco."
+            )
+        step, reset = batched_programs(mjx_model, int(family.frame_skip), jax, mjx)
+        dtypes = {n: getattr(mjx_model, n).dtype for n in fields}
+        return cls(step, reset, mjx.make_data(mjx_model), dtypes)
 
 
 # (MJCF, asset names, frame skip, float64) -> Programs, for the life of the process
@@ -198,7 +218,7 @@ class MjxVecEnv(SlotVecEnv):
         jax, mjx = require_mjx()
         enable_compilation_cache(jax, self.cfg.cache_dir)
         self._jax = jax
-        self._x64 = self.cfg.precision == "float64"
+        self._x64 = set_precision(jax, self.cfg.precision)
         fam = self.family
         if fam.n_obs_extra:
             raise ValueError(
@@ -209,14 +229,13 @@ class MjxVecEnv(SlotVecEnv):
         self.field_names, self._per_task = task_fields(fam, base)
         key = (fam.model_xml(), tuple(sorted(fam.model_assets())), int(fam.frame_skip), self._x64)
         if key not in _PROGRAMS:  # envs of one model share their compiled programs
-            _PROGRAMS[key] = Programs.build(fam, base, self.field_names, self._x64, jax, mjx)
+            _PROGRAMS[key] = Programs.build(fam, base, self.field_names, jax, mjx)
         programs = _PROGRAMS[key]
         self._dtypes = programs.dtypes
         self._step_fn, self._reset_fn = programs.step, programs.reset
-        with jax.enable_x64(self._x64):
-            self._data = jax.tree.map(
-                lambda x: jax.numpy.broadcast_to(x, (self.n, *x.shape)), programs.template
-            )
+        self._data = jax.tree.map(
+            lambda x: jax.numpy.broadcast_to(x, (self.n, *x.shape)), programs.template
+        )
         self._rows = {
             n: np.empty((self.n, *v.shape[1:]), dtype=np.float64) for n, v in self._per_task.items()
         }
@@ -242,17 +261,15 @@ class MjxVecEnv(SlotVecEnv):
         all_qpos[slots], all_qvel[slots] = qpos, qvel
         mask = np.zeros(self.n, dtype=bool)
         mask[slots] = True
-        with self._jax.enable_x64(self._x64):
-            self._data = self._reset_fn(self._data, all_qpos, all_qvel, mask)
+        self._data = self._reset_fn(self._data, all_qpos, all_qvel, mask)
         self.state[slots, : self._nq] = np.asarray(self._data.qpos)[slots]
         self.state[slots, self._nq : self._nqv] = np.asarray(self._data.qvel)[slots]
 
     def _advance(self, ctrl: np.ndarray, slots: np.ndarray) -> None:
         active = np.zeros(self.n, dtype=bool)
         active[slots] = True
-        with self._jax.enable_x64(self._x64):
-            self._data, qpos, qvel = self._step_fn(self._device_fields(), self._data, ctrl, active)
-            qpos, qvel = np.asarray(qpos), np.asarray(qvel)
+        self._data, qpos, qvel = self._step_fn(self._device_fields(), self._data, ctrl, active)
+        qpos, qvel = np.asarray(qpos), np.asarray(qvel)
         self.state[slots, : self._nq] = qpos[slots]
         self.state[slots, self._nq : self._nqv] = qvel[slots]
 
