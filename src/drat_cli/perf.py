@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 
 M_TRIM_THRESHOLD = -1
 M_MMAP_THRESHOLD = -3
@@ -31,3 +32,32 @@ def tune_allocator() -> bool:
         return False
     _done = ok
     return ok
+
+
+XLA_THREAD_FLAGS = ("--xla_cpu_multi_thread_eigen=", "intra_op_parallelism_threads=")
+
+
+def set_threads(n: int) -> None:
+    """Cap torch's CPU threads and XLA's (the mjx backend's) at `n` (`run.threads`), so a
+    run on a shared machine takes the cores it was given and no more."""
+    import torch
+
+    torch.set_num_threads(int(n))
+    cap_xla_threads(int(n))
+
+
+def cap_xla_threads(n: int) -> None:
+    """Ask XLA's CPU client for `n` threads through XLA_FLAGS (replacing earlier values).
+
+    XLA reads the flags once, when jax starts its CPU client, so this must run before the
+    first jax computation of the process; one thread also turns Eigen's thread pool off.
+    XLA has no exact knob for this: treat it as a cap on the intra-op parallelism only.
+    """
+    kept = [
+        flag
+        for flag in os.environ.get("XLA_FLAGS", "").split()
+        if not flag.startswith(XLA_THREAD_FLAGS)
+    ]
+    eigen = "true" if n > 1 else "false"
+    kept += [f"{XLA_THREAD_FLAGS[0]}{eigen}", f"{XLA_THREAD_FLAGS[1]}{n}"]
+    os.environ["XLA_FLAGS"] = " ".join(kept)

@@ -23,7 +23,7 @@ from omegaconf import DictConfig
 from rich.console import Console
 from rich.markup import escape
 
-from drat_cli import __version__, checkpoint, registry, rundir
+from drat_cli import __version__, checkpoint, perf, registry, rundir
 from drat_cli.config import ConfigError, to_yaml
 from drat_cli.logging import LiveDisplay, ProgressCSV, TensorBoardLog
 from drat_cli.rundir import CHECKPOINTS, LATEST, RunError
@@ -274,7 +274,7 @@ def train(
     console = console or Console()
     run_dir = Path(run_dir)
     rundir.check_new_run_dir(run_dir)  # refuse before building anything
-    torch.set_num_threads(int(cfg.run.threads))
+    perf.set_threads(int(cfg.run.threads))
     comps = build(cfg)  # bad plugin config fails here, before anything is written
     rundir.create_run_dir(run_dir)
     with DirectoryLock(run_dir, "run directory"):
@@ -305,7 +305,7 @@ def resume_run(
                 f"(give run.iterations={plan.done + 1} or more to continue it)."
             )
             return {}
-        torch.set_num_threads(int(cfg.run.threads))
+        perf.set_threads(int(cfg.run.threads))
         comps = build(cfg)
         latest = run_dir / CHECKPOINTS / LATEST
         if plan.payload is not None:
@@ -476,7 +476,7 @@ def evaluate_checkpoint(
     payload, cfg = rundir.load_checkpoint(path)
     if backend:
         cfg.env.backend = backend
-    torch.set_num_threads(int(cfg.run.threads))
+    perf.set_threads(int(cfg.run.threads))
     # unchecked: the weights of a run whose relabeler state a checkpoint cannot hold
     # (written before drat checked it) still evaluate
     comps = build(cfg, check=False)
