@@ -26,6 +26,13 @@ the rounds, which rejects interference from other processes on a shared machine;
 median-based ratio is stored as well. PEARL's collection is reported against both
 references (`ratio` to `bare+policy`, `ratio_same_policy` to `bare+pearl-policy`).
 Torch runs on `--torch-threads` threads (1).
+
+`--backend mjx` writes bench/results/backends_mjx.json instead, in the same layout: per
+family, modes `mujoco@N` and `mjx@N` for N = 10, 100 and 1000 slots (`VecEnv.step` with
+uniform random actions on N tasks, `--mjx-steps` batched steps per block, best of the
+rounds), each mjx mode's `ratio` to `mujoco@N` and its first call's time (`compile_s`:
+tracing and XLA compilation, or a load from JAX's persistent cache) apart from the timed
+blocks. jax runs on its default device (a GPU when jax's CUDA plugin is installed).
 """
 
 from __future__ import annotations
@@ -213,30 +220,135 @@ def bench_family(cls: type, rounds: int) -> dict[str, Any]:
     return out
 
 
+MJX_SLOTS = (10, 100, 1000)
+
+
+def time_steps(env: Any, actions: np.ndarray) -> float:
+    start = time.perf_counter()
+    for a in actions:
+        env.step(a)
+    return time.perf_counter() - start
+
+
+def bench_mjx_family(cls: type, rounds: int, n_steps: int, slot_counts: tuple[int, ...]) -> dict:
+    """`mujoco@N` and `mjx@N` steps/s; mjx's first call (compile) timed on its own."""
+    from drat_cli.backends.mjx import MjxBackend
+
+    fam = cls()
+    out: dict[str, Any] = {"horizon": n_steps, "frame_skip": fam.frame_skip, "modes": {}}
+    for n in slot_counts:
+        tasks = np.arange(n) % len(fam.train_ids)
+        envs = {"mujoco": MujocoBackend().make(fam, n)}
+        t0 = time.perf_counter()
+        envs["mjx"] = MjxBackend().make(fam, n)
+        build_s = time.perf_counter() - t0
+        for env in envs.values():
+            env.set_tasks(tasks)
+            env.reset(np.random.default_rng(0))
+        first = np.zeros((n, fam.action_dim))
+        t0 = time.perf_counter()
+        envs["mjx"].step(first)  # the first call traces and compiles (or loads the cache)
+        compile_s = time.perf_counter() - t0
+        times: dict[str, list[float]] = {"mujoco": [], "mjx": []}
+        for r in range(rounds + 1):  # round 0 warms up and is discarded
+            actions = np.random.default_rng(r).uniform(-1, 1, size=(n_steps, n, fam.action_dim))
+            for name in ("mujoco", "mjx") if r % 2 == 0 else ("mjx", "mujoco"):
+                envs[name].reset(np.random.default_rng(1000 + r))
+                elapsed = time_steps(envs[name], actions)
+                if r > 0:
+                    times[name].append(elapsed)
+        best = {k: min(v) for k, v in times.items()}
+        median = {k: statistics.median(v) for k, v in times.items()}
+        for name in ("mujoco", "mjx"):
+            row = {
+                "env_steps_per_s": round(n * n_steps / best[name], 1),
+                "us_per_batched_step": round(1e6 * best[name] / n_steps, 1),
+                "ratio": round(best["mujoco"] / best[name], 3),
+                "ratio_median": round(median["mujoco"] / median[name], 3),
+                "ratio_to": f"mujoco@{n}",
+            }
+            if name == "mjx":
+                row.update({"compile_s": round(compile_s, 1), "build_s": round(build_s, 1)})
+            out["modes"][f"{name}@{n}"] = row
+            print(
+                f"{fam.name:20s} {name + '@' + str(n):12s} {row['env_steps_per_s']:>10.0f} "
+                f"steps/s  ratio {row['ratio']:.3f} to mujoco@{n}"
+                + (f"  (first call {compile_s:.1f} s)" if name == "mjx" else ""),
+                flush=True,
+            )
+    return out
+
+
+def mjx_report(args: argparse.Namespace) -> dict[str, Any]:
+    import jax
+
+    from drat_cli.perf import cap_xla_threads
+
+    rounds = 2 if args.quick else 5
+    slot_counts = MJX_SLOTS[:2] if args.quick else MJX_SLOTS
+    command = "bench/bench_backends.py --backend mjx" + (" --quick" if args.quick else "")
+    report: dict[str, Any] = {
+        "command": command,
+        "slots": list(slot_counts),
+        "rounds": rounds,
+        "machine": machine(),
+        "families": {},
+    }
+    cap_xla_threads(args.torch_threads)  # before jax starts its CPU client
+    report["machine"].update(
+        {
+            "jax": jax.__version__,
+            "mujoco_mjx": version("mujoco-mjx"),
+            "jax_device": str(jax.devices()[0]),
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        }
+    )
+    for cls in (HopperParams, PointRobotParams):
+        report["families"][cls.name] = bench_mjx_family(cls, rounds, args.mjx_steps, slot_counts)
+    return report
+
+
+def machine() -> dict[str, Any]:
+    return {
+        "platform": platform.platform(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "mujoco": mujoco.__version__,
+        "dm_control": version("dm-control"),
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="3 rounds instead of 10")
     parser.add_argument("--torch-threads", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=None, help="[bench/results/backends.json]")
     parser.add_argument(
-        "--out", type=Path, default=Path(__file__).parent / "results" / "backends.json"
+        "--backend",
+        choices=("mujoco", "mjx"),
+        default="mujoco",
+        help="mjx: mjx against mujoco at 10, 100, 1000 slots (backends_mjx.json)",
     )
+    parser.add_argument("--mjx-steps", type=int, default=20, help="batched steps per mjx block")
     args = parser.parse_args()
-    rounds = 3 if args.quick else 10
     torch.set_num_threads(args.torch_threads)
+    results = Path(__file__).parent / "results"
+    if args.backend == "mjx":
+        out = args.out or results / "backends_mjx.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(mjx_report(args), indent=2) + "\n")
+        print(f"wrote {out}")
+        return
+    args.out = args.out or results / "backends.json"
+    rounds = 3 if args.quick else 10
 
     report = {
         "command": "bench/bench_backends.py" + (" --quick" if args.quick else ""),
         "slots": N_SLOTS,
         "rounds": rounds,
-        "machine": {
-            "platform": platform.platform(),
-            "cpus": os.cpu_count(),
-            "python": platform.python_version(),
-            "mujoco": mujoco.__version__,
-            "dm_control": version("dm-control"),
-            "torch": torch.__version__,
-            "torch_threads": torch.get_num_threads(),
-        },
+        "machine": machine(),
         "families": {},
     }
     for cls in (HopperParams, PointRobotParams):
