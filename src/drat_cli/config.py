@@ -69,7 +69,10 @@ class RunConfig:
     iterations: int = 500
     eval_every: int = 1
     checkpoint_every: int = 10  # keep checkpoints/iter_NNNNNN.pt every K iterations
-    threads: int = 2  # torch CPU threads
+    threads: int = 2  # torch CPU threads (and XLA's, for the mjx backend)
+    # where the networks run: auto (cuda when torch sees one), cpu, cuda; cpu by default,
+    # because determinism is promised on CPU only
+    device: str = "cpu"
     tensorboard: bool = False
 
     RANGES: ClassVar[dict[str, str]] = {
@@ -78,6 +81,7 @@ class RunConfig:
         "eval_every": ">= 1",
         "checkpoint_every": ">= 0",  # 0: no iter_NNNNNN.pt snapshots
         "threads": ">= 1",
+        "device": "{auto, cpu, cuda}",
     }
 
 

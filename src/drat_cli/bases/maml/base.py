@@ -28,6 +28,7 @@ from drat_cli.bases.maml.outer import OUTERS, PPOOuter, TRPOOuter
 from drat_cli.bases.maml.policy import PolicySpec
 from drat_cli.bases.maml.sampler import Rollouts, collect
 from drat_cli.buffers import TaskBuffers, transition_fields
+from drat_cli.device import require_cpu, resolve_device
 from drat_cli.transfer import SampleTransfer, TransferSettings
 
 VALID_RELABELERS = ("none", "return", "air")
@@ -185,6 +186,7 @@ class Maml:
         self.cfg, self.c, self.family = cfg, c, family
         self.num_evals = int(c.num_evals)
         self.horizon = int(family.max_path_length)
+        require_cpu(resolve_device(str(cfg.run.device)), "maml")
         seed = int(cfg.run.seed)
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)

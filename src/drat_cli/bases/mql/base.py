@@ -26,6 +26,7 @@ from drat_cli.bases.mql.propensity import require_sklearn
 from drat_cli.bases.mql.sampler import Rollout, rollout
 from drat_cli.bases.mql.td3 import TD3
 from drat_cli.buffers import TaskBuffers
+from drat_cli.device import require_cpu, resolve_device
 
 VALID_RELABELERS = ("none",)
 
@@ -151,6 +152,7 @@ class Mql:
         self.num_evals = int(c.num_evals)
         self.horizon = int(family.max_path_length)
         self.H = int(c.history_length)
+        require_cpu(resolve_device(str(cfg.run.device)), "mql")
         seed = int(cfg.run.seed)
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)

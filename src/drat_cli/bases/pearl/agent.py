@@ -66,7 +66,7 @@ class PearlAgent(nn.Module):
     ) -> torch.Tensor:
         """z ~ q(z | context) for each row of context [k, L, ctx]."""
         mean, var = self.encoder.posterior(context, mask)
-        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype).to(mean.device)
         return mean + var.sqrt() * eps
 
     def act(
@@ -106,7 +106,7 @@ class PearlAgent(nn.Module):
             pre_tanh = mean
             eps = (pre_tanh - mean) * torch.exp(-log_std)
         else:
-            eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+            eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype).to(mean.device)
             pre_tanh = mean + log_std.exp() * eps
         softplus_term = F.softplus(-2.0 * pre_tanh)
         return torch.tanh(pre_tanh), pre_tanh, torch.cat([eps, log_std, softplus_term], dim=-1)

@@ -25,6 +25,7 @@ from drat_cli.bases.pearl.critic_view import PearlCritic
 from drat_cli.bases.pearl.learner import METRICS, PearlLearner
 from drat_cli.bases.pearl.rollout import ONLINE, POSTERIOR, PRIOR, Phase, run_phases
 from drat_cli.buffers import EpisodeSubset, TaskBuffers, transition_fields
+from drat_cli.device import resolve_device, to_device
 from drat_cli.transfer import SampleTransfer, TransferSettings
 
 
@@ -162,6 +163,7 @@ class Pearl:
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.gen = torch.Generator().manual_seed(seed)
+        self.device = resolve_device(str(cfg.run.device))
         self.agent = PearlAgent(
             obs_dim=family.obs_dim,
             action_dim=family.action_dim,
@@ -170,7 +172,7 @@ class Pearl:
             net_depth=int(c.net_depth),
             encoder_hidden=tuple(int(h) for h in c.encoder_hidden),
             use_next_obs_in_context=bool(c.use_next_obs_in_context),
-        )
+        ).to(self.device)  # initialised on the CPU from the seed, then moved
         self.learner = PearlLearner(
             self.agent,
             policy_lr=c.policy_lr,
@@ -302,6 +304,7 @@ class Pearl:
             names=("obs", "action", self.critic_key, "next_obs", "terminal"),
         )
         self.transfer.transform_batch(context, batch, self.rng, self.gen)
+        context, batch = to_device(context, self.device), to_device(batch, self.device)
         rows = self.agent.context_rows(
             context["obs"], context["action"], context["reward"], context["next_obs"]
         )
@@ -311,7 +314,12 @@ class Pearl:
         indices = self.rng.choice(self.family.train_ids, size=int(self.c.meta_batch))
         context, batch = self.draw_batch(indices)
         latents = self.learner.infer_latents(context, self.gen)
-        transfer = self.transfer.critic_rows(indices, latents.z.detach(), self.critic, self.rng)
+        # the transfer component works on the CPU (`.cpu()` is the tensor itself there)
+        transfer = self.transfer.critic_rows(
+            indices, latents.z.detach().cpu(), self.critic, self.rng
+        )
+        if transfer is not None and self.device.type != "cpu":
+            transfer = to_device(transfer, self.device)
         return self.learner.update(
             batch["obs"],
             batch["action"],

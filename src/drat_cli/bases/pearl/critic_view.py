@@ -1,7 +1,8 @@
 """PEARL's critic as the transfer component and the relabelers see it (api.WindowCritic):
 values of windows under given latents, utilities of trajectories under tasks, start states
 and own-task context, all without gradient. It holds the networks, the buffers and the
-random streams it needs, never the base."""
+random streams it needs, never the base. Tensors come in and go out on the CPU; inside,
+the networks run where they live (`run.device`)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from drat_cli.api import WindowValues
 from drat_cli.bases.pearl.agent import PearlAgent
 from drat_cli.bases.pearl.networks import tanh_gaussian_log_prob
 from drat_cli.buffers import EpisodeSubset, TaskBuffers
+from drat_cli.device import to_device
 
 CONTEXT_FIELDS = ("obs", "action", "reward", "next_obs")
 
@@ -60,6 +62,9 @@ class PearlCritic:
         (PEARL's values read nothing of the window's other fields)."""
         del window
         agent = self.agent
+        dev = self.device
+        obs, action, pre_tanh_action = obs.to(dev), action.to(dev), pre_tanh_action.to(dev)
+        next_obs, z = next_obs.to(dev), z.to(dev)
         B, H = obs.shape[:2]
         zz = z[:, None, :].expand(B, H, z.shape[-1]).reshape(B * H, -1)
         o = obs.reshape(B * H, -1)
@@ -75,20 +80,33 @@ class PearlCritic:
             log_pi = log_pi.view(B, H)
             v, v_next = v_both[0], v_both[1]
         else:
-            v = v_next = q = log_pi = torch.zeros(B, H)
-        return WindowValues(v=v, q=q, v_next=v_next, v_target_next=v_target_next, log_pi=log_pi)
+            v = v_next = q = log_pi = torch.zeros(B, H, device=dev)
+        return WindowValues(
+            v=v.cpu(),
+            q=q.cpu(),
+            v_next=v_next.cpu(),
+            v_target_next=v_target_next.cpu(),
+            log_pi=log_pi.cpu(),
+        )
 
     def context_fields(self, task_ids: np.ndarray, n: int) -> dict[str, torch.Tensor]:
         """n context transitions per task from the encoder buffers (family reward)."""
         return self.encoder_buffer.sample(task_ids, int(n), self.gen, names=CONTEXT_FIELDS)
 
+    @property
+    def device(self) -> torch.device:
+        return self.agent.vf.last.weight.device
+
     def context(self, task_ids: np.ndarray) -> torch.Tensor:
-        """Context [k, embedding_batch_size, ctx] from the encoder buffers."""
-        b = self.context_fields(task_ids, self.embedding_batch_size)
+        """Context [k, embedding_batch_size, ctx] from the encoder buffers, on the device."""
+        b = to_device(self.context_fields(task_ids, self.embedding_batch_size), self.device)
         return self.agent.context_rows(b["obs"], b["action"], b["reward"], b["next_obs"])
 
     @torch.no_grad()
     def infer_z(self, task_ids: np.ndarray) -> torch.Tensor:
+        return self._infer_z(task_ids).cpu()
+
+    def _infer_z(self, task_ids: np.ndarray) -> torch.Tensor:
         return self.agent.sample_z(self.context(task_ids), None, self.gen)
 
     # -- for relabelers (api.CriticView) ---------------------------------------------------
@@ -105,18 +123,21 @@ class PearlCritic:
         """mean_s0 min(Q1, Q2)(s0, a ~ π(·|s0, z), z), z ~ q(z | context), per candidate."""
         agent = self.agent
 
+        dev = self.device
+
         def f(x: np.ndarray) -> torch.Tensor:
-            return torch.as_tensor(np.asarray(x), dtype=torch.float32)
+            return torch.as_tensor(np.asarray(x), dtype=torch.float32).to(dev)
 
         ctx = agent.context_rows(f(obs), f(action), f(reward), f(next_obs))
-        z = agent.sample_z(ctx, torch.as_tensor(np.asarray(mask, dtype=bool)), self.gen)
+        mask_t = torch.as_tensor(np.asarray(mask, dtype=bool)).to(dev)
+        z = agent.sample_z(ctx, mask_t, self.gen)
         s0 = f(start_obs)
         k, s = s0.shape[:2]
         zz = z[:, None, :].expand(k, s, z.shape[-1]).reshape(k * s, -1)
         s0 = s0.reshape(k * s, -1)
         a, _, _, _, _ = agent.policy(torch.cat([s0, zz], -1), self.gen)
         q = agent.qf(torch.cat([s0, a, zz], -1)).min(0).values
-        return q.view(k, s).mean(-1).numpy().astype(np.float64)
+        return q.view(k, s).mean(-1).cpu().numpy().astype(np.float64)
 
     def start_obs(self, task_ids: np.ndarray, n: int) -> np.ndarray:
         """n start observations (first steps of stored trajectories) per task, with
@@ -133,12 +154,12 @@ class PearlCritic:
     @torch.no_grad()
     def start_values(self, task_ids: np.ndarray, start_obs: np.ndarray) -> np.ndarray:
         """[K, N]: V(s0_n, z_k), z_k ~ q(z | task k's own context), for AIR's advantages."""
-        z = self.infer_z(np.asarray(task_ids))  # [K, latent]
-        s0 = torch.as_tensor(np.asarray(start_obs), dtype=torch.float32)  # [N, d]
+        z = self._infer_z(np.asarray(task_ids))  # [K, latent]
+        s0 = torch.as_tensor(np.asarray(start_obs), dtype=torch.float32).to(z.device)  # [N, d]
         k, n = z.shape[0], s0.shape[0]
         zz = z[:, None, :].expand(k, n, z.shape[-1]).reshape(k * n, -1)
         v = self.agent.vf(torch.cat([s0.repeat(k, 1), zz], -1)).view(k, n)
-        return v.numpy().astype(np.float64)
+        return v.cpu().numpy().astype(np.float64)
 
     def own_context(self, task_ids: np.ndarray, n: int) -> dict[str, np.ndarray]:
         b = self.context_fields(np.asarray(task_ids), int(n))

@@ -114,7 +114,7 @@ class PearlLearner:
     def infer_latents(self, context: torch.Tensor, generator: torch.Generator) -> TaskLatents:
         """z ~ q(z | context) for each slot of context `[S, L, ctx]`, with gradient."""
         mean, var = self.agent.encoder.posterior(context)
-        z = mean + var.sqrt() * torch.randn(mean.shape, generator=generator)
+        z = mean + var.sqrt() * torch.randn(mean.shape, generator=generator).to(mean.device)
         return TaskLatents(mean, var, z)
 
     def update(

@@ -110,7 +110,8 @@ class TanhGaussianPolicy(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Reparameterised sample: (action, pre_tanh, log_prob, mean, log_std)."""
         mean, log_std = self.distribution(x)
-        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+        # drawn from the (CPU) generator, then moved: the same numbers on every device
+        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype).to(mean.device)
         pre_tanh = mean + log_std.exp() * eps
         log_prob = tanh_gaussian_log_prob(pre_tanh, mean, log_std, eps=eps)
         return torch.tanh(pre_tanh), pre_tanh, log_prob, mean, log_std

@@ -110,12 +110,20 @@ def run_phases(
     row_start = rows * horizon
 
     weights = agent.policy_weights()
+    dev = weights[0][0].device  # the networks' device; z, context and buffers stay here
+    on_cpu = dev.type == "cpu"
     while active.any():
         obs_t = torch.from_numpy(obs.astype(np.float32, copy=False))
         with torch.no_grad():
-            action, pre_tanh, step_parts = agent.act_parts(
-                obs_t, z, deterministic, generator, weights
-            )
+            if on_cpu:
+                action, pre_tanh, step_parts = agent.act_parts(
+                    obs_t, z, deterministic, generator, weights
+                )
+            else:
+                out_dev = agent.act_parts(
+                    obs_t.to(dev), z.to(dev), deterministic, generator, weights
+                )
+                action, pre_tanh, step_parts = (x.cpu() for x in out_dev)
         action_np = action.numpy()
         out = env.step(action_np.astype(np.float64), active)  # finished slots are not simulated
         at = row_start + t
@@ -186,7 +194,7 @@ def run_phases(
                 assert sample_context is not None, "POSTERIOR phases need sample_context"
                 ctx = sample_context(slot_tasks[need_post])
                 with torch.no_grad():
-                    z[torch.as_tensor(need_post)] = agent.sample_z(ctx, None, generator)
+                    z[torch.as_tensor(need_post)] = agent.sample_z(ctx, None, generator).cpu()
             if need_online:
                 assert online_ctx is not None
                 lens = online_len[need_online]
@@ -194,7 +202,8 @@ def run_phases(
                 ctx = online_ctx[torch.as_tensor(need_online), :width]
                 mask = torch.arange(width)[None, :] < torch.from_numpy(lens)[:, None]
                 with torch.no_grad():
-                    z[torch.as_tensor(need_online)] = agent.sample_z(ctx, mask, generator)
+                    z_new = agent.sample_z(ctx.to(dev), mask.to(dev), generator)
+                    z[torch.as_tensor(need_online)] = z_new.cpu()
             resets = np.flatnonzero(ended & active)
             if len(resets):
                 obs, state = env.reset(rng, resets)

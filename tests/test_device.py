@@ -1,0 +1,100 @@
+"""`run.device`: resolution, clear refusals, CPU runs unchanged, checkpoints across devices.
+
+The CUDA tests are skipped where torch sees no GPU (this project's CPU build of torch
+never does); tests/test_golden.py holds the CPU numbers that `run.device=cpu` must keep.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+
+import pytest
+import torch
+from conftest import progress_numbers
+
+from drat_cli.device import resolve_device, to_device
+from drat_cli.perf import cap_xla_threads
+
+HAVE_CUDA = torch.cuda.is_available()
+needs_cuda = pytest.mark.skipif(not HAVE_CUDA, reason="torch sees no CUDA device")
+SMOKE = (
+    "--env", "point-robot", "--method", "pearl", "--preset", "smoke", "--quiet",
+    "run.iterations=2", "base.num_train_steps_per_itr=2",
+)  # fmt: skip
+
+
+def test_resolution():
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("auto").type == ("cuda" if HAVE_CUDA else "cpu")
+    with pytest.raises(ValueError, match="valid values: auto, cpu, cuda"):
+        resolve_device("tpu")
+
+
+@pytest.mark.skipif(HAVE_CUDA, reason="needs a machine without CUDA")
+def test_cuda_without_a_gpu_is_exit_2_naming_the_way_out(cli, tmp_path):
+    out = cli("train", *SMOKE, "--run-dir", tmp_path / "r", "run.device=cuda", expect=2).output
+    flat = " ".join(out.split())
+    assert "run.device=cuda" in flat and "run.device=cpu" in flat
+    assert "Traceback" not in out
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.skipif(HAVE_CUDA, reason="needs a machine without CUDA")
+def test_auto_on_a_cpu_machine_is_the_cpu_run(cli, tmp_path):
+    for device in ("cpu", "auto"):
+        cli("train", *SMOKE, "--run-dir", tmp_path / device, f"run.device={device}")
+    assert progress_numbers(tmp_path / "cpu") == progress_numbers(tmp_path / "auto")
+
+
+def test_eval_takes_a_device(cli, tmp_path):
+    run = tmp_path / "r"
+    cli("train", *SMOKE, "--run-dir", run)
+    cli("eval", run / "checkpoints" / "latest.pt", "--device", "cpu", "--episodes", "1")
+    assert json.loads((run / "checkpoints" / "eval.json").read_text())["episodes"] == 1
+
+
+def test_to_device_moves_nested_tensors_and_dataclasses():
+    @dataclass
+    class Rows:
+        x: torch.Tensor
+        y: torch.Tensor | None = None
+
+    t = torch.ones(2)
+    moved = to_device({"a": [t, (t,)], "b": Rows(t), "c": 3}, torch.device("cpu"))
+    assert moved["a"][0] is t and moved["a"][1][0] is t  # a no-op on the tensor's device
+    assert moved["b"].x is t and moved["b"].y is None and moved["c"] == 3
+
+
+def test_run_threads_caps_xla(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x intra_op_parallelism_threads=9")
+    cap_xla_threads(1)
+    flags = os.environ["XLA_FLAGS"].split()
+    assert flags == [
+        "--xla_dump_to=/tmp/x",
+        "--xla_cpu_multi_thread_eigen=false",
+        "intra_op_parallelism_threads=1",
+    ]
+
+
+@pytest.mark.parametrize("method", ["maml", "mql"])
+def test_bases_without_device_support_refuse_cuda(cli, tmp_path, method):
+    args = ("train", "--env", "point-robot", "--method", method, "--preset", "smoke", "--quiet")
+    out = cli(*args, "--run-dir", tmp_path / "r", "run.device=cuda", expect=2).output
+    assert "run.device" in " ".join(out.split())
+
+
+@needs_cuda
+def test_smoke_run_on_cuda(cli, tmp_path):
+    row = cli("train", *SMOKE, "--run-dir", tmp_path / "r", "run.device=cuda")
+    assert row.exit_code == 0
+
+
+@needs_cuda
+def test_checkpoint_written_on_cuda_evaluates_on_cpu(cli, tmp_path):
+    run = tmp_path / "r"
+    cli("train", *SMOKE, "--run-dir", run, "run.device=cuda")
+    cli("eval", run / "checkpoints" / "latest.pt", "--device", "cpu", "--episodes", "1")
+    result = json.loads((run / "checkpoints" / "eval.json").read_text())
+    assert result["mean"] == result["mean"]  # finite numbers, not NaN
