@@ -5,6 +5,8 @@ The matmul rate is measured in the same run, on exactly the GEMM shapes the upda
 executes (forward and backward), and the update's FLOPs are counted analytically from the
 layer sizes, so the reported fraction is "how close the update runs to the machine's
 own GEMM speed on these shapes". Measurements alternate so machine noise hits both alike.
+`device` (`drat bench --device cuda`) puts the networks, and the GEMMs they are measured
+against, on that device; collection's simulator stays on the host.
 """
 
 from __future__ import annotations
@@ -85,46 +87,57 @@ def pearl_update_gemms(obs_dim: int, action_dim: int, cfg: dict[str, Any]) -> li
     return g
 
 
-def gemm_rate(gemms: list[Gemm], repeats: int = 3) -> float:
+def synchronize(device: torch.device) -> None:
+    """Wait for queued GPU work, so that wall-clock timings include it (no-op on CPU)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def gemm_rate(gemms: list[Gemm], repeats: int = 3, device: str | torch.device = "cpu") -> float:
     """FLOP/s of executing these GEMM shapes back to back."""
+    dev = torch.device(device)
     mats = []
     for gm in gemms:
-        if gm.batch == 1:
-            mats.append((torch.randn(gm.m, gm.k), torch.randn(gm.k, gm.n), torch.empty(gm.m, gm.n)))
-        else:
-            mats.append(
-                (
-                    torch.randn(gm.batch, gm.m, gm.k),
-                    torch.randn(gm.batch, gm.k, gm.n),
-                    torch.empty(gm.batch, gm.m, gm.n),
-                )
+        lead = () if gm.batch == 1 else (gm.batch,)
+        mats.append(
+            (
+                torch.randn(*lead, gm.m, gm.k, device=dev),
+                torch.randn(*lead, gm.k, gm.n, device=dev),
+                torch.empty(*lead, gm.m, gm.n, device=dev),
             )
+        )
     flops = sum(gm.flops for gm in gemms)
     for a, b, c in mats:  # warm-up
         torch.matmul(a, b, out=c)
+    synchronize(dev)
     t0 = time.perf_counter()
     for _ in range(repeats):
         for a, b, c in mats:
             torch.matmul(a, b, out=c)
+    synchronize(dev)
     return flops * repeats / (time.perf_counter() - t0)
 
 
-def build_pearl(env: str, overrides: dict[str, Any], seed: int = 0):
+def build_pearl(env: str, overrides: dict[str, Any], seed: int = 0, device: str = "cpu"):
     from drat_cli.config import compose
     from drat_cli.train import build
 
     dotlist = [
         f"base.{k}={json.dumps(v) if isinstance(v, list) else v}" for k, v in overrides.items()
     ]
-    cfg = compose(env, "pearl", "none", "td", overrides=[*dotlist, f"run.seed={seed}"])
+    run = [f"run.seed={seed}", f"run.device={device}"]
+    cfg = compose(env, "pearl", "none", "td", overrides=[*dotlist, *run])
     return cfg, build(cfg)
 
 
-def bench_updates(threads: int = 2, rounds: int = 5, steps_per_round: int = 10) -> dict[str, Any]:
+def bench_updates(
+    threads: int = 2, rounds: int = 5, steps_per_round: int = 10, device: str = "cpu"
+) -> dict[str, Any]:
     """Gradient steps per second at the paper sizes on point-robot, and the GEMM fraction."""
     torch.set_num_threads(threads)
-    cfg, comps = build_pearl("point-robot", {**PAPER, "num_initial_steps": 200})
+    cfg, comps = build_pearl("point-robot", {**PAPER, "num_initial_steps": 200}, device=device)
     base = comps.base
+    dev = base.device
     base.initial_collection()
     fam = comps.family
     gemms = pearl_update_gemms(fam.obs_dim, fam.action_dim, PAPER)
@@ -133,16 +146,19 @@ def bench_updates(threads: int = 2, rounds: int = 5, steps_per_round: int = 10) 
         base.gradient_step()
     step_times, rates = [], []
     for _ in range(rounds):
+        synchronize(dev)
         t0 = time.perf_counter()
         for _ in range(steps_per_round):
             base.gradient_step()
+        synchronize(dev)
         step_times.append((time.perf_counter() - t0) / steps_per_round)
-        rates.append(gemm_rate(gemms))
+        rates.append(gemm_rate(gemms, device=dev))
     step = statistics.median(step_times)
     rate = statistics.median(rates)
     achieved = flops / step
     return {
         "sizes": PAPER,
+        "device": str(dev),
         "threads": threads,
         "gradient_steps_per_s": 1.0 / step,
         "seconds_per_step": step,
@@ -156,13 +172,18 @@ def bench_updates(threads: int = 2, rounds: int = 5, steps_per_round: int = 10) 
 
 
 def bench_collection(
-    n_tasks: int = 16, steps_per_task: int = 2000, rounds: int = 3, threads: int = 2
+    n_tasks: int = 16,
+    steps_per_task: int = 2000,
+    rounds: int = 3,
+    threads: int = 2,
+    device: str = "cpu",
 ) -> dict[str, Any]:
     """Env steps per second of batched collection (one policy forward for all tasks)."""
     from drat_cli.bases.pearl.rollout import PRIOR, Phase
 
     torch.set_num_threads(threads)
-    cfg, comps = build_pearl("point-robot", {**PAPER, "num_tasks_sample": n_tasks})
+    overrides = {**PAPER, "num_tasks_sample": n_tasks}
+    cfg, comps = build_pearl("point-robot", overrides, device=device)
     base = comps.base
     tasks = comps.family.train_ids[:n_tasks]
     rates = []
@@ -181,24 +202,34 @@ def bench_collection(
     }
 
 
-def run_pearl_bench(out_dir: Path, quick: bool = False) -> dict[str, Any]:
+def run_pearl_bench(out_dir: Path, quick: bool = False, device: str = "cpu") -> dict[str, Any]:
+    """pearl.json (cpu) or pearl_<device>.json: the CPU figures are never overwritten by
+    another device's."""
+    from drat_cli.device import resolve_device
     from drat_cli.perf import tune_allocator
 
     tune_allocator()
+    dev = resolve_device(device)
     rounds = 2 if quick else 5
-    result = {
+    result: dict[str, Any] = {
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor(),
             "torch": torch.__version__,
+            "device": str(dev),
+            "gpu": torch.cuda.get_device_name(dev) if dev.type == "cuda" else None,
         },
-        "updates": bench_updates(rounds=rounds, steps_per_round=3 if quick else 10),
+        "updates": bench_updates(
+            rounds=rounds, steps_per_round=3 if quick else 10, device=dev.type
+        ),
         "collection": bench_collection(
-            steps_per_task=400 if quick else 2000, rounds=2 if quick else 3
+            steps_per_task=400 if quick else 2000, rounds=2 if quick else 3, device=dev.type
         ),
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "pearl.json").write_text(json.dumps(result, indent=2) + "\n")
+    name = "pearl.json" if dev.type == "cpu" else f"pearl_{dev.type}.json"
+    (out_dir / name).write_text(json.dumps(result, indent=2) + "\n")
+    result["file"] = str(out_dir / name)
     return result
 
 

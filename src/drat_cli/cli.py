@@ -251,8 +251,14 @@ def train(
 )
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--backend", default=None, help="evaluate on another simulator backend")
+@click.option(
+    "--device",
+    type=click.Choice(["auto", "cpu", "cuda"]),
+    default=None,
+    help="where the networks run [the checkpoint's run.device]",
+)
 @friendly_errors
-def eval_cmd(checkpoint, split, episodes, seed, backend):
+def eval_cmd(checkpoint, split, episodes, seed, backend, device):
     """Evaluate a saved agent on the test (or train) tasks; writes eval.json beside it."""
     from drat_cli.config import ConfigError
     from drat_cli.train import evaluate_checkpoint
@@ -261,7 +267,7 @@ def eval_cmd(checkpoint, split, episodes, seed, backend):
         raise ConfigError(f"--episodes must be at least 1 (got {episodes}).")
     path = Path(checkpoint)
     with console.status(f"evaluating {path} on the {split} tasks"):
-        result = evaluate_checkpoint(path, split, episodes, seed, backend)
+        result = evaluate_checkpoint(path, split, episodes, seed, backend, device)
     table = Table(title=f"{result['env']} · {split} tasks · iteration {result['iteration']}")
     table.add_column("task", justify="right")
     table.add_column("return", justify="right")
@@ -583,15 +589,22 @@ def sweep_cmd(
 @click.option(
     "--out", "out_dir", type=click.Path(file_okay=False), default="bench/results", show_default=True
 )
+@click.option(
+    "--device",
+    type=click.Choice(["auto", "cpu", "cuda"]),
+    default="cpu",
+    show_default=True,
+    help="where the networks run (cuda: results in pearl_cuda.json)",
+)
 @friendly_errors
-def bench_cmd(quick, out_dir):
+def bench_cmd(quick, out_dir, device):
     """PEARL gradient steps/s vs this machine's GEMM rate, and collection env steps/s."""
     from drat_cli.bench import run_pearl_bench
 
-    with console.status("benchmarking PEARL updates and collection"):
-        result = run_pearl_bench(Path(out_dir), quick=quick)
+    with console.status(f"benchmarking PEARL updates and collection ({device})"):
+        result = run_pearl_bench(Path(out_dir), quick=quick, device=device)
     up, col = result["updates"], result["collection"]
-    table = Table(title="drat bench (results in " + str(Path(out_dir) / "pearl.json") + ")")
+    table = Table(title=f"drat bench on {up['device']} (results in {result['file']})")
     table.add_column("measure")
     table.add_column("value", justify="right")
     table.add_column("target", justify="right")

@@ -469,13 +469,22 @@ def run_loop(
 
 
 def evaluate_checkpoint(
-    path: Path, split: str, episodes: int | None, seed: int, backend: str | None = None
+    path: Path,
+    split: str,
+    episodes: int | None,
+    seed: int,
+    backend: str | None = None,
+    device: str | None = None,
 ) -> dict[str, Any]:
     """Rebuild the agent from the checkpoint's embedded config and run the base's evaluation
-    (oyster's protocol: the returns of the last exploration trajectory on every task)."""
+    (oyster's protocol: the returns of the last exploration trajectory on every task).
+    Checkpoints are read onto the CPU and copied into the agent wherever `device` puts it,
+    so one written on cuda evaluates on cpu and the other way round."""
     payload, cfg = rundir.load_checkpoint(path)
     if backend:
         cfg.env.backend = backend
+    if device:
+        cfg.run.device = device
     perf.set_threads(int(cfg.run.threads))
     # unchecked: the weights of a run whose relabeler state a checkpoint cannot hold
     # (written before drat checked it) still evaluate
