@@ -42,6 +42,12 @@ def test_cuda_without_a_gpu_is_exit_2_naming_the_way_out(cli, tmp_path):
 
 
 @pytest.mark.skipif(HAVE_CUDA, reason="needs a machine without CUDA")
+def test_bench_on_cuda_without_a_gpu_is_exit_2(cli, tmp_path):
+    out = cli("bench", "--device", "cuda", "--quick", "--out", tmp_path, expect=2).output
+    assert "run.device=cpu" in " ".join(out.split()) and "Traceback" not in out
+
+
+@pytest.mark.skipif(HAVE_CUDA, reason="needs a machine without CUDA")
 def test_auto_on_a_cpu_machine_is_the_cpu_run(cli, tmp_path):
     for device in ("cpu", "auto"):
         cli("train", *SMOKE, "--run-dir", tmp_path / device, f"run.device={device}")

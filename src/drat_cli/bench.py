@@ -205,11 +205,15 @@ def bench_collection(
 def run_pearl_bench(out_dir: Path, quick: bool = False, device: str = "cpu") -> dict[str, Any]:
     """pearl.json (cpu) or pearl_<device>.json: the CPU figures are never overwritten by
     another device's."""
+    from drat_cli.config import ConfigError
     from drat_cli.device import resolve_device
     from drat_cli.perf import tune_allocator
 
     tune_allocator()
-    dev = resolve_device(device)
+    try:
+        dev = resolve_device(device)
+    except ValueError as exc:  # cuda where torch sees none: exit code 2, not a traceback
+        raise ConfigError(str(exc)) from None
     rounds = 2 if quick else 5
     result: dict[str, Any] = {
         "machine": {
