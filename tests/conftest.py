@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import csv
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -68,3 +70,25 @@ def progress_numbers(run_dir: Path) -> list[dict[str, str]]:
     with (Path(run_dir) / "progress.csv").open(newline="") as fh:
         rows = list(csv.DictReader(fh))
     return [{k: v for k, v in r.items() if not k.startswith(TIMING_PREFIX)} for r in rows]
+
+
+def pip_install_into(source: Path, site: Path) -> None:
+    """Install the package at `source` into the folder `site` (no dependencies, no build
+    isolation: the test environment already has setuptools), as a user's pip would."""
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "--target",
+            str(site),
+            str(source),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )

@@ -3,11 +3,11 @@ mistake per plugin, installed like a third-party package (pip install into a fol
 
 from __future__ import annotations
 
-import subprocess
 import sys
 import textwrap
 
 import pytest
+from conftest import pip_install_into
 
 from drat_cli import registry
 
@@ -198,23 +198,7 @@ def throwaway_site(tmp_path_factory):
     for name, text in (("families", FAMILIES), ("relabelers", RELABELERS), ("targets", TARGETS)):
         (package / f"{name}.py").write_text(textwrap.dedent(text))
     site = tmp_path_factory.mktemp("site")
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "install",
-            "-q",
-            "--no-deps",
-            "--no-build-isolation",
-            "--target",
-            str(site),
-            str(source),
-        ],
-        check=True,
-        capture_output=True,
-        timeout=300,
-    )
+    pip_install_into(source, site)
     return site
 
 

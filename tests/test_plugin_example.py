@@ -4,11 +4,11 @@ of its own), is seen by list and train."""
 from __future__ import annotations
 
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from conftest import pip_install_into
 
 from drat_cli import registry
 
@@ -28,23 +28,7 @@ def plugin_site(tmp_path_factory):
         ignore=shutil.ignore_patterns("build", "dist", "*.egg-info", "__pycache__"),
     )
     site = tmp_path_factory.mktemp("site")
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "install",
-            "-q",
-            "--no-deps",
-            "--no-build-isolation",
-            "--target",
-            str(site),
-            str(source),
-        ],
-        check=True,
-        capture_output=True,
-        timeout=300,
-    )
+    pip_install_into(source, site)
     return site
 
 
