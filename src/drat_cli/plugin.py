@@ -21,6 +21,7 @@ Building blocks a plugin may subclass or call:
 - `step_rewards`, `reward_matrix`, `dense_rewards`, `transfer_batch`: the vectorised
   relabelling helpers the built-in relabelers use.
 - `PreparedWindows`: a value target's view of `TransferWindows` with masks applied.
+- `UnweightedTarget`: a value target's members when it has no dynamics weight and no state.
 """
 
 from __future__ import annotations
@@ -61,6 +62,7 @@ from drat_cli.relabel.episodes import (
     transfer_batch,
 )
 from drat_cli.targets.estimators import PreparedWindows
+from drat_cli.targets.td import UnweightedTarget
 
 __all__ = [
     "PLUGIN_GROUPS",
@@ -78,6 +80,7 @@ __all__ = [
     "MujocoFamilyConfig",
     "MujocoTaskFamily",
     "PreparedWindows",
+    "UnweightedTarget",
     "Relabeler",
     "RelabelerDefaults",
     "StepOut",

@@ -27,7 +27,36 @@ class TDConfig:
     RANGES: ClassVar[dict[str, str]] = {"horizon": ">= 1"}
 
 
-class TDTarget:
+class UnweightedTarget:
+    """The members of a stateless value target without dynamics weights (w_d ≡ 1), no V
+    estimator of its own and nothing to checkpoint: `td`'s, and a plugin's to inherit."""
+
+    def dynamics_weights(
+        self,
+        source_task: torch.Tensor,
+        target_task: torch.Tensor,
+        obs: torch.Tensor,
+        act: torch.Tensor,
+        next_obs: torch.Tensor,
+        dynamics: DynamicsModel | None = None,
+        rho_l: float = 0.0,
+        valid: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """All ones `[M, T]`: no dynamics weight."""
+        return torch.ones(tuple(torch.as_tensor(obs).shape[:2]), dtype=torch.float32), {}
+
+    def values(self, windows: TransferWindows, gamma: float) -> None:
+        """No estimator of V of its own."""
+        return None
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        del state
+
+
+class TDTarget(UnweightedTarget):
     """One-step relabelled TD target; stateless."""
 
     Config: ClassVar[type] = TDConfig
@@ -44,20 +73,6 @@ class TDTarget:
         self.cfg = cfg if cfg is not None else self.Config()
         self.name = str(self.cfg.name)
 
-    def dynamics_weights(
-        self,
-        source_task: torch.Tensor,
-        target_task: torch.Tensor,
-        obs: torch.Tensor,
-        act: torch.Tensor,
-        next_obs: torch.Tensor,
-        dynamics: DynamicsModel | None = None,
-        rho_l: float = 0.0,
-        valid: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, dict[str, float]]:
-        """All ones `[M, T]`: td uses no dynamics weight."""
-        return torch.ones(tuple(torch.as_tensor(obs).shape[:2]), dtype=torch.float32), {}
-
     @torch.no_grad()
     def targets(self, windows: TransferWindows, gamma: float, rho_l: float = 0.0) -> TargetOutput:
         """`r + γ (1 − done) V̄(s_{t+1})` per step `[B, H]`; padded steps get 0."""
@@ -66,13 +81,3 @@ class TDTarget:
         y = torch.where(p.valid, p.reward + gamma * not_done * p.v_target_next, 0.0)
         mean, std = p.masked_stats(y)
         return TargetOutput(y, {"target_mean": mean, "target_std": std}, None, None)
-
-    def values(self, windows: TransferWindows, gamma: float) -> None:
-        """td has no estimator of V of its own."""
-        return None
-
-    def state_dict(self) -> dict[str, Any]:
-        return {}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        del state

@@ -19,7 +19,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from drat_cli.plugin import DynamicsModel, PreparedWindows, TargetOutput, TransferWindows
+from drat_cli.plugin import PreparedWindows, TargetOutput, TransferWindows, UnweightedTarget
 
 
 @dataclass
@@ -33,8 +33,9 @@ class TDLambdaConfig:
     RANGES: ClassVar[dict[str, str]] = {"horizon": ">= 1", "lam": "[0, 1]"}
 
 
-class TDLambda:
-    """λ-returns of transferred windows; stateless."""
+class TDLambda(UnweightedTarget):
+    """λ-returns of transferred windows; stateless, with no dynamics weight
+    (`UnweightedTarget` gives those members)."""
 
     Config: ClassVar[type] = TDLambdaConfig
     name = "td-lambda"
@@ -53,20 +54,6 @@ class TDLambda:
         if not 0.0 <= self.lam <= 1.0:
             raise ValueError(f"target {self.name}: lam must lie in [0, 1] (got {self.lam}).")
 
-    def dynamics_weights(
-        self,
-        source_task: torch.Tensor,
-        target_task: torch.Tensor,
-        obs: torch.Tensor,
-        act: torch.Tensor,
-        next_obs: torch.Tensor,
-        dynamics: DynamicsModel | None = None,
-        rho_l: float = 0.0,
-        valid: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, dict[str, float]]:
-        """All ones `[M, T]`: no dynamics weight."""
-        return torch.ones(tuple(torch.as_tensor(obs).shape[:2]), dtype=torch.float32), {}
-
     @torch.no_grad()
     def targets(self, windows: TransferWindows, gamma: float, rho_l: float = 0.0) -> TargetOutput:
         """The λ-return of every step `[B, H]`, backwards over each window; padded steps 0."""
@@ -84,13 +71,3 @@ class TDLambda:
         y = torch.where(p.valid, y, 0.0)
         mean, std = p.masked_stats(y)
         return TargetOutput(y, {"target_mean": mean, "target_std": std}, None, None)
-
-    def values(self, windows: TransferWindows, gamma: float) -> None:
-        """No estimator of V of its own."""
-        return None
-
-    def state_dict(self) -> dict[str, Any]:
-        return {}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        del state
