@@ -1,13 +1,14 @@
 """What an engine costs a sweep: one 4-run grid through `--executor ray` and through the
 local pool at the same concurrency, and the same runs one after another.
 
-    .venv/bin/python bench/bench_executors.py [--quick] [--out bench/results/executors.json]
+    .venv/bin/python bench/bench_executors.py [--quick] [--iterations N] [--out FILE]
 
 The grid is point-robot × {pearl, air} × seeds {0, 1} with 1 torch thread per run
 (`--threads 1`); `--quick` uses the smoke preset (2 iterations a run, for checking that the
-script works), otherwise the quick preset. Each mode is a fresh `drat sweep` process in a
-fresh sweep directory, timed from its start to its exit, so Ray's wall time includes
-starting (and stopping) its local instance. Modes:
+script works), otherwise the quick preset (20 iterations a run, about 70 minutes for the
+three modes; `--iterations 6` keeps the grid and takes about 20). Each mode is a fresh
+`drat sweep` process in a fresh sweep directory, timed from its start to its exit, so
+Ray's wall time includes starting (and stopping) its local instance. Modes:
 
 - `sequential`: `--executor local --jobs 1`;
 - `local`: `--executor local --jobs J` (J = min(4, cores));
@@ -45,12 +46,14 @@ def numbers(run_dir: Path) -> list[dict[str, str]]:
         ]
 
 
-def sweep(root: Path, mode: str, executor: str, jobs: int, preset: str) -> float:
+def sweep(root: Path, mode: str, executor: str, jobs: int, preset: str, iterations: int) -> float:
     cmd = [sys.executable, "-m", "drat_cli", "sweep", "--env", ENV]
     for m in METHODS:
         cmd += ["--method", m]
     cmd += ["--seeds", str(SEEDS), "--preset", preset, "--threads", "1", "--jobs", str(jobs)]
     cmd += ["--executor", executor, "--sweep-dir", str(root / mode)]
+    if iterations:
+        cmd.append(f"run.iterations={iterations}")
     env = {k: v for k, v in os.environ.items() if k not in ("DRAT_FAULT", "RAY_ADDRESS")}
     t0 = time.perf_counter()
     out = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -66,6 +69,13 @@ def main() -> None:
     parser.add_argument(
         "--out", type=Path, default=Path(__file__).parent / "results" / "executors.json"
     )
+    parser.add_argument(
+        "--iterations",
+        type=int,
+        default=0,
+        help="iterations a run (0: the preset's); fewer make the whole script shorter and "
+        "weigh the engine's start-up more",
+    )
     args = parser.parse_args()
     preset = "smoke" if args.quick else "quick"
     cores = os.cpu_count() or 2
@@ -79,7 +89,7 @@ def main() -> None:
         if have_ray:
             modes.insert(1, ("ray", "ray", jobs))
         for mode, executor, j in modes:
-            walls[mode] = sweep(root, mode, executor, j, preset)
+            walls[mode] = sweep(root, mode, executor, j, preset, args.iterations)
             print(f"{mode:>10}: {walls[mode]:7.1f} s", flush=True)
         runs = [f"{ENV}/{m}/seed{s}" for m in METHODS for s in range(SEEDS)]
         same = all(
@@ -88,7 +98,13 @@ def main() -> None:
             for run in runs
         )
     result: dict = {
-        "grid": {"env": ENV, "methods": list(METHODS), "seeds": SEEDS, "preset": preset},
+        "grid": {
+            "env": ENV,
+            "methods": list(METHODS),
+            "seeds": SEEDS,
+            "preset": preset,
+            "iterations": args.iterations or "the preset's",
+        },
         "quick": args.quick,
         "cores": cores,
         "jobs": jobs,

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from drat_cli import registry
+from drat_cli import config, registry
 
 
 def install_fake_dist(folder, monkeypatch, name: str, entry_points: str) -> None:
@@ -220,6 +220,20 @@ def test_list_table_columns(cli):
         assert col in out
     assert "pearl" in out and "drat-cli" in out and "ok" in out
     assert "unknown plugin group" in cli("list", "nope", expect=2).output
+
+
+def test_list_methods_shows_what_each_method_chooses(cli):
+    rows = {}
+    for line in cli("list", "methods").output.splitlines():
+        cells = [c.strip() for c in line.split("│")[1:-1]]
+        if len(cells) == 5 and cells[0] not in ("", "method"):
+            rows[cells[0]] = tuple(cells[1:])
+    assert sorted(rows) == config.registry_names("methods")
+    assert rows["drat"] == ("pearl", "air", "return", "drae-mb")
+    assert rows["maml-drat"] == ("maml", "air", "return", "drae")
+    assert rows["mql"] == ("mql", "none", "none", "td")
+    out = " ".join(cli("list", "method", expect=2).output.split())
+    assert "unknown plugin group 'method'" in out and "`drat list methods`" in out
 
 
 def test_loading_is_lazy():

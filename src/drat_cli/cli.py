@@ -89,15 +89,18 @@ def main() -> None:
 def plugin_options(fn):
     fn = click.option("--env", "env", default=None, help="task family (see `drat list envs`)")(fn)
     fn = click.option(
-        "--base", default=None, help="meta-RL base: pearl, maml [the method's base, else pearl]"
+        "--base",
+        default=None,
+        help="meta-RL base: pearl, maml, mql (see `drat list bases`) [the method's base, else "
+        "pearl]",
     )(fn)
     fn = click.option("--relabel", default=None, help=f"relabeler [{DEFAULTS['relabel']}]")(fn)
     fn = click.option("--target", default=None, help=f"value target [{DEFAULTS['target']}]")(fn)
     fn = click.option(
         "--method",
         default=None,
-        help="a method (pearl, htr, hfr, air, ist, dr, drat, drat-paper, maml, maml-drat, mql): "
-        "sets --relabel and --target, and the base unless --base is given [drat]",
+        help="a method (`drat list methods`: pearl, htr, hfr, air, ist, dr, drat, drat-paper, "
+        "maml, maml-drat, mql): sets --relabel and --target, and the base unless --base is given [drat]",
     )(fn)
     fn = click.option("--preset", default=None, help="registry preset: paper, quick, smoke, ...")(
         fn
@@ -297,10 +300,17 @@ def json_safe(value):
 @click.argument("group", required=False)
 @friendly_errors
 def list_cmd(group):
-    """List plugins (envs, backends, bases, relabelers, targets) and whether they load."""
-    from drat_cli.registry import list_plugins
+    """List plugins (envs, backends, bases, relabelers, targets) and whether they load, or
+    the registry's methods (`drat list methods`): what each `--method` chooses."""
+    from drat_cli.registry import PluginError, list_plugins
 
-    rows = list_plugins(group)
+    if group == "methods":
+        list_methods()
+        return
+    try:
+        rows = list_plugins(group)
+    except PluginError as exc:
+        raise PluginError(f"{exc} `drat list methods` lists the registry's methods.") from None
     table = Table(title="drat plugins")
     for col in ("name", "group", "distribution", "version", "status"):
         table.add_column(col, overflow="fold")
@@ -309,6 +319,21 @@ def list_cmd(group):
         table.add_row(r.name, r.group, r.distribution, r.version, escape(r.status), style=style)
     console.print(table)
     warn_stray_entry_points()
+
+
+def list_methods() -> None:
+    """One row per registry/methods/*.yaml: its base, relabelers and target."""
+    from drat_cli.config import method_spec, registry_names
+
+    table = Table(title="drat methods (registry/methods)")
+    for col in ("method", "base", "relabel", "relabel (shared reward)", "target"):
+        table.add_column(col, overflow="fold")
+    for name in registry_names("methods"):
+        spec = method_spec(name)
+        relabel = str(spec["relabel"])
+        shared = str(spec.get("relabel_shared_reward", relabel))
+        table.add_row(name, str(spec.get("base") or "pearl"), relabel, shared, str(spec["target"]))
+    console.print(table)
 
 
 @main.command("check")
@@ -453,7 +478,8 @@ def plot_cmd(directory):
     "methods",
     multiple=True,
     required=True,
-    help="method (repeatable): pearl, htr, hfr, air, ist, dr, drat",
+    help="method (repeatable; see `drat list methods`): pearl, htr, hfr, air, ist, dr, drat, "
+    "drat-paper, maml, maml-drat, mql",
 )
 @click.option(
     "--seeds",

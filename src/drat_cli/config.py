@@ -519,7 +519,8 @@ DEFAULT_METHOD = "drat"
 DEFAULT_BASE = "pearl"
 
 
-def _method_spec(method: str) -> dict[str, Any]:
+def method_spec(method: str) -> dict[str, Any]:
+    """registry/methods/<method>.yaml's `method:` mapping (relabel, target, maybe base)."""
     data = read_named_yaml("methods", "method", method)
     spec = data.get("method", {})
     if not isinstance(spec, dict) or "relabel" not in spec or "target" not in spec:
@@ -531,7 +532,7 @@ def _method_spec(method: str) -> dict[str, Any]:
 
 def method_plugins(method: str, env: str) -> tuple[str, str]:
     """(relabeler, target) that `--method` names for this family (registry/methods/)."""
-    spec = _method_spec(method)
+    spec = method_spec(method)
     try:
         family = registry.load("envs", env)
     except registry.PluginError as exc:
@@ -543,7 +544,7 @@ def method_plugins(method: str, env: str) -> tuple[str, str]:
 
 def method_base(method: str) -> str:
     """The base `--method` runs on: its YAML's `method.base`, else pearl (the paper's)."""
-    return str(_method_spec(method).get("base") or DEFAULT_BASE)
+    return str(method_spec(method).get("base") or DEFAULT_BASE)
 
 
 def method_label(env: str, relabel: str, target: str, base: str = DEFAULT_BASE) -> str:
