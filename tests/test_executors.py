@@ -254,8 +254,8 @@ def test_a_sweep_whose_driver_was_killed_skips_finished_runs_and_resumes_the_oth
     engine, cli, tmp_path, reference
 ):
     sweep = tmp_path / engine
-    # one run at a time: seed 0 finishes, then the driver (and, for the local pool, its
-    # children: one process group) is killed while seed 1 trains
+    # one run at a time: seed 0 finishes, then the driver is killed while seed 1 trains:
+    # the local pool's driver alone (its trainer must die with it), Ray's process group
     cmd = [sys.executable, "-m", "drat_cli", "sweep", *PEARL_GRID, *ENGINE_ARGS[engine]]
     env = {k: v for k, v in os.environ.items() if k not in ("DRAT_FAULT", "RAY_ADDRESS")}
     driver = subprocess.Popen(
@@ -270,7 +270,10 @@ def test_a_sweep_whose_driver_was_killed_skips_finished_runs_and_resumes_the_oth
     while not (csv.is_file() and len(csv.read_text().splitlines()) >= 2):
         assert driver.poll() is None and time.monotonic() < deadline, "the sweep ended early"
         time.sleep(0.01)
-    os.killpg(driver.pid, signal.SIGKILL)
+    if engine == "local":
+        os.kill(driver.pid, signal.SIGKILL)
+    else:
+        os.killpg(driver.pid, signal.SIGKILL)
     driver.wait()
     wait_until_free([run_dir(sweep, r) for r in PEARL_RUNS])
 

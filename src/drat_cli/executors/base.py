@@ -127,10 +127,10 @@ def open_log(job: RunJob):
     return fh
 
 
-def _die_with_parent():
+def die_with_parent():
     """Linux: a function for Popen's preexec_fn that has the trainer killed when the process
-    that started it dies (a Ray worker killed by ray.cancel or a lost node, a cancelled
-    submitit job), so that no orphan keeps the run directory's lock and a retry can resume
+    that started it dies (a sweep driver killed, a Ray worker killed by ray.cancel or a lost
+    node, a cancelled submitit job), so that no orphan keeps the run directory's lock and a retry can resume
     it. libc is looked up here, before the fork, so the child only makes the call."""
     if not sys.platform.startswith("linux"):
         return None
@@ -161,7 +161,7 @@ def execute(job: RunJob) -> Outcome:
             stdout=log,
             stderr=subprocess.STDOUT,
             env=env,
-            preexec_fn=_die_with_parent(),
+            preexec_fn=die_with_parent(),
         )
         try:
             return Outcome(proc.wait())

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import IO
 
-from drat_cli.executors.base import Outcome, RunJob, job_command, open_log
+from drat_cli.executors.base import Outcome, RunJob, die_with_parent, job_command, open_log
 
 
 class LocalExecutor:
@@ -27,8 +27,13 @@ class LocalExecutor:
             self.done.append((job, Outcome(0, skipped=True)))
             return
         log = open_log(job)
-        # the environment is inherited: job.environ holds only variables of this process
-        self.procs[job] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log)
+        # the environment is inherited: job.environ holds only variables of this process.
+        # A trainer dies with the sweep (a `kill` of the driver alone, not only of its
+        # process group), so no orphan holds a run directory that a rerun wants to resume.
+        proc = subprocess.Popen(
+            cmd, stdout=log, stderr=subprocess.STDOUT, preexec_fn=die_with_parent()
+        )
+        self.procs[job] = (proc, log)
 
     def wait_any(self, timeout: float) -> list[tuple[RunJob, Outcome]]:
         if not self.done:
