@@ -6,9 +6,11 @@ never does); tests/test_golden.py holds the CPU numbers that `run.device=cpu` mu
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 import torch
@@ -17,6 +19,19 @@ from conftest import progress_numbers
 from drat_cli.device import resolve_device, to_device
 from drat_cli.perf import cap_xla_threads
 
+RECORDED_DIR = Path(__file__).parent / "fixtures" / "device"
+# the maml and mql smoke runs recorded before they took run.device (fixtures/device/README.md)
+RECORDED = {
+    "point-robot-maml": ("--env", "point-robot", "--method", "maml"),
+    "point-robot-maml-trpo": ("--env", "point-robot", "--method", "maml", "base.outer=trpo"),
+    "point-robot-maml-drat": ("--env", "point-robot", "--method", "maml-drat"),
+    "point-robot-maml-drat-mb": (
+        "--env", "point-robot", "--base", "maml", "--relabel", "air", "--target", "drae-mb",
+    ),
+    "point-robot-params-maml-drat": ("--env", "point-robot-params", "--method", "maml-drat"),
+    "point-robot-mql": ("--env", "point-robot", "--method", "mql"),
+}  # fmt: skip
+RECORDED_FAST = {"point-robot-maml-drat", "point-robot-mql"}
 HAVE_CUDA = torch.cuda.is_available()
 needs_cuda = pytest.mark.skipif(not HAVE_CUDA, reason="torch sees no CUDA device")
 SMOKE = (
@@ -104,3 +119,19 @@ def test_checkpoint_written_on_cuda_evaluates_on_cpu(cli, tmp_path):
     cli("eval", run / "checkpoints" / "latest.pt", "--device", "cpu", "--episodes", "1")
     result = json.loads((run / "checkpoints" / "eval.json").read_text())
     assert result["mean"] == result["mean"]  # finite numbers, not NaN
+
+
+@pytest.mark.parametrize(
+    "name",
+    [pytest.param(n, marks=() if n in RECORDED_FAST else pytest.mark.slow) for n in RECORDED],
+)
+def test_maml_and_mql_on_cpu_keep_their_recorded_numbers(cli, tmp_path, name):
+    run = tmp_path / "r"
+    args = ("--preset", "smoke", "--seed", "3", "--quiet", "run.device=cpu")
+    cli("train", *RECORDED[name], *args, "--run-dir", run)
+    with (RECORDED_DIR / f"{name}.csv").open(newline="") as fh:
+        recorded = list(csv.DictReader(fh))
+    got = progress_numbers(run)
+    assert len(got) == len(recorded)
+    for want, row in zip(recorded, got, strict=True):
+        assert {k: row.get(k) for k in want} == want
