@@ -20,6 +20,10 @@ Design choices (documented here because the value targets depend on them):
   of one member, so the same code runs it.
 - Per-task data is given either as tensors `[n_tasks, N, dim]` or as sequences of
   `n_tasks` tensors `[N_k, dim]` (N_k may differ and may be 0: such tasks are not trained).
+- `device`: the members, their statistics and their Adam state live there; weights are
+  drawn on the CPU from the generator first and then moved (so a CPU ensemble is bit for
+  bit what it was before devices existed), data given as arrays is moved to it, and every
+  random draw of `fit` is made on the CPU and moved.
 - Early stopping (`fit(..., heldout=..., patience=...)`) is per member: each keeps the
   parameters of its best NLL on its task's held-out data, copied batched along the member
   dim; the Adam state is shared and left as it is. The generator advances as for the full
@@ -62,6 +66,7 @@ class DynamicsEnsemble(nn.Module):
         lr: float = 1e-3,
         weight_decay: float = 0.0,
         generator: torch.Generator | None = None,
+        device: torch.device | str = "cpu",
     ) -> None:
         super().__init__()
         if min_logstd >= max_logstd:
@@ -88,6 +93,7 @@ class DynamicsEnsemble(nn.Module):
         self.register_buffer("in_std", torch.ones(in_raw))
         self.register_buffer("out_mean", torch.zeros(self.obs_dim))
         self.register_buffer("out_std", torch.ones(self.obs_dim))
+        self.to(device)  # before the optimiser, which then holds the moved parameters
         self.optimizer = torch.optim.Adam(self.parameters(), lr=lr, weight_decay=weight_decay)
 
     # ----------------------------------------------------------------- networks
@@ -241,7 +247,8 @@ class DynamicsEnsemble(nn.Module):
         y_all = self._delta(o[members], n[members])
         n_k = counts[members].to(x_all.dtype)
         rows = torch.arange(members.numel(), device=o.device)[:, None]
-        first = last = float("nan")
+        first = float("nan")
+        last: torch.Tensor | None = None  # read once at the end: no device sync per step
         if eval_every < 1:
             raise ValueError(f"eval_every must be >= 1, got {eval_every}")
         best = (
@@ -259,12 +266,15 @@ class DynamicsEnsemble(nn.Module):
                 self.optimizer.step()
                 if step == 0:
                     first = float(nll.detach().mean())
-                last = float(nll.detach().mean())
+                last = nll.detach()
                 taken = step + 1
                 if best is not None and (taken % eval_every == 0 or taken == steps):
                     if best.evaluate(taken) >= patience:
                         break
-        out = {"dynamics/nll_first": first, "dynamics/nll_last": last}
+        out = {
+            "dynamics/nll_first": first,
+            "dynamics/nll_last": float("nan") if last is None else float(last.mean()),
+        }
         if best is None:
             out.update(
                 {

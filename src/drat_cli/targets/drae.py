@@ -191,27 +191,31 @@ class RecursiveTarget:
         Called once per iteration when the transfer set is built; the transfer component
         stores the result in `TransferWindows.w_d`. Padded steps (`valid` False; None: every
         step exists) get finite (ignored) weights. `rho_l` is DRaE's lower clip (Alg. 1
-        line 10), clamped to [0, 1] here.
+        line 10), clamped to [0, 1] here. The weights are computed and returned where
+        `obs` lives (the dynamics model is expected there too).
         """
-        shape = tuple(torch.as_tensor(obs).shape[:2])
+        obs = torch.as_tensor(obs)
+        shape, dev = tuple(obs.shape[:2]), obs.device
         if self.weight_kind == "none":
-            return torch.ones(shape, dtype=torch.float32), {}
+            return torch.ones(shape, dtype=torch.float32, device=dev), {}
         mask = (
-            torch.ones(shape, dtype=torch.bool)
+            torch.ones(shape, dtype=torch.bool, device=dev)
             if valid is None
-            else torch.as_tensor(valid, dtype=torch.bool).reshape(shape)
+            else torch.as_tensor(valid, dtype=torch.bool).to(dev).reshape(shape)
         )
         if self.weight_kind == "drae" and self.kernel == "one":
-            w = torch.ones(shape, dtype=torch.float32)
+            w = torch.ones(shape, dtype=torch.float32, device=dev)
             return w, _quantile_diag(w, mask)
         if dynamics is None:
             raise ValueError(f"target {self.name} needs a dynamics model for its weights")
         # padded steps are zeroed before any prediction and left out of σ and every
         # diagnostic (their weights stay finite and are ignored by the recursions)
         m3 = mask[..., None]
-        obs = torch.where(m3, torch.as_tensor(obs), 0.0)
-        act = torch.where(m3, torch.as_tensor(act), 0.0)
-        next_obs = torch.where(m3, torch.as_tensor(next_obs), 0.0)
+        obs = torch.where(m3, obs, 0.0)
+        act = torch.where(m3, torch.as_tensor(act).to(dev), 0.0)
+        next_obs = torch.where(m3, torch.as_tensor(next_obs).to(dev), 0.0)
+        source_task = torch.as_tensor(source_task).to(dev)
+        target_task = torch.as_tensor(target_task).to(dev)
         if self.weight_kind == "drae" and self.kernel != "paper":
             return self._kernel_weights(
                 source_task, target_task, obs, act, next_obs, dynamics, rho_l, mask
@@ -272,7 +276,7 @@ class RecursiveTarget:
         logs, taus = [], []
         for start in range(0, shape[0], per):
             sl = slice(start, start + per)
-            rows = torch.arange(o[sl].shape[0])
+            rows = torch.arange(o[sl].shape[0], device=o.device)
             means, stds = dynamics.predict_all_tasks(o[sl], a[sl])  # [K, m, T, d]
             y = dynamics.normalised_delta(o[sl], n[sl]).to(means)
             tau = between_task_spread(means)

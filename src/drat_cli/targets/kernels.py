@@ -110,7 +110,7 @@ def masked_quantiles(
     vals = x[valid].to(torch.float64)
     if vals.numel() == 0:
         return {q: math.nan for q in qs}
-    out = torch.quantile(vals, torch.tensor(qs, dtype=torch.float64))
+    out = torch.quantile(vals, torch.tensor(qs, dtype=torch.float64, device=vals.device))
     return {q: float(v) for q, v in zip(qs, out, strict=True)}
 
 

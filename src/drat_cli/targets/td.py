@@ -42,8 +42,9 @@ class UnweightedTarget:
         rho_l: float = 0.0,
         valid: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, float]]:
-        """All ones `[M, T]`: no dynamics weight."""
-        return torch.ones(tuple(torch.as_tensor(obs).shape[:2]), dtype=torch.float32), {}
+        """All ones `[M, T]` where `obs` lives: no dynamics weight."""
+        obs = torch.as_tensor(obs)
+        return torch.ones(tuple(obs.shape[:2]), dtype=torch.float32, device=obs.device), {}
 
     def values(self, windows: TransferWindows, gamma: float) -> None:
         """No estimator of V of its own."""

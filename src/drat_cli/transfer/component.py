@@ -17,6 +17,12 @@ every task's replay buffer from ever being emptied by moves.
 
 The component never sees the base: it is given the one trajectory store (the replay
 buffers), the base's WindowCritic and the base's random streams, and gives back tensors.
+
+Devices (`run.device`, the base's `device`): p_ψ fits and predicts there, the weights are
+computed there, and the windows drawn for a meta-batch move there before the critic
+evaluates them, so the value targets compute there and the critic rows come back there.
+The iteration's transfer set itself stays on the host, where windows are drawn (numpy
+indexing from the base's generators); on the CPU every step is what it was before.
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ from drat_cli.api import (
     WindowCritic,
 )
 from drat_cli.buffers import TaskBuffers
+from drat_cli.device import to_device
 from drat_cli.dynamics import DynamicsEnsemble
 from drat_cli.targets.estimators import rho_l_update
 from drat_cli.transfer.windows import TransferSet, evaluate_windows, sample_budget_windows
@@ -107,8 +114,10 @@ class SampleTransfer:
         family: TaskFamily,
         settings: TransferSettings,
         generator: torch.Generator,
+        device: torch.device | str = "cpu",
     ) -> None:
         self.relabeler = relabeler
+        self.device = torch.device(device)
         self.target = target
         self.family = family
         self.settings = settings
@@ -124,6 +133,7 @@ class SampleTransfer:
                 hidden=tuple(int(h) for h in settings.dynamics_hidden),
                 shared=bool(settings.dynamics_shared),
                 generator=generator,
+                device=self.device,
             )
         self.rho_l = 0.0
         self.first_movable = 0  # MOVE: episodes with smaller ids (the initial data) stay home
@@ -196,17 +206,19 @@ class SampleTransfer:
         out["transfer/trajectories"] = float(len(batch))
         if self.mode is TransferMode.HINDSIGHT:
             return out  # the relabeler keeps its pool and rewrites batches when drawn
+        dev = self.device
         w_d, self._weight_diag = self.target.dynamics_weights(
-            torch.as_tensor(batch.source_task),
-            torch.as_tensor(batch.target_task),
-            torch.as_tensor(batch.obs, dtype=torch.float32),
-            torch.as_tensor(batch.action, dtype=torch.float32),
-            torch.as_tensor(batch.next_obs, dtype=torch.float32),
+            torch.as_tensor(batch.source_task).to(dev),
+            torch.as_tensor(batch.target_task).to(dev),
+            torch.as_tensor(batch.obs, dtype=torch.float32).to(dev),
+            torch.as_tensor(batch.action, dtype=torch.float32).to(dev),
+            torch.as_tensor(batch.next_obs, dtype=torch.float32).to(dev),
             self.dynamics,
             self.rho_l,
-            valid=torch.as_tensor(batch.valid, dtype=torch.bool),
+            valid=torch.as_tensor(batch.valid, dtype=torch.bool).to(dev),
         )
-        self.transfer_set = TransferSet.from_batch(batch, self.n_tasks, w_d)
+        # the transfer set lives on the host, where windows are drawn
+        self.transfer_set = TransferSet.from_batch(batch, self.n_tasks, w_d.cpu())
         if self.target.needs_model_next:
             self.transfer_set.data["model_next_obs"] = self.model_next_obs(self.transfer_set)
         return out
@@ -284,7 +296,9 @@ class SampleTransfer:
     ) -> TransferRows | None:
         """Transferred critic rows for the meta-batch slots of tasks `slot_tasks[S]`, whose
         latents are `z[S]` (detached): windows of D_j land on the slots of task j, are
-        evaluated under that slot's z, and carry the value target's targets."""
+        evaluated under that slot's z, and carry the value target's targets. The windows
+        are drawn on the host and moved to the component's device, where the targets are
+        computed and the rows are returned."""
         ts = self.transfer_set
         if ts is None or len(ts) == 0:
             return None
@@ -292,13 +306,15 @@ class SampleTransfer:
         win, slots, rows = sample_budget_windows(ts, slot_tasks, budget, self.horizon, rng)
         if len(slots) == 0:
             return None
+        dev = self.device
+        win, slots = to_device(win, dev), slots.to(dev)
         w = evaluate_windows(
             critic,
             win,
-            z[slots],
+            z.to(dev)[slots],
             self.target.needs_critic,
-            ts.source_task[rows],
-            ts.target_task[rows],
+            ts.source_task[rows].to(dev),
+            ts.target_task[rows].to(dev),
         )
         out = self.target.targets(w, float(critic.discount), self.rho_l)
         diag = {**out.diagnostics, **self._weight_diag}
@@ -357,14 +373,16 @@ class SampleTransfer:
         m = min(int(self.settings.value_error_rows), len(ts))
         rows = torch.from_numpy(rng.choice(len(ts), size=m, replace=False))
         T = ts.data["valid"].shape[1]
-        win = {name: t[rows] for name, t in ts.data.items()}
-        win["w_d"] = ts.w_d[rows]
+        dev = self.device
+        win = to_device({name: t[rows] for name, t in ts.data.items()}, dev)
+        win["w_d"] = ts.w_d[rows].to(dev)
         targets = ts.target_task[rows].numpy()
+        source, target = ts.source_task[rows].to(dev), ts.target_task[rows].to(dev)
         with torch.no_grad():
-            z = critic.infer_z(targets)
-            w = evaluate_windows(critic, win, z, True, ts.source_task[rows], ts.target_task[rows])
+            z = critic.infer_z(targets).to(dev)
+            w = evaluate_windows(critic, win, z, True, source, target)
         gamma = float(critic.discount)
-        disc = gamma ** torch.arange(T, dtype=torch.float32)
+        disc = gamma ** torch.arange(T, dtype=torch.float32, device=dev)
         mc = (w.reward * w.valid * disc).sum(-1)
         out = {"diag/value_error_v": float((w.v[:, 0].mean() - mc.mean()).abs())}
         values = self.target.values(w, gamma)

@@ -216,6 +216,7 @@ class Pearl:
             family,
             TransferSettings.from_config(c),
             generator=self.gen,
+            device=self.device,
         )
         self.metrics = ("collect/steps", *METRICS, *self.transfer.metrics)
         self.display = DISPLAY
@@ -314,12 +315,8 @@ class Pearl:
         indices = self.rng.choice(self.family.train_ids, size=int(self.c.meta_batch))
         context, batch = self.draw_batch(indices)
         latents = self.learner.infer_latents(context, self.gen)
-        # the transfer component works on the CPU (`.cpu()` is the tensor itself there)
-        transfer = self.transfer.critic_rows(
-            indices, latents.z.detach().cpu(), self.critic, self.rng
-        )
-        if transfer is not None and self.device.type != "cpu":
-            transfer = to_device(transfer, self.device)
+        # the transfer component's rows come back on its device, the networks' one
+        transfer = self.transfer.critic_rows(indices, latents.z.detach(), self.critic, self.rng)
         return self.learner.update(
             batch["obs"],
             batch["action"],

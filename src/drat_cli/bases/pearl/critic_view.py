@@ -1,8 +1,9 @@
 """PEARL's critic as the transfer component and the relabelers see it (api.WindowCritic):
 values of windows under given latents, utilities of trajectories under tasks, start states
 and own-task context, all without gradient. It holds the networks, the buffers and the
-random streams it needs, never the base. Tensors come in and go out on the CPU; inside,
-the networks run where they live (`run.device`)."""
+random streams it needs, never the base. The networks run where they live (`run.device`);
+window values go back to the device their windows came from (the transfer component's,
+the same one), the relabelers' arrays to numpy on the host."""
 
 from __future__ import annotations
 
@@ -59,10 +60,11 @@ class PearlCritic:
         window: Mapping[str, torch.Tensor] | None = None,
     ) -> WindowValues:
         """V, min Q, V̄(s') and log π of `[B, H]` windows, window b under latent `z[b]`
-        (PEARL's values read nothing of the window's other fields)."""
+        (PEARL's values read nothing of the window's other fields); returned on `obs`'s
+        device."""
         del window
         agent = self.agent
-        dev = self.device
+        dev, home = self.device, obs.device
         obs, action, pre_tanh_action = obs.to(dev), action.to(dev), pre_tanh_action.to(dev)
         next_obs, z = next_obs.to(dev), z.to(dev)
         B, H = obs.shape[:2]
@@ -82,11 +84,11 @@ class PearlCritic:
         else:
             v = v_next = q = log_pi = torch.zeros(B, H, device=dev)
         return WindowValues(
-            v=v.cpu(),
-            q=q.cpu(),
-            v_next=v_next.cpu(),
-            v_target_next=v_target_next.cpu(),
-            log_pi=log_pi.cpu(),
+            v=v.to(home),
+            q=q.to(home),
+            v_next=v_next.to(home),
+            v_target_next=v_target_next.to(home),
+            log_pi=log_pi.to(home),
         )
 
     def context_fields(self, task_ids: np.ndarray, n: int) -> dict[str, torch.Tensor]:
