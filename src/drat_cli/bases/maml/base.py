@@ -9,6 +9,11 @@ weighs them and returns targets y_t, whose advantages y_t − V̂_j(s_t) join ta
 loss with weight `transfer_coef`; adapt (θ'_k = θ + α ∇J_in,k) and collect post-update
 episodes with every task's θ'_k; one outer step re-adapting from the stored pre-update
 batch. `inner_steps` > 1 collects again after every inner step (ProMP).
+
+`run.device`: θ, its Adam state, the samples, the baselines' values and advantages, the
+adaptation and the meta-gradient live on the device, with the transfer component's p_ψ and
+targets; the simulator, the store and the ridge solves of the baselines (a few small
+F × F systems in numpy, whose numbers CPU runs keep) stay on the host.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ from drat_cli.bases.maml.outer import OUTERS, PPOOuter, TRPOOuter
 from drat_cli.bases.maml.policy import PolicySpec
 from drat_cli.bases.maml.sampler import Rollouts, collect
 from drat_cli.buffers import TaskBuffers, transition_fields
-from drat_cli.device import require_cpu, resolve_device
+from drat_cli.device import resolve_device
 from drat_cli.transfer import SampleTransfer, TransferSettings
 
 VALID_RELABELERS = ("none", "return", "air")
@@ -186,7 +191,7 @@ class Maml:
         self.cfg, self.c, self.family = cfg, c, family
         self.num_evals = int(c.num_evals)
         self.horizon = int(family.max_path_length)
-        require_cpu(resolve_device(str(cfg.run.device)), "maml")
+        self.device = resolve_device(str(cfg.run.device))
         seed = int(cfg.run.seed)
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
@@ -194,7 +199,9 @@ class Maml:
         self.spec = PolicySpec(
             family.obs_dim, family.action_dim, tuple(int(h) for h in c.hidden_sizes)
         )
-        self.theta = torch.nn.Parameter(self.spec.init(self.gen, float(c.init_std)))
+        # initialised on the CPU from the seed, then moved
+        theta = self.spec.init(self.gen, float(c.init_std)).to(self.device)
+        self.theta = torch.nn.Parameter(theta)
         inner_lr, first_order = float(c.inner_lr), bool(c.first_order)
         self.outer: PPOOuter | TRPOOuter
         if str(c.outer) == "ppo":
@@ -235,6 +242,7 @@ class Maml:
             self.horizon,
             float(c.discount),
             str(c.q_hat),
+            device=self.device,
         )
         self.transfer = SampleTransfer(
             relabeler,
@@ -242,6 +250,7 @@ class Maml:
             family,
             TransferSettings.from_config(c),
             generator=self.gen,
+            device=self.device,
         )
         self.transferring = self.transfer.mode is TransferMode.TRANSFER
         # the store holds one iteration's pre-update episodes (on-policy: cleared each time)
@@ -257,33 +266,35 @@ class Maml:
     # -- samples ------------------------------------------------------------------------
     def process(self, roll: Rollouts) -> tuple[Samples, np.ndarray, torch.Tensor, torch.Tensor]:
         """The loss rows of rollouts: baselines fitted per task, GAE(λ) advantages (normalised
-        per task); returns the samples, the coefficients and the advantages' mean and std."""
-        c = self.c
+        per task); returns the samples, the coefficients and the advantages' mean and std.
+        Everything but the ridge solve runs on the device."""
+        c, dev = self.c, self.device
         k, r, T = roll.valid.shape
-        valid = torch.from_numpy(roll.valid)
-        reward = torch.from_numpy(roll.data["reward"]).double()
-        obs = torch.from_numpy(roll.data["obs"])
-        step = torch.arange(T).expand(k, r, T)
+        valid = torch.from_numpy(roll.valid).to(dev)
+        reward = torch.from_numpy(roll.data["reward"]).to(dev).double()
+        obs = torch.from_numpy(roll.data["obs"]).to(dev)
+        step = torch.arange(T, device=dev).expand(k, r, T)
         feats = bl.features(obs.double(), step, T)
         returns = bl.discounted_returns(reward, valid, float(c.discount))
         coef = bl.fit(
-            feats.reshape(k, r * T, -1).numpy(),
-            returns.reshape(k, r * T).numpy(),
+            feats.reshape(k, r * T, -1).cpu().numpy(),
+            returns.reshape(k, r * T).cpu().numpy(),
             roll.valid.reshape(k, r * T),
             float(c.baseline_reg),
         )
-        values = (feats * torch.from_numpy(coef)[:, None, None, :]).sum(-1)
+        values = (feats * torch.from_numpy(coef).to(dev)[:, None, None, :]).sum(-1)
         adv = bl.gae(reward, values, valid, float(c.discount), float(c.gae_lambda))
         flat_valid = valid.reshape(k, r * T)
         adv = adv.reshape(k, r * T)
         if bool(c.normalize_adv):
             adv, mean, std = bl.normalise(adv, flat_valid)
         else:
-            mean, std = torch.zeros(k, dtype=adv.dtype), torch.ones(k, dtype=adv.dtype)
+            mean = torch.zeros(k, dtype=adv.dtype, device=dev)
+            std = torch.ones(k, dtype=adv.dtype, device=dev)
         samples = Samples(
             obs=obs.reshape(k, r * T, -1),
-            action=torch.from_numpy(roll.data["raw_action"]).reshape(k, r * T, -1),
-            logp=torch.from_numpy(roll.data["logp"]).reshape(k, r * T),
+            action=torch.from_numpy(roll.data["raw_action"]).to(dev).reshape(k, r * T, -1),
+            logp=torch.from_numpy(roll.data["logp"]).to(dev).reshape(k, r * T),
             adv=adv.float(),
             weight=flat_valid.float(),
         )
@@ -293,28 +304,30 @@ class Maml:
         self, s: Samples, rows: TransferRows | None, mean: torch.Tensor, std: torch.Tensor
     ) -> Samples:
         """`s` with task k's transferred rows appended (advantages y − V̂_k(s) on task k's
-        own advantage scale, weight `transfer_coef`)."""
+        own advantage scale, weight `transfer_coef`). The layout is worked out on the host,
+        the rows stay on the device."""
         if rows is None or len(rows) == 0:
             return s
         assert rows.pre_tanh_action is not None and rows.behaviour_logp is not None
         assert rows.value is not None
-        k = len(s)
-        slot = rows.slot.numpy()
+        k, dev = len(s), self.device
+        slot = rows.slot.cpu().numpy()
         order = np.argsort(slot, kind="stable")
         slot = slot[order]
         counts = np.bincount(slot, minlength=k)
         width = int(counts.max())
         pos = np.arange(len(slot)) - np.concatenate([[0], np.cumsum(counts)[:-1]])[slot]
-        at = (torch.from_numpy(slot), torch.from_numpy(pos))
-        o = torch.from_numpy(order)
-        adv = (rows.target[o].double() - rows.value[o].double() - mean[slot]) / std[slot]
+        slot_t = torch.from_numpy(slot).to(dev)
+        at = (slot_t, torch.from_numpy(pos).to(dev))
+        o = torch.from_numpy(order).to(dev)
+        adv = (rows.target[o].double() - rows.value[o].double() - mean[slot_t]) / std[slot_t]
 
         def pad(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-            out = torch.zeros((k, width, *x.shape[1:]), dtype=dtype)
+            out = torch.zeros((k, width, *x.shape[1:]), dtype=dtype, device=dev)
             out[at] = x.to(dtype)
             return out
 
-        w = pad(torch.full((len(slot),), float(self.c.transfer_coef)), torch.float32)
+        w = pad(torch.full((len(slot),), float(self.c.transfer_coef), device=dev), torch.float32)
         return Samples(
             obs=torch.cat([s.obs, pad(rows.obs[o], torch.float32)], 1),
             action=torch.cat([s.action, pad(rows.pre_tanh_action[o], torch.float32)], 1),
@@ -458,7 +471,7 @@ class Maml:
         if weights_only:
             return
         self.outer.load_state_dict(state["outer"])
-        self.critic.coef = state["baselines"].clone()
+        self.critic.coef = state["baselines"].to(self.device).clone()
         self.rng.bit_generator.state = state["rng"]
         self.gen.set_state(state["gen"])
         self.transfer.load_state_dict(state["transfer"])

@@ -13,6 +13,8 @@ V̄ = V̂ (there is no target network). Q̂ has two forms (`base.q_hat`):
 Every transferred action was drawn from the pre-update policy π_θ, the very policy the
 inner step differentiates, so `behaviour_is_policy` is True: log π is the stored log μ and
 ρπ = 1 exactly. Relabelers that need a Q critic (HFR's utilities) are refused by the base.
+The coefficients live on the base's device (`run.device`); window values are computed on
+the device of their windows, start values come back to the host as numpy.
 """
 
 from __future__ import annotations
@@ -33,24 +35,36 @@ class MamlCritic:
     reward_scale = 1.0
     reward_field = "reward"
 
-    def __init__(self, n_tasks: int, n_feat: int, horizon: int, discount: float, q_hat: str):
+    def __init__(
+        self,
+        n_tasks: int,
+        n_feat: int,
+        horizon: int,
+        discount: float,
+        q_hat: str,
+        device: torch.device | str = "cpu",
+    ) -> None:
         if q_hat not in Q_HATS:
             raise ValueError(
                 f"base.q_hat={q_hat!r} is not valid; valid values: {', '.join(Q_HATS)}."
             )
-        self.coef = torch.zeros(n_tasks, n_feat, dtype=torch.float64)  # every task's baseline
+        # every task's baseline
+        self.coef = torch.zeros(n_tasks, n_feat, dtype=torch.float64, device=device)
         self.horizon = int(horizon)
         self.discount = float(discount)
         self.q_hat = q_hat
 
-    def set_baselines(self, task_ids: np.ndarray, coef: np.ndarray) -> None:
-        self.coef[torch.as_tensor(np.asarray(task_ids, dtype=np.int64))] = torch.as_tensor(
-            np.asarray(coef), dtype=torch.float64
+    def _rows(self, task_ids: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(task_ids, dtype=np.int64)).to(self.coef.device)
+
+    def set_baselines(self, task_ids: np.ndarray, coef: np.ndarray | torch.Tensor) -> None:
+        self.coef[self._rows(task_ids)] = torch.as_tensor(coef, dtype=torch.float64).to(
+            self.coef.device
         )
 
     def _value(self, obs: torch.Tensor, step: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        f = features(obs.double(), step, self.horizon)  # [B, H, F]
-        return (f * z.double()[:, None, :]).sum(-1).float()
+        f = features(obs.double(), step.to(obs.device), self.horizon)  # [B, H, F]
+        return (f * z.to(obs.device).double()[:, None, :]).sum(-1).float()
 
     @torch.no_grad()
     def window_values(
@@ -79,16 +93,18 @@ class MamlCritic:
 
     def infer_z(self, task_ids: np.ndarray) -> torch.Tensor:
         """[K, F] the tasks' baseline coefficients (their "latent" here)."""
-        return self.coef[torch.as_tensor(np.asarray(task_ids, dtype=np.int64))].float()
+        return self.coef[self._rows(task_ids)].float()
 
     # -- api.CriticView, for relabelers ---------------------------------------------------
     @torch.no_grad()
     def start_values(self, task_ids: np.ndarray, start_obs: np.ndarray) -> np.ndarray:
         """[K, N]: V̂_k(s0_n) at t = 0 (AIR's advantage tie-break)."""
-        s0 = torch.as_tensor(np.asarray(start_obs), dtype=torch.float64)
-        f = features(s0, torch.zeros(s0.shape[0], dtype=torch.long), self.horizon)  # [N, F]
-        coef = self.coef[torch.as_tensor(np.asarray(task_ids, dtype=np.int64))]  # [K, F]
-        return (coef @ f.T).numpy()
+        dev = self.coef.device
+        s0 = torch.as_tensor(np.asarray(start_obs), dtype=torch.float64).to(dev)
+        step = torch.zeros(s0.shape[0], dtype=torch.long, device=dev)
+        f = features(s0, step, self.horizon)  # [N, F]
+        coef = self.coef[self._rows(task_ids)]  # [K, F]
+        return (coef @ f.T).cpu().numpy()
 
     def utility(self, *args: np.ndarray) -> np.ndarray:
         raise ValueError("the maml base has no Q critic: relabelers that need one (hfr) cannot run")

@@ -12,6 +12,7 @@ the meta-gradient runs through the inner step(s) (losses.adapt).
   double backward through the inner step), the step scaled to KL = max_kl, then a
   backtracking line search accepting the first step that improves the surrogate with
   KL ≤ max_kl (none: θ stays).
+Everything runs where θ lives (`run.device`), the samples with it.
 """
 
 from __future__ import annotations
@@ -48,7 +49,9 @@ class PPOOuter:
         self.epochs, self.clip_eps = int(epochs), float(clip_eps)
         self.inner_lr, self.first_order = float(inner_lr), bool(first_order)
         self.target_kl, self.adaptive = float(target_inner_kl), bool(adaptive_kl)
-        self.kl_coef = torch.full((int(inner_steps),), float(init_kl_penalty), dtype=torch.float64)
+        self.kl_coef = torch.full(
+            (int(inner_steps),), float(init_kl_penalty), dtype=torch.float64, device=theta.device
+        )
 
     def step(
         self, pre: list[Samples], post: Samples, sampled_with: list[torch.Tensor]
@@ -85,8 +88,9 @@ class PPOOuter:
         return {"optim": self.optim.state_dict(), "kl_coef": self.kl_coef.clone()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.optim.load_state_dict(state["optim"])
-        self.kl_coef = torch.as_tensor(state["kl_coef"], dtype=torch.float64).clone()
+        self.optim.load_state_dict(state["optim"])  # Adam moves its state to θ's device
+        kl_coef = torch.as_tensor(state["kl_coef"], dtype=torch.float64)
+        self.kl_coef = kl_coef.to(self.theta.device).clone()
 
 
 def conjugate_gradient(

@@ -7,6 +7,8 @@ task, observations then `[K, N, obs_dim]`): the layers are batched matrix produc
 equivalent of `torch.func.vmap` over stacked parameters, differentiable to any order.
 Actions are the unsquashed Gaussian samples; the environment receives them clipped to
 [−1, 1], and every log-probability is of the unclipped sample (what the ratios need).
+The parameters may live on any device (`run.device`); noise is drawn on the CPU from the
+run's generator and moved, so CPU runs keep their numbers and a GPU run its streams.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ import math
 from dataclasses import dataclass
 
 import torch
+
+from drat_cli.device import randn_like_on
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -100,7 +104,7 @@ def sample(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(unclipped action, its log-probability) for every observation; one forward."""
     mean, log_std = distribution(spec, theta, obs)
-    eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+    eps = randn_like_on(mean.shape, generator, mean)
     action = mean + torch.exp(log_std) * eps
     logp = -0.5 * (eps * eps).sum(-1) - log_std.sum(-1) - 0.5 * spec.action_dim * LOG_2PI
     return action, logp

@@ -2,7 +2,9 @@
 
 Slot `k · R + r` of one VecEnv runs episode r of task k; each step is one batched policy
 forward over the tasks' (different) parameters `[K, P]` (policy.distribution's batched
-layers) and one batched env call; slots whose episode ended are not simulated. Each slot
+layers) and one batched env call; slots whose episode ended are not simulated. The
+forward runs where θ lives (`run.device`); observations go there and actions come back to
+the host, where the simulator is. Each slot
 runs one episode from its reset to a terminal state or the horizon, so the rollouts come
 back as padded arrays `[K, R, T, ...]` with a valid mask, ready for the losses.
 """
@@ -87,14 +89,15 @@ def collect(
     alive[:used] = True
     actions = np.zeros((n, act_dim))
     theta = theta.detach().float()
+    dev = theta.device
     for t in range(T):
         live = alive[:used]
         if not live.any():
             break
-        o = torch.from_numpy(np.ascontiguousarray(obs[:used], dtype=np.float32))
+        o = torch.from_numpy(np.ascontiguousarray(obs[:used], dtype=np.float32)).to(dev)
         if theta.dim() == 2:
             o = o.view(k, r, obs_dim)
-        raw, logp = sample(spec, theta, o, generator)
+        raw, logp = (x.cpu() for x in sample(spec, theta, o, generator))
         raw_np = raw.reshape(used, act_dim).numpy()
         clipped = np.clip(raw_np, -1.0, 1.0)
         actions[:used] = clipped
