@@ -1,4 +1,5 @@
-"""`run.device`: where a base's networks and the batches they train on live.
+"""`run.device`: where a base's networks, the batches they train on, the dynamics ensemble
+and the value targets live (every built-in base: pearl, maml, mql).
 
 Collection keeps the simulator on the host; only the networks' forward and backward passes
 move. Random numbers are always drawn from the run's CPU generators and then moved, so a
@@ -47,15 +48,6 @@ def to_device(tree: T, device: torch.device) -> T:
     if isinstance(tree, (list, tuple)):
         return type(tree)(to_device(v, device) for v in tree)
     return tree
-
-
-def require_cpu(device: torch.device, base: str) -> None:
-    """Bases whose networks do not move yet refuse any other device clearly."""
-    if device.type != "cpu":
-        raise ValueError(
-            f"the {base} base runs its networks on the CPU only so far (run.device={device}); "
-            "use run.device=cpu, or the pearl base on cuda."
-        )
 
 
 def randn_like_on(shape: Any, generator: Any, like: torch.Tensor) -> torch.Tensor:

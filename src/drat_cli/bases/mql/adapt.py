@@ -9,7 +9,8 @@ base"), on copies of the meta-trained networks, which it never changes.
    replacement), without the proximal term.
 3. `main_snap_iters` TD3 steps on pooled meta-training batches of `sample_mult · batch_size`,
    each sample's losses weighted by β, plus `prox_coef`·‖θ − θ_meta‖² for actor and critic.
-Both phases use fresh Adam optimisers at `adapt_lr`.
+Both phases use fresh Adam optimisers at `adapt_lr`. The copies, the batches and β live on
+the meta-trained networks' device; the classifier (scikit-learn) fits on the host.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from drat_cli.bases.mql.networks import Actor, Nets
 from drat_cli.bases.mql.propensity import fit_classifier, propensity
 from drat_cli.bases.mql.td3 import TD3
 from drat_cli.buffers import TaskBuffers
+from drat_cli.device import to_device
 
 BETA_FEATURES = ("meta", "adapted")
 
@@ -58,7 +60,7 @@ def features(actor: Actor, batch: hist.Batch, with_obs: bool) -> np.ndarray:
     with torch.no_grad():
         ctx = actor.context(batch.history)
         x = torch.cat([batch.obs, ctx], -1) if with_obs else ctx
-    return x.numpy()
+    return x.cpu().numpy()
 
 
 def adapt(
@@ -71,11 +73,14 @@ def adapt(
 ) -> tuple[Nets, dict[str, float]]:
     """Networks adapted to the task whose episode is task 0 of `snapshot`, and diagnostics."""
     H = s.history_length
+    dev = meta.device
     nets = meta.copy()
     td3 = TD3(nets, s.adapt_lr, s.discount, s.tau, s.policy_noise, s.noise_clip, s.policy_freq)
-    new = hist.draw_all(snapshot, 0, H)
+    new = to_device(hist.draw_all(snapshot, 0, H), dev)
     per_task = len(new) // len(train_ids) + 2
-    old = hist.draw_recent(replay, train_ids, per_task, s.snapshot_size, generator, H)
+    old = to_device(
+        hist.draw_recent(replay, train_ids, per_task, s.snapshot_size, generator, H), dev
+    )
     clf = fit_classifier(
         features(meta.actor, new, s.beta_obs_context),
         features(meta.actor, old, s.beta_obs_context),
@@ -83,7 +88,9 @@ def adapt(
         s.classifier_max_iter,
     )
     single = td3.train(
-        s.snap_iters, lambda: hist.draw_task(snapshot, 0, len(new), generator, H), generator
+        s.snap_iters,
+        lambda: to_device(hist.draw_task(snapshot, 0, len(new), generator, H), dev),
+        generator,
     )
     feature_actor = meta.actor if s.beta_features == "meta" else nets.actor
     betas: list[torch.Tensor] = []
@@ -92,11 +99,13 @@ def adapt(
         x = features(feature_actor, batch, s.beta_obs_context)
         b = propensity(clf, x, s.beta_clip, s.beta_prior_correction, s.normalized_beta)
         betas.append(b)
-        return b
+        return b.to(dev)
 
     main = td3.train(
         s.main_snap_iters,
-        lambda: hist.draw_pooled(replay, train_ids, s.sample_mult * s.batch_size, generator, H),
+        lambda: to_device(
+            hist.draw_pooled(replay, train_ids, s.sample_mult * s.batch_size, generator, H), dev
+        ),
         generator,
         beta=beta,
         prox=(meta.actor, meta.critic, s.prox_coef),

@@ -7,6 +7,10 @@ Gaussian exploration noise, all stepped together, into the store; then `num_trai
 TD3 steps on batches drawn uniformly from the pooled store, their history windows read out
 of the stored trajectories. MQL transfers only at adaptation, by its own weights, so no
 relabeler but `none` runs on it.
+
+`run.device`: the actor, the twin critic, their targets and GRUs, their Adam states, the
+drawn batches with their history windows and the adaptation's copies live on the device;
+the simulator, the store and the propensity classifier stay on the host.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from drat_cli.bases.mql.propensity import require_sklearn
 from drat_cli.bases.mql.sampler import Rollout, rollout
 from drat_cli.bases.mql.td3 import TD3
 from drat_cli.buffers import TaskBuffers
-from drat_cli.device import require_cpu, resolve_device
+from drat_cli.device import resolve_device, to_device
 
 VALID_RELABELERS = ("none",)
 
@@ -152,13 +156,15 @@ class Mql:
         self.num_evals = int(c.num_evals)
         self.horizon = int(family.max_path_length)
         self.H = int(c.history_length)
-        require_cpu(resolve_device(str(cfg.run.device)), "mql")
+        self.device = resolve_device(str(cfg.run.device))
         seed = int(cfg.run.seed)
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.gen = torch.Generator().manual_seed(seed)
         hidden = [int(h) for h in c.hidden_sizes]
-        self.nets = Nets.build(family.obs_dim, family.action_dim, hidden, int(c.context_hidden))
+        self.nets = Nets.build(
+            family.obs_dim, family.action_dim, hidden, int(c.context_hidden)
+        ).to(self.device)  # initialised on the CPU from the seed, then moved
         self.td3 = TD3(
             self.nets,
             float(c.lr),
@@ -253,9 +259,11 @@ class Mql:
         return {"collect/steps": float(steps)}
 
     def draw(self) -> hist.Batch:
-        return hist.draw_pooled(
+        """A pooled batch, drawn on the host and moved to the networks' device."""
+        batch = hist.draw_pooled(
             self.replay, self.family.train_ids, int(self.c.batch_size), self.gen, self.H
         )
+        return to_device(batch, self.device)
 
     # -- one iteration ----------------------------------------------------------------
     def train_iteration(self, iteration: int) -> dict[str, float]:

@@ -4,6 +4,8 @@ through its own one-layer GRU over the recent history (docs/design.md, "The MQL 
 A history is `[B, H, A + 1 + O]`: the previous H steps' (action, reward, observation), the
 observation being the one the action was taken in, oldest first, zeros before the episode
 began. Only the GRU's final hidden state is used (the context).
+The networks are initialised on the CPU from the seeded global generator and then moved
+to `run.device` (`Nets.to`), so CPU runs keep their numbers.
 """
 
 from __future__ import annotations
@@ -97,6 +99,16 @@ class Nets:
 
     def modules(self) -> tuple[nn.Module, nn.Module, nn.Module, nn.Module]:
         return (self.actor, self.critic, self.actor_target, self.critic_target)
+
+    def to(self, device: torch.device | str) -> Nets:
+        """All four networks moved to `device` in place (before any optimiser holds them)."""
+        for m in self.modules():
+            m.to(device)
+        return self
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.actor.parameters()).device
 
     def state_dict(self) -> dict[str, dict[str, torch.Tensor]]:
         names = ("actor", "critic", "actor_target", "critic_target")

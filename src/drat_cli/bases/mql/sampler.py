@@ -5,7 +5,9 @@ previous H (action, reward, observation) entries of the slot's own episode, zero
 its start: the window `history.gather` reads back out of the store) and one env call;
 slots whose episode ended are not simulated. Actions: `random` (uniform in [-1, 1], the
 reference code's initial collection), `explore` (the actor plus N(0, expl_noise²), clipped)
-or `deterministic` (evaluation and the adaptation snapshot).
+or `deterministic` (evaluation and the adaptation snapshot). The actor and the histories
+are on the actor's device (`run.device`); actions come back to the host, where the
+simulator is, and the exploration noise is drawn there.
 """
 
 from __future__ import annotations
@@ -77,7 +79,8 @@ def rollout(
     valid = np.zeros((k, T), bool)
     alive = np.zeros(n, dtype=bool)
     alive[:k] = True
-    hist = torch.zeros((k, H, act_dim + 1 + obs_dim))
+    dev = torch.device("cpu") if actor is None else next(actor.parameters()).device
+    hist = torch.zeros((k, H, act_dim + 1 + obs_dim), device=dev)
     actions = np.zeros((n, act_dim))
     for t in range(T):
         live = alive[:k]
@@ -89,7 +92,7 @@ def rollout(
         else:
             assert actor is not None
             with torch.no_grad():
-                a = actor(torch.from_numpy(o), hist).numpy().astype(np.float64)
+                a = actor(torch.from_numpy(o).to(dev), hist).cpu().numpy().astype(np.float64)
             if mode == "explore" and expl_noise > 0:
                 a = np.clip(a + rng.normal(0.0, expl_noise, size=a.shape), -1.0, 1.0)
         actions[:k] = a
@@ -103,7 +106,7 @@ def rollout(
         buf["step"][live, t] = t
         valid[live, t] = True
         # the newest entry last: (a_t, r_t, o_t), as history.entry orders it
-        new = torch.from_numpy(np.concatenate([a, r[:, None], o], -1).astype(np.float32))
+        new = torch.from_numpy(np.concatenate([a, r[:, None], o], -1).astype(np.float32)).to(dev)
         hist = torch.cat([hist[:, 1:], new[:, None]], 1)
         alive[:k] &= ~np.asarray(out.terminated[:k], dtype=bool)
         obs = out.obs

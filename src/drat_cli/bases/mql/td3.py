@@ -4,6 +4,8 @@ proximal term (docs/design.md, "The MQL base").
 One call of `TD3.train(n)` takes n steps; the policy and the targets move on every
 `policy_freq`-th of them, counted from the call's first step (as the reference code
 counts), so meta-training and each adaptation phase start with a policy step.
+Batches come on the networks' device; the target policy's noise is drawn on the CPU from
+the run's generator and moved there.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import torch
 from torch.nn import functional as F
 
 from drat_cli.bases.mql.history import Batch
+from drat_cli.device import randn_like_on
 from drat_cli.bases.mql.networks import Actor, Nets, TwinCritic
 
 
@@ -30,7 +33,7 @@ def td3_target(
     the targets' contexts read from the window shifted by one step."""
     with torch.no_grad():
         a = actor_target(batch.next_obs, batch.next_history)
-        eps = torch.randn(a.shape, generator=generator, dtype=a.dtype) * policy_noise
+        eps = randn_like_on(a.shape, generator, a) * policy_noise
         a_next = (a + eps.clamp(-noise_clip, noise_clip)).clamp(-1.0, 1.0)
         q1, q2 = critic_target(batch.next_obs, a_next, batch.next_history)
         mask = (~batch.terminal).to(q1.dtype)
@@ -39,7 +42,7 @@ def td3_target(
 
 def prox_penalty(model: torch.nn.Module, anchor: torch.nn.Module) -> torch.Tensor:
     """‖θ − θ_anchor‖² over all parameters (the anchor is not differentiated)."""
-    total = torch.zeros(())
+    total = torch.zeros((), device=next(model.parameters()).device)
     for p, q in zip(model.parameters(), anchor.parameters(), strict=True):
         total = total + (p - q.detach()).pow(2).sum()
     return total
