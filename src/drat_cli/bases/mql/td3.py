@@ -16,8 +16,8 @@ import torch
 from torch.nn import functional as F
 
 from drat_cli.bases.mql.history import Batch
-from drat_cli.device import randn_like_on
 from drat_cli.bases.mql.networks import Actor, Nets, TwinCritic
+from drat_cli.device import randn_like_on
 
 
 def td3_target(
