@@ -1,13 +1,17 @@
 """`run.device`: resolution, clear refusals, CPU runs unchanged, checkpoints across devices.
 
 The CUDA tests are skipped where torch sees no GPU (this project's CPU build of torch
-never does); tests/test_golden.py holds the CPU numbers that `run.device=cpu` must keep.
+never does); tests/test_golden.py holds the CPU numbers that `run.device=cpu` must keep for
+the pearl base, fixtures/device/ those of the maml and mql bases, and
+tests/test_device_meta.py checks on torch's `meta` device that what the components create
+follows the device they are given.
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +42,34 @@ SMOKE = (
     "--env", "point-robot", "--method", "pearl", "--preset", "smoke", "--quiet",
     "run.iterations=2", "base.num_train_steps_per_itr=2",
 )  # fmt: skip
+# smoke runs of every base; drat and maml-drat fit p_ψ and compute value targets too
+METHODS = {
+    "pearl": SMOKE,
+    "drat": (*SMOKE[:3], "drat", *SMOKE[4:]),
+    "maml": ("--env", "point-robot", "--method", "maml", "--preset", "smoke", "--quiet"),
+    "maml-drat": ("--env", "point-robot", "--method", "maml-drat", "--preset", "smoke", "--quiet"),
+    "mql": ("--env", "point-robot", "--method", "mql", "--preset", "smoke", "--quiet"),
+}
+# where each base's networks are in its state (and the transfer component's p_ψ)
+NETWORKS = {
+    "pearl": (("agent",),),
+    "drat": (("agent",), ("transfer", "dynamics")),
+    "maml": (("policy",),),
+    "maml-drat": (("policy",), ("baselines",), ("transfer", "dynamics")),
+    "mql": (("nets",),),
+}
+
+
+def tensors(tree):
+    """Every tensor in a nested dict / list / tuple."""
+    if isinstance(tree, torch.Tensor):
+        yield tree
+    elif isinstance(tree, dict):
+        for v in tree.values():
+            yield from tensors(v)
+    elif isinstance(tree, (list, tuple)):
+        for v in tree:
+            yield from tensors(v)
 
 
 def test_resolution():
@@ -48,8 +80,10 @@ def test_resolution():
 
 
 @pytest.mark.skipif(HAVE_CUDA, reason="needs a machine without CUDA")
-def test_cuda_without_a_gpu_is_exit_2_naming_the_way_out(cli, tmp_path):
-    out = cli("train", *SMOKE, "--run-dir", tmp_path / "r", "run.device=cuda", expect=2).output
+@pytest.mark.parametrize("method", ["pearl", "maml", "mql"])
+def test_cuda_without_a_gpu_is_exit_2_naming_the_way_out(cli, tmp_path, method):
+    args = ("train", *METHODS[method], "--run-dir", tmp_path / "r", "run.device=cuda")
+    out = cli(*args, expect=2).output
     flat = " ".join(out.split())
     assert "run.device=cuda" in flat and "run.device=cpu" in flat
     assert "Traceback" not in out
@@ -69,9 +103,10 @@ def test_auto_on_a_cpu_machine_is_the_cpu_run(cli, tmp_path):
     assert progress_numbers(tmp_path / "cpu") == progress_numbers(tmp_path / "auto")
 
 
-def test_eval_takes_a_device(cli, tmp_path):
+@pytest.mark.parametrize("method", ["pearl", "maml", "mql"])
+def test_eval_takes_a_device(cli, tmp_path, method):
     run = tmp_path / "r"
-    cli("train", *SMOKE, "--run-dir", run)
+    cli("train", *METHODS[method], "--run-dir", run, "run.iterations=1")
     cli("eval", run / "checkpoints" / "latest.pt", "--device", "cpu", "--episodes", "1")
     assert json.loads((run / "checkpoints" / "eval.json").read_text())["episodes"] == 1
 
@@ -99,26 +134,44 @@ def test_run_threads_caps_xla(monkeypatch):
     ]
 
 
-@pytest.mark.parametrize("method", ["maml", "mql"])
-def test_bases_without_device_support_refuse_cuda(cli, tmp_path, method):
-    args = ("train", "--env", "point-robot", "--method", method, "--preset", "smoke", "--quiet")
-    out = cli(*args, "--run-dir", tmp_path / "r", "run.device=cuda", expect=2).output
-    assert "run.device" in " ".join(out.split())
-
-
 @needs_cuda
-def test_smoke_run_on_cuda(cli, tmp_path):
-    row = cli("train", *SMOKE, "--run-dir", tmp_path / "r", "run.device=cuda")
-    assert row.exit_code == 0
-
-
-@needs_cuda
-def test_checkpoint_written_on_cuda_evaluates_on_cpu(cli, tmp_path):
+@pytest.mark.parametrize("method", list(METHODS))
+def test_smoke_run_on_cuda(cli, tmp_path, method):
     run = tmp_path / "r"
-    cli("train", *SMOKE, "--run-dir", run, "run.device=cuda")
+    cli("train", *METHODS[method], "--run-dir", run, "run.device=cuda")
+    rows = progress_numbers(run)
+    assert len(rows) == 2
+    for key in ("eval/return_test", "env_steps"):
+        assert all(math.isfinite(float(r[key])) for r in rows), key
+    if method in ("drat", "maml-drat"):  # p_ψ was fitted and targets computed on cuda
+        assert all(math.isfinite(float(r["dynamics/heldout_nll_mean"])) for r in rows)
+        assert all(math.isfinite(float(r["target/target_mean"])) for r in rows)
+
+
+@needs_cuda
+@pytest.mark.parametrize("method", list(METHODS))
+def test_checkpoint_written_on_cuda_evaluates_on_cpu(cli, tmp_path, method):
+    run = tmp_path / "r"
+    cli("train", *METHODS[method], "--run-dir", run, "run.device=cuda")
     cli("eval", run / "checkpoints" / "latest.pt", "--device", "cpu", "--episodes", "1")
     result = json.loads((run / "checkpoints" / "eval.json").read_text())
-    assert result["mean"] == result["mean"]  # finite numbers, not NaN
+    assert math.isfinite(result["mean"])
+    # read back without map_location: the networks' tensors were written from the GPU
+    saved = torch.load(run / "checkpoints" / "latest.pt", weights_only=True)["base"]
+    for path in NETWORKS[method]:
+        part = saved
+        for key in path:
+            part = part[key]
+        assert {t.device.type for t in tensors(part)} == {"cuda"}, path
+
+
+@needs_cuda
+@pytest.mark.parametrize("method", ["pearl", "maml", "mql"])
+def test_checkpoint_written_on_cpu_evaluates_on_cuda(cli, tmp_path, method):
+    run = tmp_path / "r"
+    cli("train", *METHODS[method], "--run-dir", run, "run.iterations=1")
+    cli("eval", run / "checkpoints" / "latest.pt", "--device", "cuda", "--episodes", "1")
+    assert math.isfinite(json.loads((run / "checkpoints" / "eval.json").read_text())["mean"])
 
 
 @pytest.mark.parametrize(
