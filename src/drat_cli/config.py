@@ -70,8 +70,9 @@ class RunConfig:
     eval_every: int = 1
     checkpoint_every: int = 10  # keep checkpoints/iter_NNNNNN.pt every K iterations
     threads: int = 2  # torch CPU threads (and XLA's, for the mjx backend)
-    # where the networks run: auto (cuda when torch sees one), cpu, cuda; cpu by default,
-    # because determinism is promised on CPU only
+    # where every base's networks and batches, p_ψ and the value targets run: auto (cuda
+    # when torch sees one), cpu, cuda; cpu by default, because determinism is promised on
+    # CPU only
     device: str = "cpu"
     tensorboard: bool = False
 

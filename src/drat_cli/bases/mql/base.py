@@ -162,9 +162,8 @@ class Mql:
         self.rng = np.random.default_rng(seed)
         self.gen = torch.Generator().manual_seed(seed)
         hidden = [int(h) for h in c.hidden_sizes]
-        self.nets = Nets.build(family.obs_dim, family.action_dim, hidden, int(c.context_hidden)).to(
-            self.device
-        )  # initialised on the CPU from the seed, then moved
+        nets = Nets.build(family.obs_dim, family.action_dim, hidden, int(c.context_hidden))
+        self.nets = nets.to(self.device)  # initialised on the CPU from the seed, then moved
         self.td3 = TD3(
             self.nets,
             float(c.lr),
