@@ -2,11 +2,11 @@
 
 Slot `k · R + r` of one VecEnv runs episode r of task k; each step is one batched policy
 forward over the tasks' (different) parameters `[K, P]` (policy.distribution's batched
-layers) and one batched env call; slots whose episode ended are not simulated. The
-forward runs where θ lives (`run.device`); observations go there and actions come back to
-the host, where the simulator is. Each slot
+layers) and one batched env call; slots whose episode ended are not simulated. Each slot
 runs one episode from its reset to a terminal state or the horizon, so the rollouts come
-back as padded arrays `[K, R, T, ...]` with a valid mask, ready for the losses.
+back as padded arrays `[K, R, T, ...]` with a valid mask, ready for the losses. The
+forward runs where θ lives (`run.device`); observations go there and actions come back to
+the host, where the simulator is.
 """
 
 from __future__ import annotations
