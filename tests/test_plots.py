@@ -102,3 +102,32 @@ def test_sweep_plot_draws_w_d_per_env_for_the_methods_that_log_it(tmp_path):
     assert (sweep / "plots" / "env-a-w_d.png").stat().st_size > 0
     assert not (sweep / "plots" / "env-b-w_d.png").exists()  # only pearl there: no w_d
     assert (sweep / "plots" / "env-b-returns.png").is_file()
+
+
+def test_pre_update_scores_for_the_methods_that_adapt_at_evaluation(tmp_path):
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    spec = {"envs": ["env-a"], "methods": ["maml", "pearl"], "seeds": [0, 1]}
+    (sweep / "sweep.json").write_text(json.dumps(spec))
+    for seed in (0, 1):
+        rows = base_rows(4)  # post-update returns 0, 1, 2, 3
+        for r in rows:  # pre-update: iteration i → i / 2 − seed, not evaluated at i = 1
+            r["eval/return_test_pre"] = (
+                math.nan if r["iteration"] == 1 else r["iteration"] / 2 - seed
+            )
+        write_progress(sweep / "env-a" / "maml" / f"seed{seed}" / "progress.csv", rows)
+        write_progress(sweep / "env-a" / "pearl" / f"seed{seed}" / "progress.csv", base_rows(4))
+    plots.plot_sweep(sweep)
+    rows = {r["method"]: r for r in json.loads((sweep / "summary.json").read_text())}
+    assert rows["maml"]["final_mean"] == 3.0 and rows["maml"]["final_std"] == 0.0
+    # pre-update finals 1.5 and 0.5; last three evaluations (0, 1, 1.5) − seed: 5/6, −1/6
+    assert rows["maml"]["pre_final_mean"] == pytest.approx(1.0)
+    assert rows["maml"]["pre_final_std"] == pytest.approx(0.5)
+    assert rows["maml"]["pre_last_mean"] == pytest.approx(1 / 3)
+    assert rows["maml"]["pre_first_mean"] == pytest.approx(-0.5)
+    assert not any(k.startswith("pre_") for k in rows["pearl"])
+    md = (sweep / "summary.md").read_text()
+    before, after = md.split("Before adapting (pre-update test return):")
+    assert "| env-a | pearl | 2 |" in before and "| env-a | maml | 2 |" in before
+    assert "| env-a | maml | 2 | -0.500 ± 0.500 | 1.000 ± 0.500 |" in after
+    assert "pearl" not in after

@@ -223,17 +223,18 @@ def curve(runs: list[list[dict[str, float]]], key: str):
 LAST_K = 3  # evaluations averaged into the "last" score: one evaluation is noisy
 
 
-def run_scores(rows: list[dict[str, float]]) -> dict[str, float] | None:
+RETURN_KEY = "eval/return_test"
+# the unadapted (pre-update) test return of bases that adapt at evaluation (maml, mql)
+PRE_RETURN_KEY = "eval/return_test_pre"
+
+
+def run_scores(rows: list[dict[str, float]], key: str = RETURN_KEY) -> dict[str, float] | None:
     """One run's test-return scores: first and final evaluation, the mean of the last
     LAST_K evaluations, and the area under the curve over env steps divided by its span
     (the mean return over steps). None for a run that has not evaluated yet."""
     import numpy as np
 
-    pts = [
-        (x["env_steps"], x["eval/return_test"])
-        for x in rows
-        if not math.isnan(x.get("eval/return_test", math.nan))
-    ]
+    pts = [(x["env_steps"], x[key]) for x in rows if not math.isnan(x.get(key, math.nan))]
     if not pts:
         return None
     s, v = np.array(pts).T
@@ -246,8 +247,12 @@ def run_scores(rows: list[dict[str, float]]) -> dict[str, float] | None:
     }
 
 
+SCORES = ("first", "final", "last", "auc")
+
+
 def summarise(data: dict) -> list[dict]:
-    """run_scores per env and method, as mean and std over seeds."""
+    """run_scores per env and method, as mean and std over seeds; methods that log the
+    pre-update return also get `pre_<score>_mean` / `_std` (the return before adapting)."""
     import numpy as np
 
     rows = []
@@ -257,12 +262,36 @@ def summarise(data: dict) -> list[dict]:
             if not scores:
                 continue
             row: dict = {"env": env, "method": method, "seeds": len(scores)}
-            for key in ("first", "final", "last", "auc"):
-                vals = [x[key] for x in scores]
-                row[f"{key}_mean"] = float(np.mean(vals))
-                row[f"{key}_std"] = float(np.std(vals))
+            pre = [x for x in (run_scores(r, PRE_RETURN_KEY) for r in runs) if x is not None]
+            for prefix, found in (("", scores), ("pre_", pre)):
+                for key in SCORES if found else ():
+                    vals = [x[key] for x in found]
+                    row[f"{prefix}{key}_mean"] = float(np.mean(vals))
+                    row[f"{prefix}{key}_std"] = float(np.std(vals))
             rows.append(row)
     return rows
+
+
+def summary_markdown(rows: list[dict]) -> str:
+    """summary.md: the test-return scores, and a second table of the pre-update scores of
+    the methods that adapt at evaluation."""
+    head = (
+        "| env | method | seeds | first evaluation | final evaluation "
+        f"| mean of the last {LAST_K} | AUC (mean return over steps) |"
+    )
+    lines = [head, "|---|---|---|---|---|---|---|"]
+    pre_lines = []
+    for r in rows:
+        for prefix, out in (("", lines), ("pre_", pre_lines)):
+            if f"{prefix}final_mean" not in r:
+                continue
+            cells = " | ".join(
+                f"{r[f'{prefix}{k}_mean']:.3f} ± {r[f'{prefix}{k}_std']:.3f}" for k in SCORES
+            )
+            out.append(f"| {r['env']} | {r['method']} | {r['seeds']} | {cells} |")
+    if pre_lines:
+        lines += ["", "Before adapting (pre-update test return):", "", *lines[:2], *pre_lines]
+    return "\n".join(lines) + "\n"
 
 
 def off_scale(means: dict[str, Sequence[float]], factor: float = 10.0) -> list[str]:
@@ -300,7 +329,8 @@ def read_references(sweep_dir: Path) -> dict[str, dict[str, float]]:
 
 
 def plot_sweep(sweep_dir: str | Path) -> list[Path]:
-    """Per family: test return vs env steps (mean ± std over seeds, a line per method), the
+    """Per family: test return vs env steps (mean ± std over seeds, a line per method;
+    dashed, the pre-update return of the methods that adapt at evaluation), the
     diagnostics of the paper's Figs. 4–5, the w_d distribution of the methods that log it
     (<env>-w_d.png), and summary.md / summary.json with final and AUC."""
     import json
@@ -313,8 +343,13 @@ def plot_sweep(sweep_dir: str | Path) -> list[Path]:
     written = []
     references = read_references(sweep_dir)
     for env, methods in data.items():
-        curves = {m: curve(runs, "eval/return_test") for m, runs in sorted(methods.items())}
+        curves = {m: curve(runs, RETURN_KEY) for m, runs in sorted(methods.items())}
         curves = {m: c for m, c in curves.items() if len(c[0])}
+        pre_curves = {
+            m: curve(runs, PRE_RETURN_KEY)
+            for m, runs in methods.items()
+            if m in curves and PRE_RETURN_KEY in runs[0][0]
+        }
         far = off_scale({m: c[1] for m, c in curves.items()})
         colour = {m: f"C{i % 10}" for i, m in enumerate(sorted(curves))}  # same in each panel
         panels = [(sorted(curves), "all methods")]
@@ -329,6 +364,11 @@ def plot_sweep(sweep_dir: str | Path) -> list[Path]:
                 x, m, s = curves[method]
                 ax.plot(x, m, color=colour[method], label=f"{method} ({len(methods[method])})")
                 ax.fill_between(x, m - s, m + s, color=colour[method], alpha=0.2)
+                if method in pre_curves and len(pre_curves[method][0]):
+                    px, pm, _ = pre_curves[method]
+                    ax.plot(
+                        px, pm, color=colour[method], ls="--", lw=1, label=f"{method}, pre-update"
+                    )
             for k, (label, value) in enumerate(sorted(references.get(env, {}).items())):
                 ax.axhline(value, color="0.3", ls=("--", ":", "-.")[k % 3], lw=1, label=label)
             ax.set_xlabel("environment steps")
@@ -378,16 +418,6 @@ def plot_sweep(sweep_dir: str | Path) -> list[Path]:
             written.append(w_d_path)
     rows = summarise(data)
     (sweep_dir / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
-    lines = [
-        "| env | method | seeds | first evaluation | final evaluation "
-        f"| mean of the last {LAST_K} | AUC (mean return over steps) |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        cells = " | ".join(
-            f"{r[k + '_mean']:.3f} ± {r[k + '_std']:.3f}" for k in ("first", "final", "last", "auc")
-        )
-        lines.append(f"| {r['env']} | {r['method']} | {r['seeds']} | {cells} |")
-    (sweep_dir / "summary.md").write_text("\n".join(lines) + "\n")
+    (sweep_dir / "summary.md").write_text(summary_markdown(rows))
     written += [sweep_dir / "summary.md", sweep_dir / "summary.json"]
     return written
