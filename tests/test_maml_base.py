@@ -266,8 +266,10 @@ def test_maml_resume_after_kill_gives_identical_numbers(cli, crash, tmp_path, me
 @pytest.mark.slow
 def test_maml_learns_on_point_robot(cli, tmp_path):
     """After a `quick` run on point-robot the post-update test return beats the pre-update
-    one and iteration 0's. The margin is NOT yet calibrated over 3 seeds (issue 12 asks for
-    mean − 2 std > 0 over 3 seeds); 0 stands in for it until it is."""
+    one and iteration 0's by margins calibrated once over seeds 0–2 (2026-12-14): post − pre
+    at the end was 6.02, 5.50, 5.00 (mean − 2 std = 4.49), post at the end − post at
+    iteration 0 was 7.02, 8.47, 8.73 (mean − 2 std = 6.23); the margins are those, rounded
+    down. This test runs seed 0."""
     run = tmp_path / "run"
     cli(
         "train",
@@ -285,6 +287,5 @@ def test_maml_learns_on_point_robot(cli, tmp_path):
     )
     rows = progress_numbers(run)
     first, last = rows[0], rows[-1]
-    margin = 0.0  # uncalibrated
-    assert float(last["eval/return_test"]) - float(last["eval/return_test_pre"]) > margin
-    assert float(last["eval/return_test"]) - float(first["eval/return_test"]) > margin
+    assert float(last["eval/return_test"]) - float(last["eval/return_test_pre"]) > 4.4
+    assert float(last["eval/return_test"]) - float(first["eval/return_test"]) > 6.2
