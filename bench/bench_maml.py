@@ -82,10 +82,10 @@ def measure(env_name: str, quick: bool) -> dict:
             "ratio": sampler / bare,
         }
     )
-    samples, _, _, _ = base.process(roll)
+    samples, _ = base.process(roll)
     post_theta = adapt(base.spec, base.theta.detach(), [samples], 0.1, True)[-1].detach()
     post_roll = collect(base.env, base.spec, post_theta, tasks, episodes, base.horizon, rng, gen)
-    post, _, _, _ = base.process(post_roll)
+    post, _ = base.process(post_roll)
     t0 = time.perf_counter()
     for _ in range(repeats):
         base.outer.step([samples], post, [base.theta.detach().clone(), post_theta])

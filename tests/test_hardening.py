@@ -42,6 +42,22 @@ def one_paragraph(out: str) -> str:
     return " ".join(out.split())
 
 
+@pytest.mark.parametrize(
+    ("base", "keys"),
+    [
+        ("pearl", ["policy_lr", "qf_lr", "vf_lr", "context_lr", "reward_scale"]),
+        ("maml", ["inner_lr", "outer_lr"]),
+        ("mql", ["lr", "adapt_lr"]),
+    ],
+)
+def test_a_divergence_names_the_step_sizes_of_the_run_base(base, keys):
+    from drat_cli.config import compose
+    from drat_cli.train import step_size_keys
+
+    cfg = compose("point-robot", base, "none", "td", preset="smoke", overrides=[])
+    assert step_size_keys(cfg.base) == [f"base.{k}" for k in keys]
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> Path:
     """One finished smoke run (2 iterations); tests work on copies of it."""
@@ -67,6 +83,7 @@ def test_nan_stops_training_before_anything_is_overwritten(cli, tmp_path):
     ).output
     text = one_paragraph(out)
     assert "iteration 2" in text and "loss/qf = inf" in text and "not finite" in text
+    assert "(base.policy_lr, base.qf_lr, base.vf_lr, base.context_lr, base.reward_scale)" in text
     assert str(run / "checkpoints" / "latest.pt") in text and "iteration 1" in text
     assert [int(r["iteration"]) for r in progress_numbers(run)] == [0, 1]  # no NaN row
     payload = checkpoint.load(run / "checkpoints" / "latest.pt")

@@ -115,6 +115,54 @@ def test_dr_advantages_with_unit_weights_and_identical_rewards(q_hat):
     assert torch.equal(rows.behaviour_logp, torch.from_numpy(batch.behaviour_logp[0]))
 
 
+def test_transferred_advantages_share_the_task_normalisation_with_its_own():
+    """A sparse task whose own episodes saw no reward has own advantages that are all 0: its
+    own std (0) must not scale the transferred rows (it made every advantage NaN on
+    point-robot-goal-params-sparse, seeds 3 and 5); own and transferred rows of a task are
+    normalised together, the padding stays 0."""
+    from drat_cli.api import TransferRows
+    from drat_cli.bases.maml.losses import Samples
+    from drat_cli.train import build
+
+    cfg = compose("point-robot", "maml", "air", "drae", preset="smoke", overrides=[])
+    base = build(cfg).base
+    k, n, d, a = 2, 3, base.spec.obs_dim, base.spec.action_dim
+    own = Samples(
+        obs=torch.zeros(k, n, d),
+        action=torch.zeros(k, n, a),
+        logp=torch.zeros(k, n),
+        adv=torch.zeros(k, n),
+        weight=torch.tensor([[1.0, 1.0, 0.0], [1.0, 1.0, 1.0]]),
+    )
+    adv = torch.tensor([[0.0, 0.0, 0.0], [1.0, 2.0, 3.0]], dtype=torch.float64)
+    valid = own.weight.bool()
+    rows = TransferRows(  # two rows for task 0 (advantages 2 and 4), one for task 1 (6)
+        obs=torch.ones(3, d),
+        action=torch.zeros(3, a),
+        slot=torch.tensor([0, 1, 0]),
+        target=torch.tensor([2.5, 6.0, 4.5]),
+        pre_tanh_action=torch.zeros(3, a),
+        behaviour_logp=torch.full((3,), -1.0),
+        value=torch.tensor([0.5, 0.0, 0.5]),
+    )
+    out = base.with_transferred(own, adv, valid, rows)
+
+    def z(x):
+        x = np.asarray(x, dtype=np.float64)
+        return (x - x.mean()) / (x.std() + 1e-8)
+
+    task0 = z([0.0, 0.0, 2.0, 4.0])  # own (valid), own (valid), moved, moved
+    task1 = z([1.0, 2.0, 3.0, 6.0])
+    want = np.array(
+        [[task0[0], task0[1], 0.0, task0[2], task0[3]], [*task1, 0.0]], dtype=np.float32
+    )
+    np.testing.assert_allclose(out.adv.numpy(), want, rtol=1e-6, atol=1e-7)
+    coef = float(base.c.transfer_coef)
+    assert out.weight.tolist() == [[1.0, 1.0, 0.0, coef, coef], [1.0, 1.0, 1.0, coef, 0.0]]
+    assert out.logp[:, 3:].tolist() == [[-1.0, -1.0], [-1.0, 0.0]]
+    assert bool(torch.isfinite(out.adv).all())
+
+
 # -- the CLI ------------------------------------------------------------------------------
 def test_relabel_none_is_bit_identical_to_plain_maml(cli, tmp_path):
     cli("train", *SMOKE, "--method", "maml", "--run-dir", tmp_path / "plain")

@@ -355,7 +355,14 @@ def check_checkpointable(cfg: DictConfig, comps: Components, it: int) -> None:
             )
 
 
-def diverged(run_dir: Path, it: int, start: int, what: str) -> DivergedError:
+def step_size_keys(base_cfg: Any) -> list[str]:
+    """The base's keys that usually make a run diverge: its learning rates (`*lr`) and its
+    reward scale, as `base.<key>`."""
+    keys = [str(k) for k in base_cfg.keys()]
+    return [f"base.{k}" for k in keys if k == "lr" or k.endswith("_lr") or k == "reward_scale"]
+
+
+def diverged(run_dir: Path, it: int, start: int, what: str, keys: list[str]) -> DivergedError:
     latest = run_dir / CHECKPOINTS / LATEST
     if latest.is_file() and it > 0:
         kept = (
@@ -367,10 +374,9 @@ def diverged(run_dir: Path, it: int, start: int, what: str) -> DivergedError:
     return DivergedError(
         f"training stopped at iteration {it} on a number that is not finite (NaN or inf): "
         f"{what}. Nothing of iteration {it} was written: {kept}. The usual cause is a "
-        "learning rate or reward scale too large for this family (base.policy_lr, "
-        "base.qf_lr, base.vf_lr, "
-        "base.context_lr, base.reward_scale); start a new run with smaller values, since "
-        f"resuming this one would repeat the same numbers (exit code {DIVERGED_EXIT})."
+        f"learning rate or reward scale too large for this family ({', '.join(keys)}); "
+        "start a new run with smaller values, since resuming this one would repeat the same "
+        f"numbers (exit code {DIVERGED_EXIT})."
     )
 
 
@@ -417,7 +423,7 @@ def run_loop(
                 metrics = comps.base.train_iteration(it)
                 bad = guarded_metrics(metrics)
                 if bad:
-                    raise diverged(run_dir, it, start, ", ".join(bad))
+                    raise diverged(run_dir, it, start, ", ".join(bad), step_size_keys(cfg.base))
                 t_train = time.perf_counter() - t0
                 row = {"iteration": it, "env_steps": comps.base.env_steps()}
                 t1 = time.perf_counter()
@@ -443,7 +449,7 @@ def run_loop(
                 bad = checkpoint.nonfinite(state["base"], "base")
                 if bad:  # parameters or optimiser state: checked before anything is written
                     what = f"the agent's state in {checkpoint.summarise(bad)}"
-                    raise diverged(run_dir, it, start, what)
+                    raise diverged(run_dir, it, start, what, step_size_keys(cfg.base))
                 progress.append(row)
                 tb.log(row, row["env_steps"])
                 inject_fault("before-checkpoint", it)

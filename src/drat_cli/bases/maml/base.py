@@ -18,7 +18,7 @@ F × F systems in numpy, whose numbers CPU runs keep) stay on the host.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
 import numpy as np
@@ -264,10 +264,18 @@ class Maml:
         self.display = DISPLAY
 
     # -- samples ------------------------------------------------------------------------
-    def process(self, roll: Rollouts) -> tuple[Samples, np.ndarray, torch.Tensor, torch.Tensor]:
-        """The loss rows of rollouts: baselines fitted per task, GAE(λ) advantages (normalised
-        per task); returns the samples, the coefficients and the advantages' mean and std.
-        Everything but the ridge solve runs on the device."""
+    def process(self, roll: Rollouts) -> tuple[Samples, np.ndarray]:
+        """The loss rows of rollouts with their advantages normalised per task (when
+        `normalize_adv`), and the baselines' coefficients."""
+        samples, coef, adv, valid = self.unnormalised(roll)
+        return self.normalised(samples, adv, valid), coef
+
+    def unnormalised(
+        self, roll: Rollouts
+    ) -> tuple[Samples, np.ndarray, torch.Tensor, torch.Tensor]:
+        """The loss rows of rollouts: baselines fitted per task and GAE(λ) advantages, not
+        yet normalised; returns the samples, the coefficients, the advantages in float64
+        `[K, N]` and their validity mask. Everything but the ridge solve runs on the device."""
         c, dev = self.c, self.device
         k, r, T = roll.valid.shape
         valid = torch.from_numpy(roll.valid).to(dev)
@@ -286,11 +294,6 @@ class Maml:
         adv = bl.gae(reward, values, valid, float(c.discount), float(c.gae_lambda))
         flat_valid = valid.reshape(k, r * T)
         adv = adv.reshape(k, r * T)
-        if bool(c.normalize_adv):
-            adv, mean, std = bl.normalise(adv, flat_valid)
-        else:
-            mean = torch.zeros(k, dtype=adv.dtype, device=dev)
-            std = torch.ones(k, dtype=adv.dtype, device=dev)
         samples = Samples(
             obs=obs.reshape(k, r * T, -1),
             action=torch.from_numpy(roll.data["raw_action"]).to(dev).reshape(k, r * T, -1),
@@ -298,16 +301,25 @@ class Maml:
             adv=adv.float(),
             weight=flat_valid.float(),
         )
-        return samples, coef, mean, std
+        return samples, coef, adv, flat_valid
+
+    def normalised(self, s: Samples, adv: torch.Tensor, valid: torch.Tensor) -> Samples:
+        """`s` with the float64 advantages `adv` normalised per task over `valid` rows."""
+        if bool(self.c.normalize_adv):
+            adv, _, _ = bl.normalise(adv, valid)
+        return replace(s, adv=adv.float())
 
     def with_transferred(
-        self, s: Samples, rows: TransferRows | None, mean: torch.Tensor, std: torch.Tensor
+        self, s: Samples, adv: torch.Tensor, valid: torch.Tensor, rows: TransferRows | None
     ) -> Samples:
-        """`s` with task k's transferred rows appended (advantages y − V̂_k(s) on task k's
-        own advantage scale, weight `transfer_coef`). The layout is worked out on the host,
-        the rows stay on the device."""
+        """`s` with task k's transferred rows appended (advantages y − V̂_k(s), weight
+        `transfer_coef`), then every advantage normalised per task over the task's own and
+        transferred rows together: on a sparse family a task whose own episodes saw no
+        reward has own advantages that are all 0, and its own std alone (0) would blow the
+        transferred ones up. The layout is worked out on the host, the rows stay on the
+        device."""
         if rows is None or len(rows) == 0:
-            return s
+            return self.normalised(s, adv, valid)
         assert rows.pre_tanh_action is not None and rows.behaviour_logp is not None
         assert rows.value is not None
         k, dev = len(s), self.device
@@ -317,24 +329,28 @@ class Maml:
         counts = np.bincount(slot, minlength=k)
         width = int(counts.max())
         pos = np.arange(len(slot)) - np.concatenate([[0], np.cumsum(counts)[:-1]])[slot]
-        slot_t = torch.from_numpy(slot).to(dev)
-        at = (slot_t, torch.from_numpy(pos).to(dev))
+        at = (torch.from_numpy(slot).to(dev), torch.from_numpy(pos).to(dev))
         o = torch.from_numpy(order).to(dev)
-        adv = (rows.target[o].double() - rows.value[o].double() - mean[slot_t]) / std[slot_t]
 
         def pad(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
             out = torch.zeros((k, width, *x.shape[1:]), dtype=dtype, device=dev)
             out[at] = x.to(dtype)
             return out
 
-        w = pad(torch.full((len(slot),), float(self.c.transfer_coef), device=dev), torch.float32)
-        return Samples(
-            obs=torch.cat([s.obs, pad(rows.obs[o], torch.float32)], 1),
-            action=torch.cat([s.action, pad(rows.pre_tanh_action[o], torch.float32)], 1),
-            logp=torch.cat([s.logp, pad(rows.behaviour_logp[o], torch.float32)], 1),
-            adv=torch.cat([s.adv, pad(adv, torch.float32)], 1),
-            weight=torch.cat([s.weight, w], 1),
+        moved = pad(rows.target[o].double() - rows.value[o].double(), torch.float64)
+        present = pad(torch.ones(len(slot), dtype=torch.bool, device=dev), torch.bool)
+        both = self.normalised(
+            replace(
+                s,
+                obs=torch.cat([s.obs, pad(rows.obs[o], torch.float32)], 1),
+                action=torch.cat([s.action, pad(rows.pre_tanh_action[o], torch.float32)], 1),
+                logp=torch.cat([s.logp, pad(rows.behaviour_logp[o], torch.float32)], 1),
+            ),
+            torch.cat([adv, moved], 1),
+            torch.cat([valid, present], 1),
         )
+        w = pad(torch.full((len(slot),), float(self.c.transfer_coef), device=dev), torch.float32)
+        return replace(both, weight=torch.cat([s.weight, w], 1))
 
     def _transfer(self, roll: Rollouts, coef: np.ndarray) -> tuple[TransferRows | None, dict]:
         """The pre-update episodes into the store, then the transfer component's rows."""
@@ -379,13 +395,15 @@ class Maml:
                 self.gen,
             )
             steps += roll.steps
-            samples, coef, mean, std = self.process(roll)
+            samples, coef, adv, valid = self.unnormalised(roll)
             if stage == 0:
                 out["maml/return_pre"] = float(roll.returns().mean())
-                if self.transferring:
-                    rows, transfer_out = self._transfer(roll, coef)
-                    out.update(transfer_out)
-                    samples = self.with_transferred(samples, rows, mean, std)
+            if stage == 0 and self.transferring:
+                rows, transfer_out = self._transfer(roll, coef)
+                out.update(transfer_out)
+                samples = self.with_transferred(samples, adv, valid, rows)
+            else:
+                samples = self.normalised(samples, adv, valid)
             pre.append(samples)
             # the adapted parameters only act here (first_order: the same values, no graph)
             params = adapt(self.spec, params, [samples], float(c.inner_lr), True)[-1].detach()
@@ -402,7 +420,7 @@ class Maml:
         )
         steps += roll.steps
         out["maml/return_post"] = float(roll.returns().mean())
-        post, _, _, _ = self.process(roll)
+        post, _ = self.process(roll)
         out.update(self.outer.step(pre, post, sampled_with))
         self.total_env_steps += steps
         out["collect/steps"] = float(steps)
@@ -428,7 +446,7 @@ class Maml:
             roll = collect(self.eval_env, self.spec, params, task_ids, n_ep, self.horizon, rng, gen)
             stage_returns[stage] = roll.returns().mean(-1)
             if stage < n_stages - 1:
-                samples, _, _, _ = self.process(roll)
+                samples, _ = self.process(roll)
                 params = adapt(self.spec, params, [samples], float(c.inner_lr), True)[-1].detach()
         per_task = stage_returns[-1]
         returns = {"pre": float(stage_returns[0].mean())}
