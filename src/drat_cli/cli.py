@@ -100,7 +100,8 @@ def plugin_options(fn):
         "--method",
         default=None,
         help="a method (`drat list methods`: pearl, htr, hfr, air, ist, dr, drat, drat-paper, "
-        "maml, maml-drat, mql): sets --relabel and --target, and the base unless --base is given [drat]",
+        "maml, maml-drat, mql): sets --relabel and --target, and the base unless --base is "
+        "given [drat]",
     )(fn)
     fn = click.option("--preset", default=None, help="registry preset: paper, quick, smoke, ...")(
         fn

@@ -280,7 +280,7 @@ def summary_markdown(rows: list[dict]) -> str:
         f"| mean of the last {LAST_K} | AUC (mean return over steps) |"
     )
     lines = [head, "|---|---|---|---|---|---|---|"]
-    pre_lines = []
+    pre_lines: list[str] = []
     for r in rows:
         for prefix, out in (("", lines), ("pre_", pre_lines)):
             if f"{prefix}final_mean" not in r:

@@ -130,8 +130,9 @@ def open_log(job: RunJob):
 def die_with_parent():
     """Linux: a function for Popen's preexec_fn that has the trainer killed when the process
     that started it dies (a sweep driver killed, a Ray worker killed by ray.cancel or a lost
-    node, a cancelled submitit job), so that no orphan keeps the run directory's lock and a retry can resume
-    it. libc is looked up here, before the fork, so the child only makes the call."""
+    node, a cancelled submitit job), so that no orphan keeps the run directory's lock and a
+    retry can resume it. libc is looked up here, before the fork, so the child only makes
+    the call."""
     if not sys.platform.startswith("linux"):
         return None
     try:
