@@ -264,7 +264,9 @@ def summarise(data: dict) -> list[dict]:
             row: dict = {"env": env, "method": method, "seeds": len(scores)}
             pre = [x for x in (run_scores(r, PRE_RETURN_KEY) for r in runs) if x is not None]
             for prefix, found in (("", scores), ("pre_", pre)):
-                for key in SCORES if found else ():
+                if not found:
+                    continue
+                for key in SCORES:
                     vals = [x[key] for x in found]
                     row[f"{prefix}{key}_mean"] = float(np.mean(vals))
                     row[f"{prefix}{key}_std"] = float(np.std(vals))

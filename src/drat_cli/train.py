@@ -362,7 +362,9 @@ def step_size_keys(base_cfg: Any) -> list[str]:
     return [f"base.{k}" for k in keys if k == "lr" or k.endswith("_lr") or k == "reward_scale"]
 
 
-def diverged(run_dir: Path, it: int, start: int, what: str, keys: list[str]) -> DivergedError:
+def diverged(run_dir: Path, it: int, what: str, base_cfg: Any) -> DivergedError:
+    """The error for non-finite numbers at iteration `it`, naming what is kept and the
+    run base's step sizes (step_size_keys)."""
     latest = run_dir / CHECKPOINTS / LATEST
     if latest.is_file() and it > 0:
         kept = (
@@ -374,7 +376,8 @@ def diverged(run_dir: Path, it: int, start: int, what: str, keys: list[str]) -> 
     return DivergedError(
         f"training stopped at iteration {it} on a number that is not finite (NaN or inf): "
         f"{what}. Nothing of iteration {it} was written: {kept}. The usual cause is a "
-        f"learning rate or reward scale too large for this family ({', '.join(keys)}); "
+        f"learning rate or reward scale too large for this family "
+        f"({', '.join(step_size_keys(base_cfg))}); "
         "start a new run with smaller values, since resuming this one would repeat the same "
         f"numbers (exit code {DIVERGED_EXIT})."
     )
@@ -423,7 +426,7 @@ def run_loop(
                 metrics = comps.base.train_iteration(it)
                 bad = guarded_metrics(metrics)
                 if bad:
-                    raise diverged(run_dir, it, start, ", ".join(bad), step_size_keys(cfg.base))
+                    raise diverged(run_dir, it, ", ".join(bad), cfg.base)
                 t_train = time.perf_counter() - t0
                 row = {"iteration": it, "env_steps": comps.base.env_steps()}
                 t1 = time.perf_counter()
@@ -449,7 +452,7 @@ def run_loop(
                 bad = checkpoint.nonfinite(state["base"], "base")
                 if bad:  # parameters or optimiser state: checked before anything is written
                     what = f"the agent's state in {checkpoint.summarise(bad)}"
-                    raise diverged(run_dir, it, start, what, step_size_keys(cfg.base))
+                    raise diverged(run_dir, it, what, cfg.base)
                 progress.append(row)
                 tb.log(row, row["env_steps"])
                 inject_fault("before-checkpoint", it)
