@@ -72,6 +72,44 @@ def progress_numbers(run_dir: Path) -> list[dict[str, str]]:
     return [{k: v for k, v in r.items() if not k.startswith(TIMING_PREFIX)} for r in rows]
 
 
+# Recorded fixtures (tests/fixtures/golden, tests/fixtures/device) were written on a CPU whose
+# torch kernels may differ from this one's (AVX-512 against AVX2 gemm paths: float32 sums
+# in another order). A number then differs in its last digits: on an AMD EPYC with AVX2 the
+# largest relative difference over every fixture was 5.3e-5 (`loss/qf` after 3 iterations;
+# values within 1e-6 of each other aside, such as a loss of about 1e-8), see
+# tests/fixtures/golden/README.md. The tolerance is 20 times that; a change of the
+# algorithm moves numbers by far more. Non-numbers and integer columns (step counts) must
+# match exactly; on the recording CPU every number matches exactly.
+RECORDED_REL_TOL = 1e-3
+RECORDED_ABS_TOL = 1e-6
+
+
+def _same_recorded_value(got: str | None, want: str) -> bool:
+    if got == want:
+        return True
+    if got is None:
+        return False
+    try:
+        a, b = float(got), float(want)
+    except ValueError:
+        return False
+    if float(b).is_integer() and "." not in want and "e" not in want.lower():
+        return False  # an integer column (steps, counts): exact
+    return abs(a - b) <= max(RECORDED_REL_TOL * max(abs(a), abs(b)), RECORDED_ABS_TOL)
+
+
+def assert_matches_recorded(got: list[dict[str, str]], recorded: list[dict[str, str]]) -> None:
+    """Every recorded column of every row equals the run's: exactly, or for a float within
+    the cross-CPU round-off above (the differences are listed when a row fails)."""
+    assert len(got) == len(recorded), (len(got), len(recorded))
+    for i, (row, want) in enumerate(zip(got, recorded, strict=True)):
+        assert set(want) <= set(row), sorted(set(want) - set(row))
+        bad = {
+            k: (row.get(k), v) for k, v in want.items() if not _same_recorded_value(row.get(k), v)
+        }
+        assert not bad, f"row {i}: (got, recorded) {bad}"
+
+
 def pip_install_into(source: Path, site: Path) -> None:
     """Install the package at `source` into the folder `site` (no dependencies, no build
     isolation: the test environment already has setuptools), as a user's pip would."""

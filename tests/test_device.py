@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import progress_numbers
+from conftest import assert_matches_recorded, progress_numbers
 
 from drat_cli.device import resolve_device, to_device
 from drat_cli.perf import cap_xla_threads
@@ -184,7 +184,4 @@ def test_maml_and_mql_on_cpu_keep_their_recorded_numbers(cli, tmp_path, name):
     cli("train", *RECORDED[name], *args, "--run-dir", run)
     with (RECORDED_DIR / f"{name}.csv").open(newline="") as fh:
         recorded = list(csv.DictReader(fh))
-    got = progress_numbers(run)
-    assert len(got) == len(recorded)
-    for want, row in zip(recorded, got, strict=True):
-        assert {k: row.get(k) for k in want} == want
+    assert_matches_recorded(progress_numbers(run), recorded)

@@ -3,8 +3,9 @@
 The fixtures in tests/fixtures/golden/ were written by
 `drat train --env ENV --method M --preset smoke --seed 3 run.iterations=3` before the transfer
 component was pulled out of the PEARL base; every column they hold but the timings must be
-identical. Columns added since (the learner's gradient norms `grad/*`, new diagnostics) are
-not compared. Only a deliberate change of the numbers refreshes a fixture, in its own commit:
+identical (on another CPU, a float within round-off: fixtures/golden/README.md). Columns
+added since (the learner's gradient norms `grad/*`, new diagnostics) are not compared.
+Only a deliberate change of the numbers refreshes a fixture, in its own commit:
 so far the recursive targets' (`ist`, `dr`, `drat`) for equal transferred-row budgets,
 `hfr` when it began to move relabelled trajectories (`relabel.move=true`, its default), and
 every method with transferred rows when they began to train V and the policy too
@@ -23,7 +24,7 @@ import csv
 from pathlib import Path
 
 import pytest
-from conftest import progress_numbers
+from conftest import assert_matches_recorded, progress_numbers
 
 GOLDEN = Path(__file__).parent / "fixtures" / "golden"
 VARIANTS = {
@@ -86,8 +87,17 @@ def test_smoke_run_reproduces_recorded_progress(cli, tmp_path, name):
     )
     with (GOLDEN / f"{name}.csv").open(newline="") as fh:
         expected = list(csv.DictReader(fh))
-    got = progress_numbers(run)
-    assert len(got) == len(expected)
-    for row, want in zip(got, expected, strict=True):
-        assert set(want) <= set(row), sorted(set(want) - set(row))
-        assert {k: row[k] for k in want} == want
+    assert_matches_recorded(progress_numbers(run), expected)
+
+
+def test_the_recorded_comparison_allows_cross_cpu_round_off_only():
+    row = {"loss/qf": "9793.465494791666", "env_steps": "190000", "method": "drat"}
+    assert_matches_recorded([dict(row, **{"loss/qf": "9793.981770833334"})], [row])  # 5.3e-5
+    # over 1e-3 relative, an integer column off by one, a text: refused
+    for changed in ({"loss/qf": "9810.0"}, {"env_steps": "190001"}, {"method": "air"}):
+        with pytest.raises(AssertionError, match="row 0"):
+            assert_matches_recorded([dict(row, **changed)], [row])
+    with pytest.raises(AssertionError):
+        assert_matches_recorded([{"env_steps": "190000"}], [row])  # a recorded column missing
+    tiny = {"loss/outer_first": "-1.49e-09"}
+    assert_matches_recorded([tiny], [{"loss/outer_first": "1.63e-08"}])  # zero up to round-off
