@@ -247,3 +247,20 @@ def test_loading_is_lazy():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_listing_and_a_sweep_driver_never_import_torch():
+    """torch takes seconds to import: `drat list` and a sweep's driver (which its Ray
+    workers import too) do without it, and an error still becomes the one-paragraph exit 2."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from drat_cli.cli import main; import drat_cli.sweep\n"
+        "for args in (['list', 'envs'], ['list', 'methods'], ['list', 'bogus']):\n"
+        "    try: main(args, standalone_mode=False)\n"
+        "    except Exception as exc: print(type(exc).__name__)\n"
+        "print('torch' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-2:] == ["UserError", "False"], out.stdout + out.stderr

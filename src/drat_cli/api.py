@@ -32,10 +32,12 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any, ClassVar, NamedTuple, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:  # torch takes ~2 s to import: `drat list`, a sweep's driver and its Ray
+    import torch  # workers read these protocols and never need it
 
 PLUGIN_GROUPS: tuple[str, ...] = (
     "drat.envs",
@@ -340,6 +342,8 @@ class TransferBatch:
     def tensors(self, order: np.ndarray | None = None) -> dict[str, torch.Tensor]:
         """The per-step fields consumers train on (`TENSOR_FIELDS`) as float32 / bool tensors
         `[M, T, ...]`, rows in `order` when given."""
+        import torch
+
         out = {}
         for name in TENSOR_FIELDS:
             arr = np.asarray(getattr(self, name))
@@ -410,7 +414,7 @@ class TransferMode(str, Enum):
     # new task's own data from then on, no transferred rows (HFR as its authors run it)
 
 
-Batch = dict[str, torch.Tensor]  # named fields `[n_slots, n, ...]` as a base draws them
+Batch = dict[str, "torch.Tensor"]  # named fields `[n_slots, n, ...]` as a base draws them
 
 
 @runtime_checkable

@@ -42,29 +42,44 @@ class DivergedUserError(UserError):
     exit_code = 3  # train.DIVERGED_EXIT (not imported here: train imports torch)
 
 
+# the library's error types, by module: an error of a module that was never imported cannot
+# have been raised, so the handler looks them up in sys.modules instead of importing torch
+# (through drat_cli.train and drat_cli.checkpoint) before every command
+DIVERGED_ERRORS = (("drat_cli.train", "DivergedError"),)
+USER_ERRORS = (
+    ("drat_cli.config", "ConfigError"),
+    ("drat_cli.registry", "PluginError"),
+    ("drat_cli.checkpoint", "CheckpointError"),
+    ("drat_cli.train", "RunError"),
+    ("drat_cli.runlock", "LockError"),
+)
+
+
+def loaded_errors(names: tuple[tuple[str, str], ...]) -> tuple[type[BaseException], ...]:
+    return tuple(
+        getattr(sys.modules[module], name) for module, name in names if module in sys.modules
+    )
+
+
 def friendly_errors(fn):
     """Turn the library's own error types (and OS errors on files) into UserError: exit 2,
     or 3 (`drat_cli.train.DIVERGED_EXIT`) when training produced NaN or inf."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        from drat_cli.checkpoint import CheckpointError
-        from drat_cli.config import ConfigError
-        from drat_cli.registry import PluginError
-        from drat_cli.runlock import LockError
-        from drat_cli.train import DivergedError, RunError
-
         try:
             return fn(*args, **kwargs)
-        except DivergedError as exc:
-            raise DivergedUserError(escape(str(exc))) from None
-        except (ConfigError, PluginError, CheckpointError, RunError, LockError) as exc:
-            raise UserError(escape(str(exc))) from None
-        except OSError as exc:  # a folder or file the command cannot use
-            where = f" {exc.filename!r}" if exc.filename else ""
-            raise UserError(
-                escape(f"cannot use{where}: {exc.strerror or exc}; nothing else was changed.")
-            ) from None
+        except Exception as exc:
+            if isinstance(exc, loaded_errors(DIVERGED_ERRORS)):
+                raise DivergedUserError(escape(str(exc))) from None
+            if isinstance(exc, loaded_errors(USER_ERRORS)):
+                raise UserError(escape(str(exc))) from None
+            if isinstance(exc, OSError):  # a folder or file the command cannot use
+                where = f" {exc.filename!r}" if exc.filename else ""
+                raise UserError(
+                    escape(f"cannot use{where}: {exc.strerror or exc}; nothing else was changed.")
+                ) from None
+            raise
 
     return wrapper
 
