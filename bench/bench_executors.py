@@ -17,6 +17,10 @@ Ray's wall time includes starting (and stopping) its local instance. Modes:
 The targets (issue 14): ray ≤ 1.15 × local, and both ≥ 1.6 × faster than sequential, on
 a 2-core machine with nothing else running. The script also checks that the three modes
 wrote the same numbers (progress.csv without its timing columns).
+
+Each mode is then run a second time on its finished sweep directory (`rerun_finished_s`):
+what resuming a finished sweep costs. The driver finds every run finished before it starts
+an engine, so no Ray instance is started then.
 """
 
 from __future__ import annotations
@@ -88,9 +92,14 @@ def main() -> None:
         modes = [("local", "local", jobs), ("sequential", "local", 1)]
         if have_ray:
             modes.insert(1, ("ray", "ray", jobs))
+        rerun: dict[str, float] = {}
         for mode, executor, j in modes:
             walls[mode] = sweep(root, mode, executor, j, preset, args.iterations)
-            print(f"{mode:>10}: {walls[mode]:7.1f} s", flush=True)
+            rerun[mode] = sweep(root, mode, executor, j, preset, args.iterations)
+            print(
+                f"{mode:>10}: {walls[mode]:7.1f} s (rerun when finished {rerun[mode]:.1f} s)",
+                flush=True,
+            )
         runs = [f"{ENV}/{m}/seed{s}" for m in METHODS for s in range(SEEDS)]
         same = all(
             numbers(root / mode / run) == numbers(root / "sequential" / run)
@@ -111,6 +120,7 @@ def main() -> None:
         "threads_per_run": 1,
         "load_average_before": [round(x, 2) for x in load_before],
         "wall_s": walls,
+        "rerun_finished_s": rerun,
         "same_numbers_in_every_mode": same,
         "targets": {
             "ray_over_local_at_most": TARGET_RAY_OVER_LOCAL,
