@@ -296,7 +296,7 @@ def test_a_sweep_whose_driver_was_killed_skips_finished_runs_and_resumes_the_oth
 
 
 # -- ray: the shared directory, starting and joining -----------------------------------------
-@pytest.mark.slow  # a real Ray instance: tens of seconds to start on a busy 2-core machine
+@pytest.mark.slow  # a real Ray instance: ~3 s to start quiet, tens of seconds on a busy machine
 def test_ray_refuses_a_sweep_directory_its_nodes_cannot_see(
     cli, tmp_path, monkeypatch, ray_instance
 ):
@@ -313,7 +313,7 @@ def test_ray_refuses_a_sweep_directory_its_nodes_cannot_see(
     assert not (sweep / "point-robot").exists()
 
 
-@pytest.mark.slow  # a real Ray instance: tens of seconds to start on a busy 2-core machine
+@pytest.mark.slow  # a real Ray instance: ~3 s to start quiet, tens of seconds on a busy machine
 def test_ray_leaves_no_sentinel_behind(tmp_path, ray_instance):
     from drat_cli.executors.ray import RayExecutor
 
