@@ -1,0 +1,92 @@
+"""Where DRaT's time over PEARL goes: one profiled iteration of each, split by component.
+
+    .venv/bin/python bench/overhead_split.py [ENV ...] [--steps 150] [--threads 2]
+
+Builds `pearl` and `drat` exactly as bench/bench_overhead.py does (each family's registry
+settings, `--steps` gradient steps per iteration, 400 initial steps), warms both up with
+one iteration, then runs one more iteration of each under cProfile and prints the
+cumulative seconds of the parts an iteration is made of: collection, the gradient steps
+(the SAC/KL update and, for drat, the transferred windows' evaluation and targets), and
+the transfer's once-per-iteration work (fitting p_ψ, w_d, the end-of-iteration
+diagnostics). cProfile adds a few per cent; the split, not the totals, is what it is for.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import pstats
+import time
+
+import torch
+
+from drat_cli.config import compose, method_plugins
+from drat_cli.train import build
+
+# (label, file suffix, function name) of the parts reported
+PARTS = (
+    ("collection", "pearl/base.py", "collect"),
+    ("gradient steps", "pearl/base.py", "gradient_step"),
+    ("  SAC/KL update", "pearl/learner.py", "update"),
+    ("  transferred windows: values and targets", "transfer/component.py", "critic_rows"),
+    ("transfer, once per iteration", "transfer/component.py", "prepare"),
+    ("  fit p_ψ", "transfer/component.py", "fit_dynamics"),
+    ("  w_d", "targets/drae.py", "dynamics_weights"),
+    ("  end of iteration (ρ_l, value errors)", "transfer/component.py", "end_iteration"),
+)
+
+
+def cumulative(stats: pstats.Stats, suffix: str, name: str) -> float:
+    raw = stats.stats  # type: ignore[attr-defined]  # {(file, line, func): (cc, nc, tt, ct, callers)}
+    return sum(v[3] for (f, _, fn), v in raw.items() if fn == name and f.endswith(suffix))
+
+
+def split(env: str, steps: int) -> dict[str, dict[str, float]]:
+    agents = {}
+    for method in ("pearl", "drat"):
+        rel, tgt = method_plugins(method, env)
+        overrides = [f"base.num_train_steps_per_itr={steps}", "base.num_initial_steps=400"]
+        cfg = compose(env, "pearl", rel, tgt, overrides=[*overrides, "run.seed=0"])
+        base = build(cfg).base
+        base.initial_collection()
+        base.train_iteration(0)
+        agents[method] = base
+    out: dict[str, dict[str, float]] = {}
+    for method, base in agents.items():
+        profile = cProfile.Profile()
+        t0 = time.perf_counter()
+        profile.enable()
+        base.train_iteration(1)
+        profile.disable()
+        total = time.perf_counter() - t0
+        stats = pstats.Stats(profile)
+        out[method] = {"iteration": total}
+        out[method].update({label: cumulative(stats, f, fn) for label, f, fn in PARTS})
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "envs", nargs="*", default=["point-robot-goal-params-sparse", "hopper-params"]
+    )
+    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    result = {}
+    for env in args.envs:
+        parts = split(env, args.steps)
+        result[env] = parts
+        print(f"\n{env}, {args.steps} gradient steps, {args.threads} torch threads (seconds)")
+        print(f"{'':44s} {'pearl':>8s} {'drat':>8s}")
+        for label in ("iteration", *(p[0] for p in PARTS)):
+            print(f"{label:44s} {parts['pearl'][label]:8.2f} {parts['drat'][label]:8.2f}")
+        p, d = parts["pearl"], parts["drat"]
+        print(f"per gradient step, drat / pearl: {d['gradient steps'] / p['gradient steps']:.2f}")
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
