@@ -1,6 +1,6 @@
 """Where DRaT's time over PEARL goes: one profiled iteration of each, split by component.
 
-    .venv/bin/python bench/overhead_split.py [ENV ...] [--steps 150] [--threads 2]
+    .venv/bin/python bench/overhead_split.py [ENV ...] [--steps N] [--threads N] [--set K=V ...]
 
 Builds `pearl` and `drat` exactly as bench/bench_overhead.py does (each family's registry
 settings, `--steps` gradient steps per iteration, 400 initial steps), warms both up with
@@ -9,6 +9,8 @@ cumulative seconds of the parts an iteration is made of: collection, the gradien
 (the SAC/KL update and, for drat, the transferred windows' evaluation and targets), and
 the transfer's once-per-iteration work (fitting p_ψ, w_d, the end-of-iteration
 diagnostics). cProfile adds a few per cent; the split, not the totals, is what it is for.
+`--set` adds config overrides to both methods (e.g. `base.transfer_losses=critic`, which
+only the transferring method reads).
 """
 
 from __future__ import annotations
@@ -42,12 +44,12 @@ def cumulative(stats: pstats.Stats, suffix: str, name: str) -> float:
     return sum(v[3] for (f, _, fn), v in raw.items() if fn == name and f.endswith(suffix))
 
 
-def split(env: str, steps: int) -> dict[str, dict[str, float]]:
+def split(env: str, steps: int, extra: tuple[str, ...] = ()) -> dict[str, dict[str, float]]:
     agents = {}
     for method in ("pearl", "drat"):
         rel, tgt = method_plugins(method, env)
         overrides = [f"base.num_train_steps_per_itr={steps}", "base.num_initial_steps=400"]
-        cfg = compose(env, "pearl", rel, tgt, overrides=[*overrides, "run.seed=0"])
+        cfg = compose(env, "pearl", rel, tgt, overrides=[*overrides, "run.seed=0", *extra])
         base = build(cfg).base
         base.initial_collection()
         base.train_iteration(0)
@@ -73,13 +75,15 @@ def main() -> None:
     )
     parser.add_argument("--steps", type=int, default=150)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     result = {}
     for env in args.envs:
-        parts = split(env, args.steps)
+        parts = split(env, args.steps, tuple(args.set))
         result[env] = parts
-        print(f"\n{env}, {args.steps} gradient steps, {args.threads} torch threads (seconds)")
+        sets = f", {' '.join(args.set)}" if args.set else ""
+        print(f"\n{env}, {args.steps} gradient steps, {args.threads} torch threads{sets} (seconds)")
         print(f"{'':44s} {'pearl':>8s} {'drat':>8s}")
         for label in ("iteration", *(p[0] for p in PARTS)):
             print(f"{label:44s} {parts['pearl'][label]:8.2f} {parts['drat'][label]:8.2f}")
