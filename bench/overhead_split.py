@@ -2,15 +2,16 @@
 
     .venv/bin/python bench/overhead_split.py [ENV ...] [--steps N] [--threads N] [--set K=V ...]
 
-Builds `pearl` and `drat` exactly as bench/bench_overhead.py does (each family's registry
-settings, `--steps` gradient steps per iteration, 400 initial steps), warms both up with
-one iteration, then runs one more iteration of each under cProfile and prints the
-cumulative seconds of the parts an iteration is made of: collection, the gradient steps
-(the SAC/KL update and, for drat, the transferred windows' evaluation and targets), and
-the transfer's once-per-iteration work (fitting p_ψ, w_d, the end-of-iteration
-diagnostics). cProfile adds a few per cent; the split, not the totals, is what it is for.
-`--set` adds config overrides to both methods (e.g. `base.transfer_losses=critic`, which
-only the transferring method reads).
+Builds and warms up `pearl` and `drat` exactly as bench/bench_overhead.py does
+(`drat_cli.bench.warm_overhead_agents`: each family's registry settings, `--steps` gradient
+steps per iteration, 400 initial steps, the initial collection and one iteration), then
+runs one more iteration of each under cProfile and prints the cumulative seconds of the
+parts an iteration is made of: collection, the gradient steps (the SAC/KL update and, for
+drat, the transferred windows' evaluation and targets), and the transfer's
+once-per-iteration work (fitting p_ψ, w_d, the end-of-iteration diagnostics). cProfile
+adds a few per cent; the split, not the totals, is what it is for. `--set` adds config
+overrides to both methods (e.g. `base.transfer_losses=critic`, which only the
+transferring method reads).
 """
 
 from __future__ import annotations
@@ -23,8 +24,7 @@ import time
 
 import torch
 
-from drat_cli.config import compose, method_plugins
-from drat_cli.train import build
+from drat_cli.bench import warm_overhead_agents
 
 # (label, file suffix, function name) of the parts reported
 PARTS = (
@@ -45,15 +45,7 @@ def cumulative(stats: pstats.Stats, suffix: str, name: str) -> float:
 
 
 def split(env: str, steps: int, extra: tuple[str, ...] = ()) -> dict[str, dict[str, float]]:
-    agents = {}
-    for method in ("pearl", "drat"):
-        rel, tgt = method_plugins(method, env)
-        overrides = [f"base.num_train_steps_per_itr={steps}", "base.num_initial_steps=400"]
-        cfg = compose(env, "pearl", rel, tgt, overrides=[*overrides, "run.seed=0", *extra])
-        base = build(cfg).base
-        base.initial_collection()
-        base.train_iteration(0)
-        agents[method] = base
+    agents = warm_overhead_agents(env, steps, extra)
     out: dict[str, dict[str, float]] = {}
     for method, base in agents.items():
         profile = cProfile.Profile()

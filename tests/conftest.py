@@ -93,7 +93,7 @@ def _same_recorded_value(got: str | None, want: str) -> bool:
         a, b = float(got), float(want)
     except ValueError:
         return False
-    if float(b).is_integer() and "." not in want and "e" not in want.lower():
+    if b.is_integer() and "." not in want and "e" not in want.lower():
         return False  # an integer column (steps, counts): exact
     return abs(a - b) <= max(RECORDED_REL_TOL * max(abs(a), abs(b)), RECORDED_ABS_TOL)
 

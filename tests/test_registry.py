@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import pytest
 
@@ -237,9 +239,6 @@ def test_list_methods_shows_what_each_method_chooses(cli):
 
 
 def test_loading_is_lazy():
-    import subprocess
-    import sys
-
     code = (
         "import sys; from drat_cli import registry; registry.load('envs', 'point-robot');"
         "print(any(m.startswith(('mujoco', 'dm_control', 'drat_cli.bases')) "
@@ -252,9 +251,6 @@ def test_loading_is_lazy():
 def test_listing_and_a_sweep_driver_never_import_torch():
     """torch takes seconds to import: `drat list` and a sweep's driver (which its Ray
     workers import too) do without it, and an error still becomes the one-paragraph exit 2."""
-    import subprocess
-    import sys
-
     code = (
         "import sys; from drat_cli.cli import main; import drat_cli.sweep\n"
         "for args in (['list', 'envs'], ['list', 'methods'], ['list', 'bogus']):\n"

@@ -237,6 +237,27 @@ def run_pearl_bench(out_dir: Path, quick: bool = False, device: str = "cpu") -> 
     return result
 
 
+def warm_overhead_agents(
+    env: str, train_steps: int, overrides: tuple[str, ...] = ()
+) -> dict[str, Any]:
+    """`pearl` and `drat` PEARL bases on `env` at the same settings (`train_steps` gradient
+    steps per iteration, 400 initial steps, seed 0, then `overrides`), each past its initial
+    collection and first iteration, so that what is timed next is a steady iteration."""
+    from drat_cli.config import compose, method_plugins
+    from drat_cli.train import build
+
+    agents = {}
+    for method in ("pearl", "drat"):
+        rel, tgt = method_plugins(method, env)
+        fixed = [f"base.num_train_steps_per_itr={train_steps}", "base.num_initial_steps=400"]
+        cfg = compose(env, "pearl", rel, tgt, overrides=[*fixed, "run.seed=0", *overrides])
+        base = build(cfg).base
+        base.initial_collection()
+        base.train_iteration(0)
+        agents[method] = base
+    return agents
+
+
 def bench_overhead(
     envs: tuple[str, ...] = ("point-robot-goal-params-sparse", "hopper-params"),
     rounds: int = 4,
@@ -250,30 +271,12 @@ def bench_overhead(
     iteration is everything the method does: collection, relabelling, the dynamics model,
     ρ_l, and `train_steps` gradient steps.
     """
-    from drat_cli.config import compose, method_plugins
-    from drat_cli.train import build
+    from drat_cli.config import method_plugins
 
     torch.set_num_threads(threads)
     out: dict[str, Any] = {"train_steps_per_iteration": train_steps, "envs": {}}
     for env in envs:
-        agents = {}
-        for method in ("pearl", "drat"):
-            rel, tgt = method_plugins(method, env)
-            cfg = compose(
-                env,
-                "pearl",
-                rel,
-                tgt,
-                overrides=[
-                    f"base.num_train_steps_per_itr={train_steps}",
-                    "base.num_initial_steps=400",
-                    "run.seed=0",
-                ],
-            )
-            comps = build(cfg)
-            comps.base.initial_collection()
-            comps.base.train_iteration(0)
-            agents[method] = comps.base
+        agents = warm_overhead_agents(env, train_steps)
         times: dict[str, list[float]] = {"pearl": [], "drat": []}
         for r in range(rounds):
             order = ("pearl", "drat") if r % 2 == 0 else ("drat", "pearl")
