@@ -27,13 +27,18 @@ def pytest_collection_modifyitems(items):
     items.sort(key=lambda item: item.get_closest_marker("processes") is None)
 
 
+NO_PLOTS_ENV = "DRAT_NO_PLOTS"  # drat_cli.train.NO_PLOTS_ENV (torch: not in the controller)
+
+
 @pytest.fixture(autouse=True)
 def _no_run_plots(request, monkeypatch):
     """Drawing a run's PNGs takes longer than a whole smoke run of point-robot; tests
-    that do not look at them (all but those marked `plots`) skip drawing. `drat plot` and
-    the runs a sweep starts as processes still draw."""
+    that do not look at them (all but those marked `plots`) skip drawing, in this process
+    and in the drat processes they start. `drat plot` still draws."""
     if request.node.get_closest_marker("plots") is None:
-        monkeypatch.setattr("drat_cli.plots.plot_run", lambda run_dir: [])
+        monkeypatch.setenv(NO_PLOTS_ENV, "1")
+    else:
+        monkeypatch.delenv(NO_PLOTS_ENV, raising=False)
 
 
 @pytest.fixture

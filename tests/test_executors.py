@@ -188,49 +188,33 @@ def test_the_grid_gives_the_numbers_of_the_local_pool(engine, cli, tmp_path, gri
 @pytest.mark.parametrize(
     "engine", engines("local", "ray", "submitit", slow=("ray", "submitit")), indirect=True
 )
-def test_a_killed_run_is_retried_and_resumes_from_its_checkpoint(
+def test_a_killed_run_is_retried_and_a_refused_one_is_shown_while_the_others_go_on(
     engine, cli, tmp_path, monkeypatch, reference
 ):
+    """pearl seed 0's trainer is killed (os._exit(137)) right after its first checkpoint,
+    once: the retry resumes at iteration 1, past the fault point. Seed 1 is held by another
+    process: its trainer is refused (exit 2), is not retried, and the sweep shows the tail
+    of its log. One sweep for both (each costs a trainer process)."""
     sweep = tmp_path / engine
-    # the trainer is killed (os._exit(137)) right after its first checkpoint, once: the
-    # retry resumes at iteration 1, past the fault point
+    held = run_dir(sweep, "pearl/seed1")
+    held.mkdir(parents=True)
+    config = cli("config", "show", "--env", "point-robot", "--method", "pearl", "--preset", "smoke")
+    (held / "config.yaml").write_text(config.output)
     monkeypatch.setenv("DRAT_FAULT", "after-checkpoint:0")
-    args = ("sweep", *ONE_RUN, *ENGINE_ARGS[engine], "--threads", "1", "--sweep-dir", sweep)
-    out = flat(cli(*args, "--retries", "1").output)
+    args = ("sweep", *PEARL_GRID, *ENGINE_ARGS[engine], "--jobs", "2", "--sweep-dir", sweep)
+    with DirectoryLock(held, "run directory"):
+        out = flat(cli(*args, "--retries", "1", expect=2).output)
     assert "retrying point-robot · pearl · seed 0 (killed, exit 137; attempt 2 of 2)" in out
-    assert "1/1 runs finished" in out
+    assert "failed point-robot · pearl · seed 1 (exit 2); see" in out
+    assert "│ error: the run directory" in out and "in use by another drat process" in out
+    assert "retrying point-robot · pearl · seed 1" not in out
+    assert "1/2 runs finished" in out and "1 run(s) of the sweep failed" in out
     same_numbers(sweep, reference[0], ["pearl/seed0"])
     log = (sweep / "point-robot" / "pearl" / "seed0.log").read_text()
     first, retry = log.split("--- drat sweep: attempt 2 (resuming the run) ---")
     assert "run directory:" in first and "iteration 1/2" not in first  # killed before it
     assert "iteration 2/2" in retry and "iteration 1/2" not in retry  # resumed, not restarted
     assert "starting it again" not in retry
-
-
-@pytest.mark.processes
-@pytest.mark.parametrize(
-    "engine", engines("local", "ray", "submitit", slow=("ray", "submitit")), indirect=True
-)
-def test_a_failed_run_is_shown_with_its_log_tail_and_the_others_go_on(cli, tmp_path, engine):
-    """pearl seed 0 is held by another process: its trainer is refused (exit 2), is not
-    retried, and the sweep shows the tail of its log; seed 1 finishes."""
-    sweep = tmp_path / engine
-    held = sweep / "point-robot" / "pearl" / "seed0"
-    held.mkdir(parents=True)
-    config = cli("config", "show", "--env", "point-robot", "--method", "pearl", "--preset", "smoke")
-    (held / "config.yaml").write_text(config.output)
-    grid = ("--env", "point-robot", "--method", "pearl", "--seeds", "2", "--preset", "smoke")
-    with DirectoryLock(held, "run directory"):
-        result = cli(
-            "sweep", *grid, *ENGINE_ARGS[engine], "--jobs", "2", "--threads", "1",
-            "--sweep-dir", sweep, expect=2,
-        )  # fmt: skip
-    out = flat(result.output)
-    assert "failed point-robot · pearl · seed 0 (exit 2); see" in out
-    assert "│ error: the run directory" in out and "in use by another drat process" in out
-    assert "retrying" not in out
-    assert "1/2 runs finished" in out and "1 run(s) of the sweep failed" in out
-    assert len(progress_numbers(sweep / "point-robot" / "pearl" / "seed1")) == 2
 
 
 # -- the driver killed mid-sweep -----------------------------------------------------------

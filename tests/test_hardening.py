@@ -24,7 +24,7 @@ from conftest import progress_numbers
 
 from drat_cli import checkpoint, registry
 from drat_cli.cli import main
-from drat_cli.runlock import LOCK_FILE, DirectoryLock
+from drat_cli.runlock import LOCK_FILE, DirectoryLock, LockError
 
 SMOKE = ("--env", "point-robot", "--method", "pearl", "--preset", "smoke", "--quiet")
 
@@ -131,6 +131,20 @@ def test_a_run_directory_in_use_is_refused_with_the_holders_pid(cli, run_copy, t
         out = cli("train", *SMOKE, "--run-dir", empty, expect=2).output
         assert f"PID {os.getpid()}" in one_paragraph(out)
     assert [p.name for p in empty.iterdir()] == [LOCK_FILE]
+
+
+def test_the_early_lock_probe_refuses_a_held_directory_and_changes_nothing(tmp_path):
+    """`drat train --resume` asks before importing torch; the probe writes nothing."""
+    probe = DirectoryLock(tmp_path, "run directory")
+    probe.refuse_if_held()  # no lock file: free, and none is made
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / LOCK_FILE).write_text("12345\n")  # a killed holder's PID is left as it is
+    probe.refuse_if_held()
+    assert (tmp_path / LOCK_FILE).read_text() == "12345\n"
+    with DirectoryLock(tmp_path, "run directory"):
+        with pytest.raises(LockError, match=f"in use by another drat process \\(PID {os.getpid()}"):
+            probe.refuse_if_held()
+    DirectoryLock(tmp_path, "run directory").acquire().release()  # the probe kept no lock
 
 
 @pytest.mark.processes

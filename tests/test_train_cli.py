@@ -57,6 +57,7 @@ def test_same_seed_same_numbers_and_other_seed_differs(cli, tmp_path):
     a, b, c = (progress_numbers(tmp_path / n) for n in "abc")
     assert a == b
     assert a != c
+    assert not (tmp_path / "a" / "plots").exists()  # DRAT_NO_PLOTS, which conftest sets
 
 
 @pytest.mark.processes

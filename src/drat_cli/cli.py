@@ -214,6 +214,10 @@ def train(
     (stopped before writing that iteration; see docs/running.md).
     """
     from drat_cli.config import ConfigError
+    from drat_cli.runlock import DirectoryLock
+
+    if resume_dir:  # a run another process holds is refused before torch loads (seconds)
+        DirectoryLock(Path(resume_dir), "run directory").refuse_if_held()
     from drat_cli.train import resume_run
     from drat_cli.train import train as run_training
 

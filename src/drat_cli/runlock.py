@@ -55,16 +55,34 @@ class DirectoryLock:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
-            raise LockError(
-                f"the {self.what} {str(self.folder)!r} is in use by another drat process "
-                f"(PID {_holder(self.path)}, which holds {str(self.path)!r}); wait for it to "
-                "finish or stop it, then run this command again. Two processes writing one "
-                "directory would interleave their iterations."
-            ) from None
+            raise self._in_use() from None
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode())
         self.fd = fd
         return self
+
+    def refuse_if_held(self) -> None:
+        """Raise the LockError `acquire` would, when another process holds the lock; change
+        nothing (no lock file is made, none is written). A cheap early answer: a command
+        asks before loading what it needs, then takes the lock for real."""
+        try:
+            fd = os.open(self.path, os.O_RDONLY)
+        except OSError:
+            return  # no lock file: nobody holds it (acquire reports unusable folders)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise self._in_use() from None
+        finally:
+            os.close(fd)  # closing drops a lock this probe took
+
+    def _in_use(self) -> LockError:
+        return LockError(
+            f"the {self.what} {str(self.folder)!r} is in use by another drat process "
+            f"(PID {_holder(self.path)}, which holds {str(self.path)!r}); wait for it to "
+            "finish or stop it, then run this command again. Two processes writing one "
+            "directory would interleave their iterations."
+        )
 
     def release(self) -> None:
         if self.fd is None:

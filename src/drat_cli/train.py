@@ -36,6 +36,9 @@ __all__ = ["RunError", "DivergedError", "train", "resume_run", "build", "evaluat
 # written, latest.pt not yet) or "after-checkpoint"; "raise:POINT:K" raises SimulatedCrash
 # there instead, so that tests can crash and resume a run without starting a process
 FAULT_ENV = "DRAT_FAULT"
+# set to anything but "" or "0": a run draws no PNGs at its end (test suites and batch
+# machines that plot whole sweeps with `drat plot`; drawing takes longer than a smoke run)
+NO_PLOTS_ENV = "DRAT_NO_PLOTS"
 FAULT_POINTS = ("before-checkpoint", "after-snapshot", "after-checkpoint")
 DIVERGED_EXIT = 3  # the exit code of `drat train` when training produced NaN or inf
 # the metrics whose non-finite values stop training (losses, and gradient norms if reported)
@@ -468,12 +471,13 @@ def run_loop(
                 live.update(row)
     finally:
         tb.close()
-    try:
-        from drat_cli.plots import plot_run
+    if os.environ.get(NO_PLOTS_ENV, "") in ("", "0"):
+        try:
+            from drat_cli.plots import plot_run
 
-        plot_run(run_dir)
-    except Exception as exc:  # plots are a convenience; a plotting failure must not lose a run
-        console.print(f"[yellow]could not draw plots: {exc}[/]")
+            plot_run(run_dir)
+        except Exception as exc:  # plots are a convenience: a plotting failure must not lose a run
+            console.print(f"[yellow]could not draw plots: {exc}[/]")
     return row
 
 
