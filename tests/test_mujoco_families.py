@@ -291,6 +291,33 @@ def test_terminations():
     np.testing.assert_array_equal(walker.terminated(w), [False, True, True])
 
 
+@pytest.mark.parametrize("cls", [HopperParams, WalkerParams])
+def test_healthy_is_gymnasiums_test_on_nan_inf_and_boundary_states(cls):
+    """`healthy` compares each state column once with its tightest bounds: the same
+    answer as Gymnasium's literal test (z, angle, then state_vector()[2:] where bounded)."""
+    fam = family(cls)
+
+    def literal(state):
+        z, angle = state[..., 1], state[..., 2]
+        ok = (fam.healthy_z[0] < z) & (z < fam.healthy_z[1])
+        ok &= (fam.healthy_angle[0] < angle) & (angle < fam.healthy_angle[1])
+        lo, hi = fam.healthy_state
+        if np.isfinite(lo) or np.isfinite(hi):
+            ok &= np.all((lo < state[..., 2:]) & (state[..., 2:] < hi), axis=-1)
+        return ok
+
+    rng = np.random.default_rng(0)
+    s = rng.normal(size=(40000, fam.state_dim)) * 0.6
+    s[:, 1] += 1.0
+    bounds = {b for pair in (fam.healthy_z, fam.healthy_angle, fam.healthy_state) for b in pair}
+    for value in [np.nan, np.inf, -np.inf, *bounds]:  # every bound itself: strict tests
+        s[rng.random(s.shape) < 0.004] = value
+    expected = literal(s)
+    assert 0.05 < expected.mean() < 0.95  # both answers occur
+    np.testing.assert_array_equal(fam.healthy(s), expected)
+    np.testing.assert_array_equal(fam.healthy(s.reshape(200, 200, -1)), expected.reshape(200, 200))
+
+
 def test_goal_family_rewards():
     ant = family(AntGoalParamsSparse)
     g = ant.tasks.goals[0]

@@ -100,7 +100,7 @@ class SlotVecEnv:
                 f"step needs actions of shape {(self.n, self.family.action_dim)}, "
                 f"got {actions.shape}"
             )
-        if self._needs_reset.any():
+        if np.count_nonzero(self._needs_reset):  # cheaper than .any() on a few slots
             raise RuntimeError(
                 f"slots {np.flatnonzero(self._needs_reset).tolist()} have a new task (or were "
                 "never reset); reset them before stepping."

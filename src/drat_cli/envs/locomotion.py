@@ -12,6 +12,7 @@ control range, as Gymnasium's (equal to the action for hopper, walker and ant).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -87,18 +88,30 @@ class _ForwardParams(MujocoTaskFamily):
     def observe(self, state: np.ndarray, extra: np.ndarray) -> np.ndarray:
         """Gymnasium v5: qpos without x, and qvel clipped to ±10."""
         return np.concatenate(
-            [self.qpos(state)[..., 1:], np.clip(self.qvel(state), -10.0, 10.0)], axis=-1
+            # np.minimum(np.maximum(·)) is np.clip, without its cost on small arrays
+            [self.qpos(state)[..., 1:], np.minimum(np.maximum(self.qvel(state), -10.0), 10.0)],
+            axis=-1,
         )
 
     def healthy(self, state: np.ndarray) -> np.ndarray:
-        z, angle = state[..., 1], state[..., 2]
-        ok = (self.healthy_z[0] < z) & (z < self.healthy_z[1])
-        ok &= (self.healthy_angle[0] < angle) & (angle < self.healthy_angle[1])
+        """lo < z < hi, lo < angle < hi and, where bounded, lo < s < hi on Gymnasium's
+        state_vector()[2:]: one comparison per column of state[1:k] with the column's
+        tightest bounds (x > a and x > b is x > max(a, b), NaN and ±inf included)."""
+        stop, lo, hi = self._healthy_bounds
+        picked = state[..., 1:stop]
+        return ((lo < picked) & (picked < hi)).all(axis=-1)
+
+    @functools.cached_property
+    def _healthy_bounds(self) -> tuple[int, np.ndarray, np.ndarray]:
+        """(k, lower, upper bounds) of `healthy`'s columns 1..k-1 of the state."""
+        bounds = [self.healthy_z, self.healthy_angle]  # columns 1 (z) and 2 (angle)
         lo, hi = self.healthy_state
-        if np.isfinite(lo) or np.isfinite(hi):
-            rest = state[..., 2:]  # Gymnasium's state_vector()[2:]
-            ok &= np.all((lo < rest) & (rest < hi), axis=-1)
-        return ok
+        if np.isfinite(lo) or np.isfinite(hi):  # Gymnasium's state_vector()[2:]
+            angle_lo, angle_hi = self.healthy_angle
+            bounds[1] = (max(angle_lo, lo), min(angle_hi, hi))
+            bounds += [(lo, hi)] * (self.state_dim - 3)
+        low, high = (np.array([b[k] for b in bounds], dtype=np.float64) for k in (0, 1))
+        return 1 + len(bounds), low, high
 
     def terminated(self, next_state: np.ndarray) -> np.ndarray:
         return ~self.healthy(next_state)

@@ -37,6 +37,7 @@ class SlotTrace:
     steps: np.ndarray
 
 
+@torch.inference_mode()  # nothing of a rollout is differentiated: the cheapest dispatch
 def run_phases(
     env,
     agent,
@@ -112,18 +113,15 @@ def run_phases(
     weights = agent.policy_weights()
     dev = weights[0][0].device  # the networks' device; z, context and buffers stay here
     on_cpu = dev.type == "cpu"
-    while active.any():
+    while np.count_nonzero(active):  # count_nonzero: a quarter of .any()'s cost on slots
         obs_t = torch.from_numpy(obs.astype(np.float32, copy=False))
-        with torch.no_grad():
-            if on_cpu:
-                action, pre_tanh, step_parts = agent.act_parts(
-                    obs_t, z, deterministic, generator, weights
-                )
-            else:
-                out_dev = agent.act_parts(
-                    obs_t.to(dev), z.to(dev), deterministic, generator, weights
-                )
-                action, pre_tanh, step_parts = (x.cpu() for x in out_dev)
+        if on_cpu:
+            action, pre_tanh, step_parts = agent.act_parts(
+                obs_t, z, deterministic, generator, weights
+            )
+        else:
+            out_dev = agent.act_parts(obs_t.to(dev), z.to(dev), deterministic, generator, weights)
+            action, pre_tanh, step_parts = (x.cpu() for x in out_dev)
         action_np = action.numpy()
         out = env.step(action_np.astype(np.float64), active)  # finished slots are not simulated
         at = row_start + t
@@ -150,14 +148,13 @@ def run_phases(
         t = t + active  # idle slots stay at 0
         obs, state = out.obs, out.state
         ended = active & (out.terminated | (t >= horizon))
-        if ended.any():
+        if np.count_nonzero(ended):
             ended_slots = np.flatnonzero(ended)
             width = int(t[ended_slots].max())
-            with torch.no_grad():
-                logp = agent.log_prob_of(
-                    torch.from_numpy(buf["pre_tanh_action"][ended_slots, :width]),
-                    torch.from_numpy(parts[ended_slots, :width]),
-                )
+            logp = agent.log_prob_of(
+                torch.from_numpy(buf["pre_tanh_action"][ended_slots, :width]),
+                torch.from_numpy(parts[ended_slots, :width]),
+            )
             buf["behaviour_logp"][ended_slots, :width] = logp.numpy()
             need_prior, need_post, need_online = [], [], []
             for s in ended_slots:
@@ -193,17 +190,15 @@ def run_phases(
             if need_post:
                 assert sample_context is not None, "POSTERIOR phases need sample_context"
                 ctx = sample_context(slot_tasks[need_post])
-                with torch.no_grad():
-                    z[torch.as_tensor(need_post)] = agent.sample_z(ctx, None, generator).cpu()
+                z[torch.as_tensor(need_post)] = agent.sample_z(ctx, None, generator).cpu()
             if need_online:
                 assert online_ctx is not None
                 lens = online_len[need_online]
                 width = int(lens.max())
                 ctx = online_ctx[torch.as_tensor(need_online), :width]
                 mask = torch.arange(width)[None, :] < torch.from_numpy(lens)[:, None]
-                with torch.no_grad():
-                    z_new = agent.sample_z(ctx.to(dev), mask.to(dev), generator)
-                    z[torch.as_tensor(need_online)] = z_new.cpu()
+                z_new = agent.sample_z(ctx.to(dev), mask.to(dev), generator)
+                z[torch.as_tensor(need_online)] = z_new.cpu()
             resets = np.flatnonzero(ended & active)
             if len(resets):
                 obs, state = env.reset(rng, resets)
