@@ -45,6 +45,11 @@ def test_struct_mode_in_files_and_overrides(tmp_path):
     f.write_text("base:\n  netsize: 64\n")
     with pytest.raises(ConfigError, match=r"'base.netsize'.*closest valid key is 'base.net_size'"):
         compose("point-robot", "pearl", "none", "td", config_file=f)
+    # the error names the layer that has the bad key or value, not just the key
+    with pytest.raises(ConfigError, match=r"'base.netsize' in config file .*bad\.yaml"):
+        compose("point-robot", "pearl", "none", "td", preset="smoke", config_file=f)
+    with pytest.raises(ConfigError, match=r"'base.net_size' in the command-line overrides"):
+        compose("point-robot", "pearl", "none", "td", preset="smoke", overrides=["base.net_size=x"])
     f.write_text("[1, 2]")
     with pytest.raises(ConfigError, match="mapping"):
         compose("point-robot", "pearl", "none", "td", config_file=f)
@@ -53,6 +58,40 @@ def test_struct_mode_in_files_and_overrides(tmp_path):
         compose("point-robot", "pearl", "none", "td", config_file=f)
     with pytest.raises(ConfigError, match="plugins with --env"):
         compose("point-robot", "pearl", "none", "td", overrides=["env.name=sparse-point-robot"])
+
+
+def test_one_merge_of_every_layer_is_the_layer_by_layer_merge(monkeypatch):
+    """compose merges its layers in one OmegaConf.merge; merging them one at a time (what
+    it falls back to, to name a bad layer) gives the same config, on every family with
+    pearl and on a sparse-goal family with a method of each other base."""
+    from omegaconf import OmegaConf
+
+    from drat_cli import config
+    from drat_cli.config import method_base, method_plugins
+
+    seen = []
+    one_merge = config._merge_layers
+
+    def recording(cfg, layers):
+        seen.append((cfg, list(layers)))
+        return one_merge(cfg, layers)
+
+    monkeypatch.setattr(config, "_merge_layers", recording)
+    for env in registry_names("envs"):
+        compose(env, "pearl", "none", "td", preset="smoke", overrides=["run.seed=3"])
+    env = "point-robot-goal-params-sparse"
+    methods = ("drat", "maml-drat", "mql")
+    assert {method_base(m) for m in methods} == {"pearl", "maml", "mql"}
+    for method in methods:
+        relabel, target = method_plugins(method, env)
+        compose(env, method_base(method), relabel, target, preset="quick")
+    assert len(seen) == len(registry_names("envs")) + len(methods)
+    for schema, layers in seen:
+        assert len(layers) >= 4  # env, base, preset (and more): a real sequence
+        layered = schema
+        for layer, where in layers:
+            layered = config._merge(layered, layer, where)
+        assert OmegaConf.to_yaml(one_merge(schema, layers)) == OmegaConf.to_yaml(layered)
 
 
 def test_presets_exist():

@@ -37,7 +37,9 @@ or not.
 
 from __future__ import annotations
 
+import copy
 import difflib
+import functools
 import math
 import re
 from dataclasses import dataclass, fields, is_dataclass
@@ -134,6 +136,13 @@ def _find_cycle(data: Any, path: str, active: set[int]) -> str | None:
 
 
 def _parse_yaml(text: str, where: str) -> dict[str, Any]:
+    """The mapping `text` holds (checked as `_read_yaml` does), a fresh copy each call: a
+    registry file is parsed once per process, not once per composed config."""
+    return copy.deepcopy(_read_yaml(text, where))
+
+
+@functools.lru_cache(maxsize=256)
+def _read_yaml(text: str, where: str) -> dict[str, Any]:
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -181,6 +190,21 @@ def _keys_of(node: Any, prefix: str = "") -> list[str]:
             out.append(full)
             out.extend(_keys_of(node._get_node(key), f"{full}."))
     return out
+
+
+def _merge_layers(cfg: DictConfig, layers: list[tuple[Any, str]]) -> DictConfig:
+    """`cfg` with the layers merged in order. One `OmegaConf.merge` copies `cfg` once, where
+    merging layer by layer copies the growing config per layer (most of `compose`'s time);
+    when a layer has a bad key or value, the layers are merged again one at a time, so that
+    the error names the layer it is in."""
+    try:
+        merged = OmegaConf.merge(cfg, *(layer for layer, _ in layers))
+        assert isinstance(merged, DictConfig)
+        return merged
+    except (ConfigKeyError, ValidationError):
+        for layer, where in layers:
+            cfg = _merge(cfg, layer, where)
+        return cfg
 
 
 def _merge(cfg: DictConfig, layer: dict[str, Any] | DictConfig, where: str) -> DictConfig:
@@ -452,12 +476,10 @@ def compose(
     for section in ("env", "base", "relabel", "target"):
         schema[section] = _schema_node(classes[section], chosen[section])
     OmegaConf.set_struct(schema, True)
-    cfg = schema
+    layers: list[tuple[Any, str]] = []  # (layer, where), merged in this order at the end
 
     def apply(layer: Any, where: str) -> None:
-        nonlocal cfg
-        cfg = _merge(cfg, layer, where)
-        applied.append(where)
+        layers.append((layer, where))
 
     env_where, env_data = plugin_yaml("envs", env)
     env_yaml, env_bases = _split_section(env_data or {}, "bases", env_where)
@@ -505,6 +527,8 @@ def compose(
         apply({"env": {"backend": backend}}, "--backend")
     if overrides:
         apply(parse_overrides(list(overrides)), "the command-line overrides")
+    cfg = _merge_layers(schema, layers)
+    applied.extend(where for _, where in layers)
     for section, name in chosen.items():
         if "name" in cfg[section] and cfg[section].name != name:
             raise ConfigError(
