@@ -99,8 +99,7 @@ class _ForwardParams(MujocoTaskFamily):
         tightest bounds (x > a and x > b is x > max(a, b), NaN and ±inf included)."""
         stop, lo, hi = self._healthy_bounds
         picked = state[..., 1:stop]
-        ok: np.ndarray = ((lo < picked) & (picked < hi)).all(axis=-1)
-        return ok
+        return np.asarray(((lo < picked) & (picked < hi)).all(axis=-1))
 
     @functools.cached_property
     def _healthy_bounds(self) -> tuple[int, np.ndarray, np.ndarray]:
