@@ -7,7 +7,9 @@ DEMO_DIR ?= runs/demo
 # pytest-xdist workers for `make test` (PYTEST_WORKERS=auto: one per core; 0: no workers);
 # --dist loadgroup keeps the tests of one xdist_group (an installed plugin) in one worker
 PYTEST_WORKERS ?= 2
-PYTEST := $(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup
+# bytecode caches on even where the environment turns them off (PYTHONDONTWRITEBYTECODE):
+# each drat process a test starts would compile drat's sources again (~0.4 s a process)
+PYTEST := PYTHONDONTWRITEBYTECODE= $(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup
 
 .PHONY: install demo test test-slow lint bench clean
 

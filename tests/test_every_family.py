@@ -22,6 +22,8 @@ def pair(family: str, backend: str):
     if backend != "mjx":
         return (family, backend)
     marks = [pytest.mark.skipif(not HAVE_MJX, reason="the [jax] extra is not installed")]
+    # in tests/test_mjx.py's pytest-xdist worker, where jax and the model's programs are loaded
+    marks.append(pytest.mark.xdist_group("mjx"))
     if family not in MJX_FAST:
         marks.append(pytest.mark.slow)
     return pytest.param(family, backend, marks=marks)
