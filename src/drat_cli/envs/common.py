@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -98,6 +99,13 @@ class XYGoalRewards:
     """
 
     goal_of: Callable[[np.ndarray], np.ndarray]  # the family's: task ids -> their goals
+    cfg: Any  # the family's config (TaskFamilyBase)
+
+    @functools.cached_property
+    def goal_radius(self) -> float:
+        """`cfg.goal_radius` of a sparse family, read once: the stepping reward needs it at
+        every step, where a config lookup (~60 µs) costs more than the reward itself."""
+        return float(self.cfg.goal_radius)
 
     def reward(
         self,

@@ -187,7 +187,7 @@ class _GoalParams(XYGoalRewards, MujocoTaskFamily):
         d = np.sqrt(np.sum(diff * diff, axis=-1))
         if dense:
             return self.dense_goal_term(diff, d)
-        return sparse_goal_reward(d, float(self.cfg.goal_radius))
+        return sparse_goal_reward(d, self.goal_radius)
 
     def dense_goal_term(self, diff: np.ndarray, distance: np.ndarray) -> np.ndarray:
         return -distance

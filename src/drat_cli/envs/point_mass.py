@@ -146,7 +146,7 @@ class PointRobotGoalParamsSparse(PointRobotParams):
         d = _xy_distance(goals, next_state)
         if dense:
             return -d
-        return sparse_goal_reward(d, float(self.cfg.goal_radius))
+        return sparse_goal_reward(d, self.goal_radius)
 
     def describe(self) -> dict[str, Any]:
         info = super().describe()

@@ -96,8 +96,7 @@ class SparsePointRobot(PointRobot):
         d = goal_distance(goals, next_state)
         if dense:
             return -d
-        radius = float(self.cfg.goal_radius)
-        return np.where(d <= radius, 1.0 - d, 0.0)
+        return np.where(d <= self.goal_radius, 1.0 - d, 0.0)
 
     def describe(self) -> dict:
         info = super().describe()
