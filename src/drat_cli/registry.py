@@ -84,10 +84,16 @@ def closest_hint(name: str, candidates) -> str:
 
 
 def _dist_of(ep: EntryPoint) -> tuple[str, str]:
+    """(distribution name, version) of the package that registers `ep`, read once per
+    distribution object (each read parses its METADATA file; `compose` asks several times)."""
     dist = getattr(ep, "dist", None)
     if dist is None:
         return "unknown", "unknown"
-    return dist.metadata["Name"] or dist.name, dist.version
+    known = getattr(dist, "_drat_name_version", None)
+    if known is None:
+        known = (dist.metadata["Name"] or dist.name, dist.version)
+        dist._drat_name_version = known
+    return known
 
 
 def normalise_distribution(name: str) -> str:

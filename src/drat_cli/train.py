@@ -173,12 +173,12 @@ def plugin_versions(cfg: DictConfig) -> dict[str, dict[str, str]]:
         ("target", "targets"),
     ):
         ep = registry.entry_point(group, cfg[section].name)
-        dist = getattr(ep, "dist", None)
+        distribution, version = registry._dist_of(ep)
         out[section] = {
             "name": cfg[section].name,
             "entry_point": ep.value,
-            "distribution": dist.name if dist else "unknown",
-            "version": dist.version if dist else "unknown",
+            "distribution": distribution,
+            "version": version,
         }
     return out
 
