@@ -92,7 +92,10 @@ def _dist_of(ep: EntryPoint) -> tuple[str, str]:
     known = getattr(dist, "_drat_name_version", None)
     if known is None:
         known = (dist.metadata["Name"] or dist.name, dist.version)
-        dist._drat_name_version = known
+        try:
+            dist._drat_name_version = known
+        except AttributeError:  # a finder's own Distribution type without a __dict__
+            pass
     return known
 
 
