@@ -12,6 +12,7 @@ from click.testing import CliRunner
 
 from drat_cli.cli import main
 from drat_cli.logging import TIMING_PREFIX
+from drat_cli.run_env import NO_PLOTS_ENV
 
 
 def pytest_configure(config):
@@ -25,9 +26,6 @@ def pytest_collection_modifyitems(items):
     """Tests that start drat processes take longest: they run first, so that no pytest-xdist
     worker is left with one of them at the end (the rest keep their order)."""
     items.sort(key=lambda item: item.get_closest_marker("processes") is None)
-
-
-NO_PLOTS_ENV = "DRAT_NO_PLOTS"  # drat_cli.train.NO_PLOTS_ENV (torch: not in the controller)
 
 
 @pytest.fixture(autouse=True)

@@ -26,19 +26,12 @@ from rich.markup import escape
 from drat_cli import __version__, checkpoint, perf, registry, rundir
 from drat_cli.config import ConfigError, to_yaml
 from drat_cli.logging import LiveDisplay, ProgressCSV, TensorBoardLog
+from drat_cli.run_env import FAULT_ENV, NO_PLOTS_ENV
 from drat_cli.rundir import CHECKPOINTS, LATEST, RunError
 from drat_cli.runlock import DirectoryLock
 
 __all__ = ["RunError", "DivergedError", "train", "resume_run", "build", "evaluate_checkpoint"]
 
-# test hook: DRAT_FAULT="POINT:K" kills the process (os._exit(137), as SIGKILL would leave
-# it) at POINT of iteration K, where POINT is "before-checkpoint", "after-snapshot" (iter_K.pt
-# written, latest.pt not yet) or "after-checkpoint"; "raise:POINT:K" raises SimulatedCrash
-# there instead, so that tests can crash and resume a run without starting a process
-FAULT_ENV = "DRAT_FAULT"
-# set to anything but "" or "0": a run draws no PNGs at its end (test suites and batch
-# machines that plot whole sweeps with `drat plot`; drawing takes longer than a smoke run)
-NO_PLOTS_ENV = "DRAT_NO_PLOTS"
 FAULT_POINTS = ("before-checkpoint", "after-snapshot", "after-checkpoint")
 DIVERGED_EXIT = 3  # the exit code of `drat train` when training produced NaN or inf
 # the metrics whose non-finite values stop training (losses, and gradient norms if reported)

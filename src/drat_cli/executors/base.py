@@ -19,10 +19,11 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Protocol
 
-# environment variables of the driver that a run gets wherever it runs (the test hook
-# drat_cli.train.FAULT_ENV and NO_PLOTS_ENV: a Ray worker or a SLURM job does not inherit
-# the driver's environment at the time of the sweep)
-FORWARDED_ENV = ("DRAT_FAULT", "DRAT_NO_PLOTS")
+from drat_cli.run_env import FAULT_ENV, NO_PLOTS_ENV
+
+# environment variables of the driver that a run gets wherever it runs (a Ray worker or a
+# SLURM job does not inherit the driver's environment at the time of the sweep)
+FORWARDED_ENV = (FAULT_ENV, NO_PLOTS_ENV)
 # exit codes of a trainer that was killed rather than one that refused or failed: a signal
 # (Popen reports -N), or 128 + SIGKILL / SIGTERM from a shell or os._exit(137)
 KILLED_EXITS = (128 + signal.SIGKILL, 128 + signal.SIGTERM)
