@@ -36,17 +36,26 @@ class CheckpointError(Exception):
 
 def _refused(path: Path, exc: BaseException) -> str:
     """Why a weights-only load refused `path`, and, for a drat checkpoint, which
-    component's state holds what (torch's own text advises weights_only=False: wrong
-    advice for a file of unknown origin, so it is not repeated)."""
-    from drat_cli.checkpoint_inspect import component_of, refused_entries
+    component's state holds what, read from the file's opcodes without unpickling any of
+    it (drat_cli.checkpoint_inspect). torch's own text advises weights_only=False: wrong
+    advice for a file of unknown origin, so it is not repeated."""
+    from drat_cli.checkpoint_inspect import component_of, inspect_refused
 
     reason = weights_only_reason(exc)
     never = "drat never unpickles such objects, since unpickling a file can run arbitrary code"
-    marker, entries = refused_entries(path)
-    if marker != FORMAT:
+    seen = inspect_refused(path)
+    if not seen.readable:
+        return (
+            f"{str(path)!r} is not a checkpoint: it is neither a torch file nor a pickle drat "
+            "can read without running it; pass a checkpoint written by `drat train` "
+            "(RUN_DIR/checkpoints/latest.pt)."
+        )
+    entries = seen.entries
+    if seen.marker != FORMAT:
+        needs = f"{entries[0][1]}" if entries else reason
         return (
             f"{str(path)!r} is not a drat checkpoint: it is a pickle that needs Python "
-            f"objects other than tensors and plain values to load ({reason}). {never}; pass "
+            f"objects other than tensors and plain values to load ({needs}). {never}; pass "
             "a checkpoint written by `drat train` (RUN_DIR/checkpoints/latest.pt)."
         )
     if not entries:
@@ -115,7 +124,11 @@ def weights_only_reason(exc: BaseException) -> str:
     found = re.search(r"WeightsUnpickler error:\s*(.*?)(?: was not an allowed global|\n|$)", text)
     if found:
         return found.group(1).strip().rstrip(".")
+    advice = ("Weights only load failed", "Check the documentation", "Please file an issue")
     lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    causes = [ln for ln in lines if not ln.startswith(advice)]
+    if causes:
+        return causes[0].rstrip(".")
     return lines[-1] if lines else type(exc).__name__
 
 
