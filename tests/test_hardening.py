@@ -123,14 +123,24 @@ def test_a_run_directory_in_use_is_refused_with_the_holders_pid(cli, run_copy, t
         out = cli("train", "--resume", run_copy, "--quiet", "run.iterations=3", expect=2).output
         text = one_paragraph(out)
         assert f"PID {os.getpid()}" in text and "in use by another drat process" in text
-    assert hashes(run_copy) == before  # the lock file is emptied again on release
-    assert (run_copy / LOCK_FILE).read_text() == ""
+    assert hashes(run_copy) == before  # the lock file this test made is removed on release
+    assert not (run_copy / LOCK_FILE).exists()
     empty = tmp_path / "empty"  # a new run into a folder someone is about to use
     empty.mkdir()
     with DirectoryLock(empty, "run directory"):
         out = cli("train", *SMOKE, "--run-dir", empty, expect=2).output
         assert f"PID {os.getpid()}" in one_paragraph(out)
+    assert [p.name for p in empty.iterdir()] == []
+    (empty / LOCK_FILE).write_text("")  # a lock file drat found is emptied, never removed
+    with DirectoryLock(empty, "run directory"):
+        assert (empty / LOCK_FILE).read_text() == f"{os.getpid()}\n"
+    assert (empty / LOCK_FILE).read_text() == ""
+    out = cli("train", "--resume", empty, expect=2).output  # a refusal leaves no lock file
+    assert "not a drat run directory" in one_paragraph(out)
     assert [p.name for p in empty.iterdir()] == [LOCK_FILE]
+    (empty / LOCK_FILE).unlink()
+    out = cli("train", "--resume", empty, expect=2).output
+    assert [p.name for p in empty.iterdir()] == []
 
 
 def test_the_early_lock_probe_refuses_a_held_directory_and_changes_nothing(tmp_path):
@@ -178,7 +188,14 @@ def test_two_resumes_at_once_one_is_refused(run_copy):
     )
     lock = run_copy / LOCK_FILE
     deadline = time.monotonic() + 120
-    while not lock.read_text().strip() and first.poll() is None and time.monotonic() < deadline:
+
+    def held() -> bool:
+        try:
+            return bool(lock.read_text().strip())
+        except FileNotFoundError:  # not made yet (a run's lock file exists while it is held)
+            return False
+
+    while not held() and first.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
     assert first.poll() is None, first.communicate()
     _, second_err = second.communicate("go\n", timeout=300)
@@ -198,7 +215,7 @@ def test_a_sweep_directory_in_use_is_refused_and_a_held_run_is_never_deleted(cli
     with DirectoryLock(sweep, "sweep directory"):
         text = one_paragraph(cli("sweep", *grid, "--sweep-dir", sweep, expect=2).output)
         assert f"PID {os.getpid()}" in text and "sweep directory" in text
-    assert [p.name for p in sweep.iterdir()] == [LOCK_FILE]  # not even sweep.json
+    assert [p.name for p in sweep.iterdir()] == []  # not even sweep.json
     # a run that died before its first checkpoint, held by another trainer: the sweep
     # used to rmtree it; now the trainer it starts is refused and the run is left alone
     run = sweep / "point-robot" / "pearl" / "seed0"
@@ -357,6 +374,42 @@ def test_a_run_that_died_before_its_first_checkpoint_restarts_in_place(
     out = cli("train", "--resume", run, "--quiet").output
     assert "starting it again from iteration 0" in one_paragraph(out)
     assert progress_numbers(run) == progress_numbers(trained)
+
+
+def test_a_restart_never_deletes_files_drat_did_not_write(cli, crash, tmp_path):
+    """A copied config.yaml beside the user's own files, and a real run that died before its
+    first checkpoint with a user's file added: both refused, every file kept, no lock left."""
+    folder = tmp_path / "mine"
+    (folder / "plots").mkdir(parents=True)
+    (folder / "tb").mkdir()
+    config = cli("config", "show", "--env", "point-robot", "--method", "pearl", "--preset", "smoke")
+    (folder / "config.yaml").write_text(config.output)
+    (folder / "plots" / "mine.png").write_bytes(b"a user's figure")
+    (folder / "tb" / "mine.tfevents").write_bytes(b"a user's events")
+    (folder / ".notes.tmp").write_text("a user's temporary file")
+    before = hashes(folder)
+    text = one_paragraph(cli("train", "--resume", folder, "--quiet", expect=2).output)
+    assert "files drat did not write" in text, text
+    for name in ("plots/mine.png", "tb/mine.tfevents", ".notes.tmp"):
+        assert name in text, text
+    assert hashes(folder) == before
+    assert sorted(p.name for p in folder.iterdir()) == [".notes.tmp", "config.yaml", "plots", "tb"]
+
+    run = tmp_path / "run"
+    crash("before-checkpoint", 0, "train", *SMOKE, "--run-dir", run)
+    (run / "plots").mkdir(exist_ok=True)
+    (run / "plots" / "mine.png").write_bytes(b"a user's figure")
+    (run / LOCK_FILE).unlink()  # the kill's PID in it: emptied by the next user, as it should
+    before = hashes(run)
+    text = one_paragraph(cli("train", "--resume", run, "--quiet", expect=2).output)
+    assert "files drat did not write (plots/mine.png)" in text, text
+    assert hashes(run) == before
+    (run / "plots" / "mine.png").unlink()
+    out = cli("train", "--resume", run, "--quiet").output  # drat's own files only: restarts
+    assert "starting it again from iteration 0" in one_paragraph(out)
+    listed = (run / ".drat-files").read_text().splitlines()
+    assert {"config.yaml", "metadata.json", "progress.csv", "checkpoints/latest.pt"} <= set(listed)
+    assert "checkpoints/iter_000001.pt" in listed  # each snapshot is recorded before it is written
 
 
 # -- 6. snapshots and temporary files ------------------------------------------------------

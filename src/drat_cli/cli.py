@@ -300,7 +300,21 @@ def eval_cmd(checkpoint, split, episodes, seed, backend, device):
     table.add_row("mean ± std", f"{result['mean']:.4f} ± {result['std']:.4f}")
     console.print(table)
     out = path.parent / "eval.json"
-    out.write_text(json.dumps(json_safe(result), indent=2, allow_nan=False) + "\n")
+    text = json.dumps(json_safe(result), indent=2, allow_nan=False) + "\n"
+    try:
+        if path.parent.name == "checkpoints":  # a run's checkpoint: its manifest lists it
+            from drat_cli import manifest
+
+            manifest.record_if_run(path.parent.parent, out)
+        out.write_text(text)
+    except OSError as exc:  # a read-only run: the results above stand, only the file is missing
+        err_console.print(
+            f"[bold yellow]warning:[/] could not write {escape(str(out))} "
+            f"({escape(exc.strerror or str(exc))}); the results are the table above.",
+            highlight=False,
+            soft_wrap=True,
+        )
+        return
     console.print(f"wrote {out}")
 
 

@@ -85,6 +85,7 @@ class TensorBoardLog:
 
     def __init__(self, folder: Path, enabled: bool, console: Console) -> None:
         self.writer = None
+        self.files: list[Path] = []  # the event files this writer created
         if not enabled:
             return
         try:
@@ -95,7 +96,9 @@ class TensorBoardLog:
                 "(pip install 'drat-cli[tb]'); writing progress.csv only.[/]"
             )
             return
+        before = set(folder.iterdir()) if folder.is_dir() else set()
         self.writer = SummaryWriter(str(folder))
+        self.files = sorted(p for p in folder.iterdir() if p not in before)
 
     def log(self, row: dict[str, Any], step: int) -> None:
         if self.writer is None:

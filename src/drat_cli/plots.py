@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import numpy as np
 
+from drat_cli import manifest
 from drat_cli.logging import read_progress
 
 
@@ -116,6 +117,9 @@ def plot_w_d(curves: dict[str, dict[str, Any] | None], title: str, path: Path) -
     return path
 
 
+RUN_PLOTS = ("returns.png", "losses.png", "w_d.png")  # what plot_run may draw into plots/
+
+
 def plot_run(run_dir: str | Path) -> list[Path]:
     """plots/returns.png (test and train return vs env steps), plots/losses.png and, for a
     target that logs them, plots/w_d.png (the w_d quantiles and clip fractions)."""
@@ -125,6 +129,7 @@ def plot_run(run_dir: str | Path) -> list[Path]:
         return []
     plt = _pyplot()
     out_dir = run_dir / "plots"
+    manifest.record_if_run(run_dir, *(out_dir / name for name in RUN_PLOTS))
     out_dir.mkdir(exist_ok=True)
     steps = [r["env_steps"] for r in rows]
     written = []

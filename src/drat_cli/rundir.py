@@ -24,7 +24,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +31,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from drat_cli import checkpoint
+from drat_cli import checkpoint, manifest
 from drat_cli.config import ConfigError, _merge, load_resolved, parse_overrides, read_text_file
 from drat_cli.config import to_yaml as config_yaml
 from drat_cli.runlock import LOCK_FILE
@@ -43,8 +42,14 @@ SNAPSHOT = re.compile(r"^iter_(\d+)\.pt$")
 # keys a resume may change: they decide how long the run goes on, when it evaluates (on
 # its own random stream, paper Sec. 6 protocol) and what it keeps, never a training number
 RESUMABLE_KEYS = ("run.iterations", "run.eval_every", "run.checkpoint_every", "run.tensorboard")
-# what `drat train` itself writes into a run directory (a restart removes only these)
-RUN_OUTPUTS = ("progress.csv", "progress.csv.tmp", "tb", "plots", "eval.json")
+# what makes a directory a run, kept by a restart (metadata.json is written anew)
+RUN_IDENTITY = ("config.yaml", "metadata.json")
+# the temporary files of drat's own atomic writes (checkpoint.save, write_text_atomic,
+# manifest.record: `.NAME.XXXXXXXX.tmp`) and of ProgressCSV's rewrites
+TEMP_FILE = re.compile(
+    r"^(\.(config\.yaml|metadata\.json|latest\.pt|iter_\d+\.pt|drat-files)\.[^./]+\.tmp"
+    r"|progress\.csv\.tmp)$"
+)
 
 
 class RunError(Exception):
@@ -138,6 +143,7 @@ def write_new_run(run_dir: Path, cfg: DictConfig, metadata: dict[str, Any]) -> N
     if _contents(run_dir):  # another process got here between the check and the lock
         raise RunError(existing_run_message(run_dir))
     try:
+        manifest.record(run_dir, *RUN_IDENTITY)
         write_text_atomic(run_dir / "config.yaml", config_yaml(cfg))
         write_text_atomic(run_dir / "metadata.json", json.dumps(metadata, indent=2) + "\n")
         (run_dir / CHECKPOINTS).mkdir(exist_ok=True)
@@ -282,8 +288,9 @@ def _show(value: Any) -> str:
 
 
 def check_restartable(run_dir: Path, latest: Path) -> None:
-    """A run with no latest.pt may start again only if nothing after iteration 0 exists:
-    otherwise its files are someone's results, and are never deleted."""
+    """A run with no latest.pt may start again only if nothing after iteration 0 exists
+    and every file in it is one drat recorded writing (drat_cli.manifest): otherwise its
+    files are someone's results, and are never deleted."""
     later = [p.name for k, p in snapshots(run_dir) if k > 0]
     rows = [i for i in recorded_iterations(run_dir) if i > 0]
     if later or rows:
@@ -293,33 +300,61 @@ def check_restartable(run_dir: Path, latest: Path) -> None:
             f"later iterations were recorded ({what}); the directory looks damaged, so drat "
             "leaves it as it is. Evaluate its snapshots with `drat eval`, or start a new run."
         )
+    foreign = unrecorded_files(run_dir)
+    if foreign:
+        shown = ", ".join(foreign[:8]) + (
+            f" and {len(foreign) - 8} more" if len(foreign) > 8 else ""
+        )
+        raise RunError(
+            f"{str(run_dir)!r} stopped before its first checkpoint, and a restart from "
+            f"iteration 0 removes what the run wrote; but it also holds files drat did not "
+            f"write ({shown}), so drat leaves the directory as it is. Move those files out of "
+            "it and run the command again, or start a new run in another directory."
+        )
+
+
+def unrecorded_files(run_dir: Path) -> list[str]:
+    """Files under `run_dir` (relative paths, sorted) that no drat command recorded writing:
+    not in its manifest, not its lock, config.yaml or metadata.json, not a temporary file of
+    drat's own atomic writes."""
+    mine = manifest.recorded(run_dir) | set(RUN_IDENTITY) | {LOCK_FILE, manifest.MANIFEST}
+    out = []
+    for p in sorted(run_dir.rglob("*")):
+        if p.is_dir() and not p.is_symlink():
+            continue
+        rel = str(p.relative_to(run_dir))
+        if rel not in mine and not TEMP_FILE.match(p.name):
+            out.append(rel)
+    return out
 
 
 def remove_stale_temp_files(run_dir: Path) -> list[Path]:
-    """Temporary files of writes a killed process never finished (call with the lock)."""
+    """Temporary files of writes a killed process never finished (call with the lock); only
+    names drat's own writes use (TEMP_FILE), never a user's file."""
     gone = []
     for folder in (run_dir, run_dir / CHECKPOINTS):
         if not folder.is_dir():
             continue
         for p in folder.iterdir():
-            if p.is_file() and (
-                (p.name.startswith(".") and p.name.endswith(".tmp")) or p.name.endswith(".csv.tmp")
-            ):
+            if p.is_file() and TEMP_FILE.match(p.name):
                 p.unlink()
                 gone.append(p)
     return gone
 
 
 def reset_for_restart(run_dir: Path, metadata: dict[str, Any]) -> None:
-    """Remove what a run that stopped before its first checkpoint had written (never
-    config.yaml, never files drat does not write) and record the new start."""
-    for name in RUN_OUTPUTS:
-        p = run_dir / name
-        if p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p)
-        elif p.exists() or p.is_symlink():
+    """Remove exactly what a run that stopped before its first checkpoint had written (its
+    manifest's files, never config.yaml; check_restartable has refused any other file),
+    then the folders those files leave empty, and record the new start."""
+    keep = set(RUN_IDENTITY)
+    folders: set[Path] = set()
+    for rel in sorted(manifest.recorded(run_dir) - keep):
+        p = run_dir / rel
+        if p.is_file() or p.is_symlink():
             p.unlink()
-    for _, p in snapshots(run_dir):
-        p.unlink()
+        folders.update(q for q in p.parents if run_dir in q.parents)
+    for folder in sorted(folders, key=lambda q: len(q.parts), reverse=True):
+        if folder.is_dir() and not any(folder.iterdir()):
+            folder.rmdir()
     (run_dir / CHECKPOINTS).mkdir(exist_ok=True)
     write_text_atomic(run_dir / "metadata.json", json.dumps(metadata, indent=2) + "\n")

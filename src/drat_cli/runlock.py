@@ -4,8 +4,10 @@
 uses the directory, and `drat sweep` one on `SWEEP_DIR/.drat.lock`. The kernel drops the
 lock when the process ends, however it ends (SIGKILL included), so a stale lock file never
 blocks anyone. While held, the file holds the holder's PID, which is what a refused second
-user is told; on release it is emptied again, so a run directory's files are the same
-before and after a command that only looked at it.
+user is told. On release a lock file the process created is removed, and one it found is
+emptied again, so a directory's files are the same before and after a command that only
+looked at it or refused it. A process that locked a file its holder removed on release
+notices (the path no longer names it) and locks the new one instead.
 """
 
 from __future__ import annotations
@@ -42,24 +44,51 @@ class DirectoryLock:
         self.what = what
         self.path = self.folder / LOCK_FILE
         self.fd: int | None = None
+        self.created = False  # this process made the lock file (and removes it on release)
 
     def acquire(self) -> DirectoryLock:
+        for _ in range(20):  # a holder that removes its lock file on release: take the new one
+            created = True
+            try:
+                try:
+                    fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+                except FileExistsError:
+                    created = False
+                    fd = os.open(self.path, os.O_RDWR)
+            except FileNotFoundError:
+                continue  # removed between the two opens
+            except OSError as exc:
+                raise LockError(
+                    f"cannot lock the {self.what} {str(self.folder)!r} "
+                    f"({exc.strerror or exc}: {exc.filename or self.path})."
+                ) from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                raise self._in_use() from None
+            if not self._is_at_path(fd):  # the holder removed it as it released it
+                os.close(fd)
+                continue
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+            self.fd, self.created = fd, created
+            return self
+        raise LockError(
+            f"cannot lock the {self.what} {str(self.folder)!r}: its lock file keeps changing."
+        )
+
+    def _is_at_path(self, fd: int) -> bool:
         try:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as exc:
-            raise LockError(
-                f"cannot lock the {self.what} {str(self.folder)!r} "
-                f"({exc.strerror or exc}: {exc.filename or self.path})."
-            ) from None
+            return os.stat(self.path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            return False
+
+    def _remove(self) -> None:
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            raise self._in_use() from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
-        self.fd = fd
-        return self
+            os.unlink(self.path)
+        except OSError:
+            pass
 
     def refuse_if_held(self) -> None:
         """Raise the LockError `acquire` would, when another process holds the lock; change
@@ -85,10 +114,15 @@ class DirectoryLock:
         )
 
     def release(self) -> None:
+        """Drop the lock; a lock file this process created is removed (while still held, so
+        that nobody can lock the file being removed), one it found is emptied again."""
         if self.fd is None:
             return
         try:
-            os.ftruncate(self.fd, 0)
+            if self.created:
+                self._remove()
+            else:
+                os.ftruncate(self.fd, 0)
             fcntl.flock(self.fd, fcntl.LOCK_UN)
         finally:
             os.close(self.fd)

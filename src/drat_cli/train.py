@@ -23,7 +23,7 @@ from omegaconf import DictConfig
 from rich.console import Console
 from rich.markup import escape
 
-from drat_cli import __version__, checkpoint, perf, registry, rundir
+from drat_cli import __version__, checkpoint, manifest, perf, registry, rundir
 from drat_cli.config import ConfigError, to_yaml
 from drat_cli.logging import LiveDisplay, ProgressCSV, TensorBoardLog
 from drat_cli.run_env import FAULT_ENV, NO_PLOTS_ENV
@@ -326,6 +326,7 @@ def write_missing_snapshot(cfg: DictConfig, comps: Components, run_dir: Path, it
     every = int(cfg.run.checkpoint_every)
     path = run_dir / CHECKPOINTS / f"iter_{it:06d}.pt"
     if every > 0 and (it + 1) % every == 0 and not path.exists():
+        manifest.record(run_dir, path)
         checkpoint.save(path, checkpoint_payload(cfg, comps, it, buffers=False))
 
 
@@ -400,12 +401,15 @@ def run_loop(
     """Iterations from the checkpoint `payload` (restored already) or from scratch, until
     `run.iterations`. Call with the run directory's lock held."""
     ckpt_dir = run_dir / CHECKPOINTS
+    manifest.record(run_dir, "progress.csv", ckpt_dir / LATEST)
     progress = ProgressCSV(run_dir / "progress.csv")
     start = 0
     if payload is not None:
         start = int(payload["iteration"]) + 1
         progress.truncate_after(start - 1)
     tb = TensorBoardLog(run_dir / "tb", bool(cfg.run.tensorboard), console)
+    if tb.files:
+        manifest.record(run_dir, *tb.files)
     total = int(cfg.run.iterations)
     title = (
         f"drat train · {cfg.env.name} · {cfg.base.name} · {cfg.relabel.name} · {cfg.target.name}"
@@ -454,6 +458,7 @@ def run_loop(
                 inject_fault("before-checkpoint", it)
                 every = int(cfg.run.checkpoint_every)
                 if every > 0 and (it + 1) % every == 0:  # the snapshot first: see rundir
+                    manifest.record(run_dir, ckpt_dir / f"iter_{it:06d}.pt")
                     checkpoint.save(
                         ckpt_dir / f"iter_{it:06d}.pt",
                         checkpoint_payload(cfg, comps, it, buffers=False),
