@@ -282,7 +282,7 @@ def test_damaged_checkpoints_are_refused_by_eval(cli, run_copy, how, needle):
         ("no base.replay", "base.replay is missing"),
         ("no base.agent", "base.agent is missing"),
         ("mis-shaped", "has shape [3, 3, 3]"),
-        ("another family", "env.name: 'sparse-point-robot' in the checkpoint"),
+        ("another family", "its family 'sparse-point-robot' (config.yaml: 'point-robot')"),
     ],
 )
 def test_damaged_checkpoints_are_refused_by_resume(cli, run_copy, how, needle):

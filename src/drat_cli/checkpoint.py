@@ -17,7 +17,7 @@ import tempfile
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, cast
 
 import torch
 
@@ -161,7 +161,13 @@ def save(path: str | Path, payload: dict[str, Any]) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
-            torch.save(data, fh)
+            out = _KeepsWriteErrors(fh)
+            try:
+                torch.save(data, cast(IO[bytes], out))
+            except Exception:
+                if out.error is not None:  # torch wraps a failed write in its own error
+                    raise out.error from None
+                raise
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -169,6 +175,25 @@ def save(path: str | Path, payload: dict[str, Any]) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+class _KeepsWriteErrors:
+    """A file's `write` and `flush` that remember the OSError a write raised (a full disk:
+    ENOSPC), which torch's writer would otherwise report as its own RuntimeError."""
+
+    def __init__(self, fh: Any) -> None:
+        self.fh = fh
+        self.error: OSError | None = None
+
+    def write(self, data: Any) -> int:
+        try:
+            return self.fh.write(data)
+        except OSError as exc:
+            self.error = exc
+            raise
+
+    def flush(self) -> None:
+        self.fh.flush()
 
 
 def load(path: str | Path) -> dict[str, Any]:

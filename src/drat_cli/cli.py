@@ -35,17 +35,16 @@ class UserError(click.ClickException):
             f"[bold red]error:[/] {self.message}", highlight=False, soft_wrap=True, markup=True
         )
 
-
-class DivergedUserError(UserError):
-    """Training stopped on a non-finite number: its own exit code (DIVERGED_EXIT)."""
-
-    exit_code = 3  # train.DIVERGED_EXIT (not imported here: train imports torch)
+    def __init__(self, message: str, exit_code: int | None = None) -> None:
+        super().__init__(message)
+        if exit_code is not None:
+            self.exit_code = exit_code  # type: ignore[misc]  # click reads it per instance
 
 
 # the library's error types, by module: an error of a module that was never imported cannot
 # have been raised, so the handler looks them up in sys.modules instead of importing torch
-# (through drat_cli.train and drat_cli.checkpoint) before every command
-DIVERGED_ERRORS = (("drat_cli.train", "DivergedError"),)
+# (through drat_cli.train and drat_cli.checkpoint) before every command. An error with its
+# own `exit_code` (train.DivergedError 3, DiskFullError 4, InterruptedRun 130 / 143) keeps it.
 USER_ERRORS = (
     ("drat_cli.config", "ConfigError"),
     ("drat_cli.registry", "PluginError"),
@@ -63,17 +62,23 @@ def loaded_errors(names: tuple[tuple[str, str], ...]) -> tuple[type[BaseExceptio
 
 def friendly_errors(fn):
     """Turn the library's own error types (and OS errors on files) into UserError: exit 2,
-    or 3 (`drat_cli.train.DIVERGED_EXIT`) when training produced NaN or inf."""
+    or the error's own exit code (docs/running.md has the table)."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
+        except KeyboardInterrupt:  # a training run says more itself (train.InterruptedRun)
+            raise UserError(
+                "interrupted (SIGINT) before the command finished; a sweep or a run goes on "
+                "from where it stopped when the same command is run again (a run: `drat train "
+                "--resume DIR`).",
+                exit_code=130,
+            ) from None
         except Exception as exc:
-            if isinstance(exc, loaded_errors(DIVERGED_ERRORS)):
-                raise DivergedUserError(escape(str(exc))) from None
             if isinstance(exc, loaded_errors(USER_ERRORS)):
-                raise UserError(escape(str(exc))) from None
+                code = getattr(exc, "exit_code", None)
+                raise UserError(escape(str(exc)), code if isinstance(code, int) else None) from None
             if isinstance(exc, OSError):  # a folder or file the command cannot use
                 where = f" {exc.filename!r}" if exc.filename else ""
                 raise UserError(
@@ -211,7 +216,8 @@ def train(
     """Train an agent. OVERRIDES are key=value pairs, e.g. base.meta_batch=8 run.iterations=50.
 
     Exit codes: 0 done, 2 a clear error (nothing changed), 3 training produced NaN or inf
-    (stopped before writing that iteration; see docs/running.md).
+    (stopped before writing that iteration), 4 the disk is full (the last checkpoint is
+    intact), 130 / 143 interrupted by SIGINT / SIGTERM (resume it); see docs/running.md.
     """
     from drat_cli.config import ConfigError
     from drat_cli.runlock import DirectoryLock

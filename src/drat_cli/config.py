@@ -79,7 +79,7 @@ class RunConfig:
     tensorboard: bool = False
 
     RANGES: ClassVar[dict[str, str]] = {
-        "seed": ">= 0",
+        "seed": "[0, 4294967296)",  # numpy's and torch's seeds are 32-bit
         "iterations": ">= 1",
         "eval_every": ">= 1",
         "checkpoint_every": ">= 0",  # 0: no iter_NNNNNN.pt snapshots

@@ -253,6 +253,7 @@ def plan_resume(run_dir: Path, overrides: list[str]) -> ResumePlan:
     done = 0
     if latest.is_file():
         payload, saved = load_checkpoint(latest)
+        refuse_other_plugins(run_dir, latest, saved, cfg)
         changed = [c for c in config_changes(saved, cfg) if c[0] not in RESUMABLE_KEYS]
         if changed:
             shown = "; ".join(
@@ -281,6 +282,27 @@ def plan_resume(run_dir: Path, overrides: list[str]) -> ResumePlan:
             "more to continue it."
         )
     return ResumePlan(new, payload, done, rewrite_config=layer is not None and new != cfg)
+
+
+def refuse_other_plugins(run_dir: Path, latest: Path, saved: DictConfig, cfg: DictConfig) -> None:
+    """One line when the checkpoint is another family's, base's, relabeler's or target's
+    than config.yaml's (their whole config diff says nothing more useful)."""
+    differ = [
+        f"{what} {saved[section].name!r} (config.yaml: {cfg[section].name!r})"
+        for section, what in (
+            ("env", "family"),
+            ("base", "base"),
+            ("relabel", "relabeler"),
+            ("target", "value target"),
+        )
+        if str(saved[section].name) != str(cfg[section].name)
+    ]
+    if differ:
+        raise RunError(
+            f"{str(latest)!r} was written by another kind of run than "
+            f"{str(run_dir / 'config.yaml')!r} describes: its {', '.join(differ)}; --resume "
+            "continues a run with its own checkpoint, so put the two of one run together."
+        )
 
 
 def _show(value: Any) -> str:

@@ -6,13 +6,18 @@ What may be done with a run directory (new run, resume, restart) is decided in
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import platform
+import signal
 import subprocess
 import sys
+import threading
 import time
-from dataclasses import dataclass
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -23,7 +28,7 @@ from omegaconf import DictConfig
 from rich.console import Console
 from rich.markup import escape
 
-from drat_cli import __version__, checkpoint, manifest, perf, registry, rundir
+from drat_cli import __version__, checkpoint, manifest, perf, preflight, registry, rundir
 from drat_cli.config import ConfigError, to_yaml
 from drat_cli.logging import LiveDisplay, ProgressCSV, TensorBoardLog
 from drat_cli.run_env import FAULT_ENV, NO_PLOTS_ENV
@@ -67,6 +72,58 @@ class DivergedError(RunError):
     exit_code = DIVERGED_EXIT
 
 
+DISK_FULL_EXIT = 4  # `drat train` stopped because a write found the disk full
+INTERRUPT_EXITS = {signal.SIGINT: 130, signal.SIGTERM: 143}  # 128 + the signal, as shells do
+
+
+class DiskFullError(RunError):
+    """A write of the run found no space left; what is on disk is the last good state."""
+
+    exit_code = DISK_FULL_EXIT
+
+
+class InterruptedRun(RunError):
+    """SIGINT or SIGTERM stopped training; the last checkpoint is intact."""
+
+    def __init__(self, message: str, exit_code: int) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+class _Terminated(BaseException):
+    """SIGTERM, raised where the process is (as SIGINT raises KeyboardInterrupt)."""
+
+
+@contextmanager
+def sigterm_raises() -> Iterator[None]:
+    """Within: SIGTERM raises _Terminated, so that training stops the way SIGINT stops it
+    (the main thread only; elsewhere SIGTERM keeps its handler)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        raise _Terminated()
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def last_good(run_dir: Path, saved: int) -> str:
+    """Which checkpoint a resume of `run_dir` continues from (`saved`: its iteration, −1:
+    none yet), for error messages."""
+    if saved < 0:
+        return "no checkpoint had been written yet, so a resume starts from iteration 0"
+    return f"the last good checkpoint is {run_dir / CHECKPOINTS / LATEST} (iteration {saved})"
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
 @dataclass
 class Components:
     family: Any
@@ -75,6 +132,7 @@ class Components:
     target: Any
     base: Any
     cfg: Any = None  # the config they were built from
+    notices: list[str] = field(default_factory=list)  # printed before a run starts
 
 
 def build(cfg: DictConfig, check: bool = True) -> Components:
@@ -91,6 +149,7 @@ def build(cfg: DictConfig, check: bool = True) -> Components:
                 f"its backends: {', '.join(family.backends)}."
             )
         backend = construct("backends", backend_name)
+        notices = preflight_checks(cfg, family)  # before any network or buffer exists
         relabeler = construct("relabelers", cfg.relabel.name, cfg.relabel)
         relabeler.check_family(family)
         target = construct("targets", cfg.target.name, cfg.target)
@@ -109,7 +168,23 @@ def build(cfg: DictConfig, check: bool = True) -> Components:
         raise ConfigError(str(exc)) from None
     except ValueError as exc:  # plugins reject bad config values with ValueError
         raise ConfigError(str(exc)) from None
-    return Components(family, backend, relabeler, target, base, cfg)
+    return Components(family, backend, relabeler, target, base, cfg, notices)
+
+
+def preflight_checks(cfg: DictConfig, family: Any) -> list[str]:
+    """Refuse sizes this machine cannot hold (drat_cli.preflight), and the notices a run
+    of `cfg` prints first (a meta-batch larger than the train tasks)."""
+    base_cls = registry.load("bases", str(cfg.base.name))
+    preflight.check_memory(
+        cfg,
+        int(family.obs_dim),
+        int(family.action_dim),
+        int(family.max_path_length),
+        getattr(base_cls, "Config", None),
+    )
+    with_replacement = bool(getattr(base_cls, "draws_tasks_with_replacement", True))
+    notice = preflight.check_meta_batch(cfg, len(family.train_ids), with_replacement)
+    return [notice] if notice else []
 
 
 def construct(group: str, name: str, *args: Any) -> Any:
@@ -272,11 +347,17 @@ def train(
     rundir.check_new_run_dir(run_dir)  # refuse before building anything
     perf.set_threads(int(cfg.run.threads))
     comps = build(cfg)  # bad plugin config fails here, before anything is written
+    show_notices(console, comps)
     rundir.create_run_dir(run_dir)
     with DirectoryLock(run_dir, "run directory"):
         rundir.write_new_run(run_dir, cfg, run_metadata(cfg))
         console.print(f"run directory: [bold]{escape(str(run_dir))}[/]")
         return run_loop(cfg, comps, run_dir, None, quiet, console)
+
+
+def show_notices(console: Console, comps: Components) -> None:
+    for notice in comps.notices:
+        console.print(f"[yellow]note:[/] {escape(notice)}", highlight=False, soft_wrap=True)
 
 
 def resume_run(
@@ -303,6 +384,7 @@ def resume_run(
             return {}
         perf.set_threads(int(cfg.run.threads))
         comps = build(cfg)
+        show_notices(console, comps)
         latest = run_dir / CHECKPOINTS / LATEST
         if plan.payload is not None:
             restore(comps, plan.payload, path=latest)
@@ -415,8 +497,13 @@ def run_loop(
         f"drat train · {cfg.env.name} · {cfg.base.name} · {cfg.relabel.name} · {cfg.target.name}"
     )
     row: dict[str, Any] = {}
+    it, saved = start, start - 1  # the iteration running, the last one checkpointed
+    writing = run_dir / "progress.csv"
     try:
-        with LiveDisplay(console, total, start, quiet, title, comps.base.display) as live:
+        with (
+            sigterm_raises(),
+            LiveDisplay(console, total, start, quiet, title, comps.base.display) as live,
+        ):
             if payload is None:
                 live.status("initial collection")
                 comps.base.initial_collection()
@@ -453,20 +540,38 @@ def run_loop(
                 if bad:  # parameters or optimiser state: checked before anything is written
                     what = f"the agent's state in {checkpoint.summarise(bad)}"
                     raise diverged(run_dir, it, what, cfg.base)
+                writing = run_dir / "progress.csv"
                 progress.append(row)
+                writing = run_dir / "tb"
                 tb.log(row, row["env_steps"])
                 inject_fault("before-checkpoint", it)
                 every = int(cfg.run.checkpoint_every)
                 if every > 0 and (it + 1) % every == 0:  # the snapshot first: see rundir
-                    manifest.record(run_dir, ckpt_dir / f"iter_{it:06d}.pt")
-                    checkpoint.save(
-                        ckpt_dir / f"iter_{it:06d}.pt",
-                        checkpoint_payload(cfg, comps, it, buffers=False),
-                    )
+                    writing = ckpt_dir / f"iter_{it:06d}.pt"
+                    manifest.record(run_dir, writing)
+                    checkpoint.save(writing, checkpoint_payload(cfg, comps, it, buffers=False))
                 inject_fault("after-snapshot", it)
-                checkpoint.save(ckpt_dir / LATEST, state)
+                writing = ckpt_dir / LATEST
+                checkpoint.save(writing, state)
+                saved = it
                 inject_fault("after-checkpoint", it)
                 live.update(row)
+    except (KeyboardInterrupt, _Terminated) as exc:
+        sig = signal.SIGINT if isinstance(exc, KeyboardInterrupt) else signal.SIGTERM
+        raise InterruptedRun(
+            f"interrupted ({sig.name}) at iteration {it}; {last_good(run_dir, saved)}. Resume with "
+            f"`drat train --resume {run_dir}` (exit code {INTERRUPT_EXITS[sig]}).",
+            INTERRUPT_EXITS[sig],
+        ) from None
+    except OSError as exc:
+        if not is_disk_full(exc):
+            raise
+        raise DiskFullError(
+            f"training stopped at iteration {it}: the disk is full ({exc.strerror}) while "
+            f"writing {exc.filename or writing}; {last_good(run_dir, saved)}, and the run "
+            "directory is otherwise as it was. Free some space and continue with "
+            f"`drat train --resume {run_dir}` (exit code {DISK_FULL_EXIT})."
+        ) from None
     finally:
         tb.close()
     if os.environ.get(NO_PLOTS_ENV, "") in ("", "0"):

@@ -16,6 +16,7 @@ import signal
 import subprocess
 import sys
 from dataclasses import dataclass, replace
+from datetime import datetime
 from pathlib import Path
 from typing import Protocol
 
@@ -118,13 +119,17 @@ def job_command(job: RunJob) -> tuple[str, list[str]]:
 
 
 def open_log(job: RunJob):
-    """The run's log beside its directory: written anew by a first attempt, appended to by
-    a retry (the first attempt's lines stay above)."""
+    """The run's log beside its directory, always appended to: a retry's lines and a later
+    sweep's lines follow the earlier ones under a header, so no earlier log is lost."""
     job.log.parent.mkdir(parents=True, exist_ok=True)
-    fh = open(job.log, "w" if job.attempt == 0 else "a")  # noqa: SIM115
+    earlier = job.log.is_file() and job.log.stat().st_size > 0
+    fh = open(job.log, "a")  # noqa: SIM115
     if job.attempt:
         fh.write(f"\n--- drat sweep: attempt {job.attempt + 1} (resuming the run) ---\n")
-        fh.flush()
+    elif earlier:
+        stamp = datetime.now().strftime("%Y-%m-%d %H:%M:%S")
+        fh.write(f"\n--- drat sweep: started again at {stamp} ---\n")
+    fh.flush()
     return fh
 
 

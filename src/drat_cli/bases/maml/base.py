@@ -169,6 +169,8 @@ class Maml:
 
     Config = MamlConfig
     name = "maml"
+    # an iteration's meta-batch is drawn without replacement (at most every train task once)
+    draws_tasks_with_replacement = False
 
     def __init__(
         self,

@@ -140,6 +140,7 @@ class Pearl:
 
     Config = PearlConfig
     name = "pearl"
+    draws_tasks_with_replacement = True  # a gradient step's tasks, as oyster draws them
 
     def __init__(
         self,
