@@ -440,7 +440,8 @@ def test_a_kill_after_the_checkpoint_never_loses_a_snapshot(cli, crash, tmp_path
         ("seed: 0", "seed: 7", ["run.seed"]),
         ("net_size: 32", "net_size: 64", ["base.net_size"]),
         ("threads: 1", "threads: 2", ["run.threads"]),
-        ("name: point-robot\n", "name: sparse-point-robot\n", ["env.name", "env.goal_radius"]),
+        # another family: one line says so, not the whole config diff
+        ("name: point-robot\n", "name: sparse-point-robot\n", ["family 'point-robot'"]),
     ],
 )
 def test_resume_refuses_an_edited_config(cli, run_copy, old, new, keys):
@@ -449,9 +450,13 @@ def test_resume_refuses_an_edited_config(cli, run_copy, old, new, keys):
     cfg.write_text(cfg.read_text().replace(old, new, 1))
     before = hashes(run_copy)
     text = one_paragraph(cli("train", "--resume", run_copy, "run.iterations=3", expect=2).output)
-    assert "no longer describes the run" in text
-    for key in keys:
-        assert f"{key}:" in text, (key, text)
+    if keys[0].startswith("family"):
+        assert "was written by another kind of run" in text and "env.goal_radius" not in text
+        assert f"its {keys[0]} (config.yaml: 'sparse-point-robot')" in text, text
+    else:
+        assert "no longer describes the run" in text
+        for key in keys:
+            assert f"{key}:" in text, (key, text)
     assert hashes(run_copy) == before
 
 

@@ -311,32 +311,39 @@ def allowed_globals() -> frozenset[str]:
 
 
 def refused_in(tree: Any, allowed: frozenset[str]) -> list[tuple[str, str]]:
-    """(dotted path, global) of each global outside `allowed` in `tree`, in file order; a
-    global inside a call is reported at the entry that holds the call. Iterative, visits
+    """(dotted path, global) of each entry holding a global outside `allowed` in `tree`, in
+    file order, with the first such global; a global inside a call is reported at the entry
+    that holds the call. Iterative, visits
     each node once (a pickle's memo can share or cycle nodes)."""
     out: list[tuple[str, str]] = []
+    named: set[str] = set()  # one global per entry: the first (an array names several)
     seen: set[int] = set()
-    todo: list[tuple[Any, str, int]] = [(tree, "", 0)]
+    todo: list[tuple[Any, str, int, bool]] = [(tree, "", 0, False)]
     while todo:
-        node, where, depth = todo.pop()
+        node, where, depth, in_call = todo.pop()
         if id(node) in seen or depth > MAX_DEPTH:
             continue
         if isinstance(node, (Call, Entries, Sequence_)):
             seen.add(id(node))
         children: list[tuple[Any, str]] = []
         if isinstance(node, Global):
-            if node.name not in allowed:
-                out.append((where or "(top level)", node.name))
-        elif isinstance(node, Call):
+            where = where or "(top level)"
+            if node.name not in allowed and where not in named:
+                named.add(where)
+                out.append((where, node.name))
+        elif isinstance(node, Call):  # what a call's arguments hold belongs to its entry
             children = [(part, where) for part in node.parts]
+            in_call = True
         elif isinstance(node, Entries):
             for key, value in node.pairs:
                 label = str(key) if isinstance(key, (str, int, float, bool)) else "(key)"
                 children.append((key, where))
-                children.append((value, f"{where}.{label}" if where else label))
+                children.append((value, where if in_call else f"{where}.{label}".lstrip(".")))
         elif isinstance(node, Sequence_):
-            children = [(v, f"{where}[{i}]") for i, v in enumerate(node.items)]
-        todo.extend((child, w, depth + 1) for child, w in reversed(children))
+            children = [
+                (v, where if in_call else f"{where}[{i}]") for i, v in enumerate(node.items)
+            ]
+        todo.extend((child, w, depth + 1, in_call) for child, w in reversed(children))
     return out
 
 
