@@ -225,3 +225,20 @@ def test_a_fuzzed_checkpoint_never_runs_code_and_is_refused_in_one_line(trained,
             one_line(out.output)
             assert not marker.exists()
     assert refused >= 100  # every payload mutation at least, and most flips
+
+
+def test_yaml_and_json_beside_a_checkpoint_run_nothing(trained, tmp_path):
+    """drat reads config.yaml (yaml.safe_load), metadata.json, sweep.json and progress.csv
+    beside checkpoints; a YAML tag that would call a function is refused as bad YAML."""
+    marker = tmp_path / "ran"
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    evil = f"!!python/object/apply:os.system ['touch {marker}']\n"
+    (run / "config.yaml").write_text(evil + (run / "config.yaml").read_text())
+    (run / "metadata.json").write_text('{"py/object": "os.system"}')
+    runner = CliRunner()
+    for args in (["train", "--resume", str(run), "run.iterations=3"], ["plot", str(run)]):
+        runner.invoke(main, args)
+        assert not marker.exists(), args
+    out = runner.invoke(main, ["train", "--resume", str(run), "run.iterations=3"])
+    assert out.exit_code == 2 and "Traceback" not in out.output, out.output
