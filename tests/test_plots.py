@@ -97,7 +97,7 @@ def test_sweep_plot_draws_w_d_per_env_for_the_methods_that_log_it(tmp_path):
         )
         for env in ("env-a", "env-b"):
             write_progress(sweep / env / "pearl" / f"seed{seed}" / "progress.csv", base_rows(5))
-    written = plots.plot_sweep(sweep)
+    written = plots.plot_sweep(sweep, reps=100)
     assert sweep / "plots" / "env-a-w_d.png" in written
     assert (sweep / "plots" / "env-a-w_d.png").stat().st_size > 0
     assert not (sweep / "plots" / "env-b-w_d.png").exists()  # only pearl there: no w_d
@@ -117,7 +117,7 @@ def test_pre_update_scores_for_the_methods_that_adapt_at_evaluation(tmp_path):
             )
         write_progress(sweep / "env-a" / "maml" / f"seed{seed}" / "progress.csv", rows)
         write_progress(sweep / "env-a" / "pearl" / f"seed{seed}" / "progress.csv", base_rows(4))
-    plots.plot_sweep(sweep)
+    plots.plot_sweep(sweep, reps=100)
     rows = {r["method"]: r for r in json.loads((sweep / "summary.json").read_text())}
     assert rows["maml"]["final_mean"] == 3.0 and rows["maml"]["final_std"] == 0.0
     # pre-update finals 1.5 and 0.5; last three evaluations (0, 1, 1.5) − seed: 5/6, −1/6
@@ -127,7 +127,7 @@ def test_pre_update_scores_for_the_methods_that_adapt_at_evaluation(tmp_path):
     assert rows["maml"]["pre_first_mean"] == pytest.approx(-0.5)
     assert not any(k.startswith("pre_") for k in rows["pearl"])
     md = (sweep / "summary.md").read_text()
-    before, after = md.split("Before adapting (pre-update test return):")
+    before, after = md.split("## Statistics")[0].split("Before adapting (pre-update test return):")
     assert "| env-a | pearl | 2 |" in before and "| env-a | maml | 2 |" in before
     assert "| env-a | maml | 2 | -0.500 ± 0.500 | 1.000 ± 0.500 |" in after
     assert "pearl" not in after

@@ -60,13 +60,13 @@ def test_sweep_runs_resumes_and_plots(cli, tmp_path, monkeypatch):
     out = cli("sweep", *GRID, "--sweep-dir", sweep).output  # everything finished: skipped
     assert "2/2 runs finished" in " ".join(out.split())
     assert {r: os.stat(r / "progress.csv").st_mtime_ns for r in (air, pearl)} == before
-    cli("plot", sweep)
+    cli("plot", sweep, "--reps", "100")
     assert (sweep / "plots" / "point-robot-returns.png").is_file()
     rows = json.loads((sweep / "summary.json").read_text())
     assert {r["method"] for r in rows} == {"pearl", "air"}
     assert "| point-robot | pearl | 1 |" in (sweep / "summary.md").read_text()
     (sweep / "references.json").write_text('{"point-robot": [1]}')
-    out = cli("plot", sweep, expect=2).output
+    out = cli("plot", sweep, "--reps", "100", expect=2).output
     assert "references.json: expected" in " ".join(out.split())
 
 

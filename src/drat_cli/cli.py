@@ -482,13 +482,23 @@ def envs_show(name):
 # -- plot ----------------------------------------------------------------------------
 @main.command("plot")
 @click.argument("directory", type=click.Path(exists=True, file_okay=False))
+@click.option(
+    "--reps",
+    type=click.IntRange(min=100),
+    default=2000,
+    show_default=True,
+    help="bootstrap replications of each confidence interval (a sweep's statistics)",
+)
 @friendly_errors
-def plot_cmd(directory):
+def plot_cmd(directory, reps):
     """Draw PNGs for a run directory or a sweep directory into DIRECTORY/plots.
 
     A sweep gets one figure per family (test return vs env steps, mean ± std over seeds, a
     line per method; a second panel without any method that is off the others' scale),
-    diagnostics figures, and summary.md with first, final, last-3 and AUC returns. An
+    diagnostics figures, and summary.md with first, final, last-3 and AUC returns, and
+    the rliable statistics of the AUC and the last-3 score (IQM with 95 % stratified-
+    bootstrap CIs, probabilities of improvement, performance profiles in
+    plots/ENV-statistics.png; docs/results.md says how they are read). An
     optional SWEEP/references.json ({env: {label: return}}) adds horizontal lines.
     """
     from drat_cli.plots import plot_run, plot_sweep
@@ -497,7 +507,8 @@ def plot_cmd(directory):
     path = Path(directory)
     if (path / "sweep.json").is_file():
         try:
-            written = plot_sweep(path)
+            with console.status("drawing the sweep's figures and bootstrapping its statistics"):
+                written = plot_sweep(path, reps)
         except ValueError as exc:  # a malformed references.json: name the file, no traceback
             raise RunError(str(exc)) from None
     elif (path / "progress.csv").is_file():

@@ -11,6 +11,7 @@ if TYPE_CHECKING:
     import numpy as np
 
 from drat_cli import manifest
+from drat_cli import stats as rl_stats
 from drat_cli.logging import read_progress
 
 
@@ -335,7 +336,7 @@ def read_references(sweep_dir: Path) -> dict[str, dict[str, float]]:
         ) from None
 
 
-def plot_sweep(sweep_dir: str | Path) -> list[Path]:
+def plot_sweep(sweep_dir: str | Path, reps: int = rl_stats.BOOTSTRAP_REPS) -> list[Path]:
     """Per family: test return vs env steps (mean ± std over seeds, a line per method;
     dashed, the pre-update return of the methods that adapt at evaluation), the
     diagnostics of the paper's Figs. 4–5, the w_d distribution of the methods that log it
@@ -424,7 +425,105 @@ def plot_sweep(sweep_dir: str | Path) -> list[Path]:
         if w_d_path is not None:
             written.append(w_d_path)
     rows = summarise(data)
-    (sweep_dir / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
-    (sweep_dir / "summary.md").write_text(summary_markdown(rows))
+    stats = sweep_statistics(data, references, reps)
+    add_statistics(rows, stats)
+    for env, fam in stats.items():
+        drawn = plot_statistics(fam, env, out_dir / f"{env}-statistics.png")
+        if drawn is not None:
+            written.append(drawn)
+    (sweep_dir / "summary.json").write_text(json.dumps(_json_ready(rows), indent=2) + "\n")
+    (sweep_dir / "summary.md").write_text(
+        summary_markdown(rows) + "\n" + rl_stats.statistics_markdown(stats, reps)
+    )
     written += [sweep_dir / "summary.md", sweep_dir / "summary.json"]
     return written
+
+
+def sweep_statistics(
+    data: dict, references: dict[str, dict[str, float]], reps: int = rl_stats.BOOTSTRAP_REPS
+) -> dict[str, Any]:
+    """drat_cli.stats.family_statistics of every family of a sweep, from run_scores."""
+    out = {}
+    for env, methods in data.items():
+        scores: dict[str, dict[str, list[float]]] = {}
+        for method, runs in methods.items():
+            found = [x for x in (run_scores(r) for r in runs) if x is not None]
+            if found:
+                scores[method] = {k: [x[k] for x in found] for k in rl_stats.SCORED}
+        if scores:
+            out[env] = rl_stats.family_statistics(scores, references.get(env, {}), reps)
+    return out
+
+
+def add_statistics(rows: list[dict], stats: dict[str, Any]) -> None:
+    """Each summary row gains its method's IQM and CI per score (`iqm_auc`, `iqm_auc_ci`,
+    ...), whether they are normalised, and its probabilities of improvement over the
+    family's other methods (`p_improvement_auc`: {other: [p, ci_low, ci_high]})."""
+    for row in rows:
+        fam = stats.get(row["env"])
+        if fam is None:
+            continue
+        row["normalised"] = fam["normalised"]
+        for score, s in fam["scores"].items():
+            r = s["iqm"].get(row["method"])
+            if r is None:
+                continue
+            row[f"iqm_{score}"] = r["iqm"]
+            row[f"iqm_{score}_ci"] = [r["ci_low"], r["ci_high"]]
+            row[f"p_improvement_{score}"] = {
+                p["y"]: [p["p"], p["ci_low"], p["ci_high"]]
+                for p in s["improvement"]
+                if p["x"] == row["method"]
+            }
+
+
+def _json_ready(value: Any) -> Any:
+    """NaN (a CI of one seed) as null: summary.json stays valid JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    return value
+
+
+def plot_statistics(fam: dict[str, Any], env: str, path: Path) -> Path | None:
+    """Per score: each method's IQM with its 95 % CI, and its performance profile."""
+    scores = fam["scores"]
+    if not scores:
+        return None
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(scores), 2, figsize=(10, 3.4 * len(scores)), squeeze=False)
+    unit = "normalised score" if fam["normalised"] else "return"
+    for row, (score, s) in enumerate(scores.items()):
+        methods = sorted(s["iqm"])
+        colour = {m: f"C{i % 10}" for i, m in enumerate(methods)}
+        ax = axes[row, 0]
+        for i, m in enumerate(methods):
+            r = s["iqm"][m]
+            ax.plot([r["iqm"]], [i], "o", color=colour[m])
+            if not math.isnan(r["ci_low"]):
+                ax.hlines(i, r["ci_low"], r["ci_high"], color=colour[m], lw=4, alpha=0.5)
+        ax.set_yticks(range(len(methods)), [f"{m} ({int(s['iqm'][m]['runs'])})" for m in methods])
+        title = rl_stats.SCORE_TITLES[score]
+        one = all(math.isnan(s["iqm"][m]["ci_low"]) for m in methods)
+        ax.set_title(f"{env}: IQM of the {title}" + (" (one seed: no CI)" if one else ", 95 % CI"))
+        ax.set_xlabel(unit)
+        ax.grid(alpha=0.3)
+        ax = axes[row, 1]
+        prof = s["profiles"]
+        for m in methods:
+            p = prof["methods"][m]
+            ax.plot(prof["tau"], p["fraction"], color=colour[m], label=m)
+            if not one:
+                ax.fill_between(prof["tau"], p["ci_low"], p["ci_high"], color=colour[m], alpha=0.2)
+        ax.set_title(f"performance profile ({title})", fontsize=10)
+        ax.set_xlabel(f"τ ({unit})")
+        ax.set_ylabel("fraction of runs > τ")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
