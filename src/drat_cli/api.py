@@ -510,6 +510,11 @@ class TransferWindows:
     target_task: torch.Tensor  # [B] long
     # V̄(ŝ'_j, z_j) at p_ψ^j's mean next state; only for targets with `needs_model_next`
     v_target_model_next: torch.Tensor | None = None
+    # r̂_j: task j's reward of (s_t, a_t, ŝ'_j), reward_scale applied (the critic's reward
+    # field); only for targets with `needs_model_next`. Where a family's reward reads
+    # simulator quantities its observation lacks (the locomotion families' x), the model's
+    # next state cannot be scored and the relabelled r_j(t) stands in (docs/design.md, dr2)
+    reward_model_next: torch.Tensor | None = None
 
 
 class TargetOutput(NamedTuple):
@@ -519,6 +524,10 @@ class TargetOutput(NamedTuple):
     diagnostics: dict[str, float]
     rho_var: torch.Tensor | None  # [B, H] ρ_var (Eq. 10) where the target has a recursion
     rho_var_kept: torch.Tensor | None  # [B, H] bool: entries that count towards ρ_l
+    # [B, H] optional per-row loss weights of the transferred rows (`weighting: loss`, the
+    # self-normalised weighted DR): the transfer component divides them by their mean over
+    # each meta-batch slot's rows and clips to [0, 5]; None: every row weighs 1
+    row_weights: torch.Tensor | None = None
 
 
 class DynamicsModel(Protocol):
@@ -554,7 +563,9 @@ class ValueTarget(Protocol):
     from its config (`cfg.horizon`) whatever `needs_critic` says, and gets windows of that
     length even when it reads only `v_target_next` (TD(λ) needs no V, Q or π).
     Optional: `rho_l_mode: str` ("mean" or "clipped_mean", default "clipped_mean"), how
-    ρ_l follows ρ_var when `updates_rho_l`.
+    ρ_l follows ρ_var when `updates_rho_l`; `needs_classifier: bool` (default False), whether
+    the transfer component fits the task classifier (`kernel: classifier`) each iteration
+    and hands it to `dynamics_weights` as the dynamics model's `classifier`.
     """
 
     Config: ClassVar[type]  # a dataclass of its `target:` keys, with `name`
@@ -662,6 +673,9 @@ class TransferRows:
     pre_tanh_action: torch.Tensor | None = None  # [K, action_dim]
     behaviour_logp: torch.Tensor | None = None  # [K] log μ(a_t | s_t)
     value: torch.Tensor | None = None  # [K] V(s_t, z_slot) as the WindowCritic gave it
+    # [K] the rows' loss weights (`target.weighting: loss`: w_d / mean_slot(w_d), clipped to
+    # [0, 5]); None: every transferred row weighs as an own row does
+    weight: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.slot.shape[0])

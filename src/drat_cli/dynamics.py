@@ -93,6 +93,12 @@ class DynamicsEnsemble(nn.Module):
         self.register_buffer("in_std", torch.ones(in_raw))
         self.register_buffer("out_mean", torch.zeros(self.obs_dim))
         self.register_buffer("out_std", torch.ones(self.obs_dim))
+        # measured or fitted by the transfer component after each fit, for the value
+        # targets that read them (plain attributes, not state: refitted every iteration):
+        # p_ψ's held-out RMSE `[n_tasks, d]` (`bandwidth: model_rmse`) and the task
+        # classifiers (`kernel: classifier`, targets/classifier.py)
+        self.heldout_rmse: torch.Tensor | None = None
+        self.classifier: Any = None
         self.to(device)  # before the optimiser, which then holds the moved parameters
         self.optimizer = torch.optim.Adam(self.parameters(), lr=lr, weight_decay=weight_decay)
 
@@ -383,6 +389,21 @@ class DynamicsEnsemble(nn.Module):
         NaN for tasks without data. Nats per transition in the normalised delta space.
         """
         return self._stacked_nll(*self._stack(obs, act, next_obs))
+
+    @torch.no_grad()
+    def heldout_rmse_per_dim(
+        self, obs: TaskData, act: TaskData, next_obs: TaskData
+    ) -> torch.Tensor:
+        """RMSE of each task's predicted mean on its own data, per dimension `[n_tasks, d]`,
+        in the normalised delta space (NaN for tasks without data)."""
+        o, a, n, counts = self._stack(obs, act, next_obs)
+        valid = torch.arange(o.shape[1], device=o.device)[None, :] < counts[:, None]
+        tid = torch.arange(self.n_tasks, device=o.device)[:, None].expand_as(valid)
+        y = self._delta(o[valid], n[valid])
+        mean, _ = self._rows(tid[valid], self._inputs(o[valid], a[valid]))
+        sq = torch.zeros(self.n_tasks, self.obs_dim, dtype=y.dtype, device=y.device)
+        sq.index_add_(0, tid[valid], (y - mean) ** 2)
+        return (sq / counts.to(y.dtype)[:, None]).sqrt()
 
     @torch.no_grad()
     def _stacked_nll(

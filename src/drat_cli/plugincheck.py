@@ -181,6 +181,7 @@ def probe_windows(target: Any) -> api.TransferWindows:
         source_task=torch.zeros(2, dtype=torch.long),
         target_task=torch.ones(2, dtype=torch.long),
         v_target_model_next=z if bool(getattr(target, "needs_model_next", False)) else None,
+        reward_model_next=z if bool(getattr(target, "needs_model_next", False)) else None,
     )
 
 
@@ -196,10 +197,10 @@ def target_problems(target: Any) -> list[str]:
         out = target.targets(w, 0.99, 0.0)
     except Exception as exc:  # a plugin's own bug: report it, one line
         return [f"`targets(windows[2, {shape[1]}], 0.99, 0.0)` raised {_raised(exc)}"]
-    if not (isinstance(out, tuple) and len(out) == 4):
+    if not (isinstance(out, tuple) and len(out) in (4, 5)):
         problems.append(
             f"`targets` returned a {type(out).__name__}, not a TargetOutput(targets, "
-            "diagnostics, rho_var, rho_var_kept)"
+            "diagnostics, rho_var, rho_var_kept[, row_weights])"
         )
     else:
         y, diag = out[0], out[1]

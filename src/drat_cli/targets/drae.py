@@ -26,7 +26,7 @@ line 13 set in the previous iteration).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import torch
@@ -50,11 +50,14 @@ from drat_cli.targets.kernels import (
     between_task_spread,
     masked_quantiles,
     model_based_targets,
+    model_rmse_log_weight,
     smoothed_ratio_log_weight,
 )
 
 WEIGHT_KINDS = ("drae", "direct", "none")
 RHO_L_MODES = ("mean", "clipped_mean", "zero")
+WEIGHTINGS = ("target", "loss")
+BANDWIDTHS = ("spread", "model_rmse")
 # w_d quantiles over the valid transferred steps, logged as target/w_d_q05 … target/w_d_q95
 W_D_QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
 # transitions per batched all-tasks prediction: K × this × d floats held at once at most
@@ -92,6 +95,10 @@ class DRConfig:
     max_log_rho_pi: float = 3.0  # ρπ = exp(min(log π − log μ, this)) keeps ρπ ≤ e^3 ≈ 20
     max_log_w_d: float = 10.0  # numerical guard only: |log w_d| ≤ this (w_d ≤ 2.2e4)
     max_abs_value: float = 1e6  # numerical guard: estimates and targets clamped to ±this
+    # target: w_d inside the recursion (Eq. 5) | loss: the self-normalised weighted DR, the
+    # recursion with w_d = 1 and each transferred row's loss weighted by w_d / mean_slot(w_d),
+    # clipped to [0, 5] (docs/design.md, "weighting")
+    weighting: str = "target"
 
     RANGES: ClassVar[dict[str, str]] = {
         "horizon": ">= 1",
@@ -99,6 +106,7 @@ class DRConfig:
         "max_log_rho_pi": ">= 0",
         "max_log_w_d": ">= 0",
         "max_abs_value": "> 0",
+        "weighting": "{target, loss}",
     }
 
 
@@ -109,17 +117,34 @@ class DRAEConfig:
     name: str = "drae"
     horizon: int = 20  # window length H of the recursion (full trajectories when H >= T)
     sigma: float | None = None  # reference std σ; None = the smallest std p_ψ^j predicts
-    rho_max: float = 1.0  # upper clip of w_d
+    rho_max: float | None = 1.0  # upper clip of w_d; None (null): none, as in Algorithm 1
     log_ratio: str = "joint"  # joint | per_dim (geometric mean over state dims); every kernel
     max_log_rho_pi: float = 3.0  # ρπ = exp(min(log π − log μ, this)) keeps ρπ ≤ e^3 ≈ 20
     max_abs_value: float = 1e6  # numerical guard: estimates and targets clamped to ±this
     # the log-ratio behind w_d (docs/design.md, "Dynamics weights"; targets/kernels.py):
     # paper (Alg. 1 line 10 with σ) | between-task (reference std widened by the tasks'
     # spread τ) | smoothed-ratio (p_j / p_i, both smoothed by τ; ours) | one (w_d ≡ 1)
+    # | classifier (DARC-style density ratio of two task classifiers, mean one)
     kernel: str = "paper"
+    # between-task's width per dimension: spread (s² = σ_j² + τ², the default) | model_rmse
+    # (s = p_ψ^j's held-out RMSE of its predicted mean, per dimension)
+    bandwidth: str = "spread"
     # ρ_l (Eq. 10): clipped_mean (mean of clip(ρ_var, 0, 1)) | mean (the paper's plain mean,
     # clamped to [0, 1] only where it is w_d's lower clip) | zero (ρ_l stays 0)
     rho_l: str = "clipped_mean"
+    # target: w_d inside the recursion | loss: the recursion with w_d = 1 and each transferred
+    # row's loss weighted by w_d / mean_slot(w_d), clipped to [0, 5] (self-normalised)
+    weighting: str = "target"
+    # kernel: classifier. Two MLPs over the train-task ids, on (s, a, s') and on (s, a),
+    # refitted every iteration on the stores (newest 10 % held out for early stopping)
+    classifier_hidden: list[int] = field(default_factory=lambda: [64, 64])
+    classifier_noise: float = 0.1  # std of the N(0, noise²) added to normalised inputs
+    classifier_steps: int = 1000  # Adam steps at most
+    classifier_batch_size: int = 128  # transitions per task per step
+    classifier_lr: float = 1e-3
+    classifier_eval_every: int = 25  # held-out cross-entropy measured every this many steps
+    classifier_patience: int = 4  # evaluations without improvement before stopping
+    classifier_max_log_w: float = 3.0  # log w_d clipped to [−this, this]
 
     RANGES: ClassVar[dict[str, str]] = {
         "horizon": ">= 1",
@@ -128,8 +153,18 @@ class DRAEConfig:
         "log_ratio": "{joint, per_dim}",
         "max_log_rho_pi": ">= 0",
         "max_abs_value": "> 0",
-        "kernel": "{paper, between-task, smoothed-ratio, one}",
+        "kernel": "{paper, between-task, smoothed-ratio, one, classifier}",
+        "bandwidth": "{spread, model_rmse}",
         "rho_l": "{mean, clipped_mean, zero}",
+        "weighting": "{target, loss}",
+        "classifier_hidden": ">= 1",
+        "classifier_noise": ">= 0",
+        "classifier_steps": ">= 1",
+        "classifier_batch_size": ">= 1",
+        "classifier_lr": "> 0",
+        "classifier_eval_every": ">= 1",
+        "classifier_patience": ">= 0",
+        "classifier_max_log_w": "> 0",
     }
 
 
@@ -162,14 +197,38 @@ class RecursiveTarget:
         self.horizon: int = int(self.cfg.horizon)
         self.kernel: str = str(getattr(self.cfg, "kernel", "paper"))
         if self.kernel not in KERNELS:
-            raise ValueError(f"target {self.name}: kernel must be one of {KERNELS}")
+            raise ValueError(
+                f"target {self.name}: kernel={self.kernel!r} is not valid; valid values: "
+                f"{', '.join(KERNELS)}"
+            )
         self.rho_l_mode: str = str(getattr(self.cfg, "rho_l", "clipped_mean"))
         if self.rho_l_mode not in RHO_L_MODES:
-            raise ValueError(f"target {self.name}: rho_l must be one of {RHO_L_MODES}")
+            raise ValueError(
+                f"target {self.name}: rho_l={self.rho_l_mode!r} is not valid; valid values: "
+                f"{', '.join(RHO_L_MODES)}"
+            )
+        self.weighting: str = str(getattr(self.cfg, "weighting", "target"))
+        if self.weighting not in WEIGHTINGS:
+            raise ValueError(
+                f"target {self.name}: weighting={self.weighting!r} is not valid; valid "
+                f"values: {', '.join(WEIGHTINGS)}"
+            )
+        self.bandwidth: str = str(getattr(self.cfg, "bandwidth", "spread"))
+        if self.bandwidth not in BANDWIDTHS:
+            raise ValueError(
+                f"target {self.name}: bandwidth={self.bandwidth!r} is not valid; valid "
+                f"values: {', '.join(BANDWIDTHS)}"
+            )
+        if self.bandwidth == "model_rmse" and self.kernel != "between-task":
+            raise ValueError(
+                f"target {self.name}: bandwidth=model_rmse is the between-task kernel's width; "
+                f"kernel={self.kernel!r} has none (valid with it: bandwidth=spread)"
+            )
         drae = self.weight_kind == "drae"
         self.needs_dynamics: bool = self.needs_model_next or (
             self.weight_kind != "none" and not (drae and self.kernel == "one")
         )
+        self.needs_classifier: bool = drae and self.kernel == "classifier"
         self.updates_rho_l: bool = drae and self.rho_l_mode != "zero"
 
     # ------------------------------------------------------------ weights
@@ -216,6 +275,10 @@ class RecursiveTarget:
         next_obs = torch.where(m3, torch.as_tensor(next_obs).to(dev), 0.0)
         source_task = torch.as_tensor(source_task).to(dev)
         target_task = torch.as_tensor(target_task).to(dev)
+        if self.weight_kind == "drae" and self.kernel == "classifier":
+            return self._classifier_weights(
+                source_task, target_task, obs, act, next_obs, dynamics, rho_l, mask
+            )
         if self.weight_kind == "drae" and self.kernel != "paper":
             return self._kernel_weights(
                 source_task, target_task, obs, act, next_obs, dynamics, rho_l, mask
@@ -239,7 +302,7 @@ class RecursiveTarget:
                 if bool(mask.any())
                 else dynamics.min_std()
             )
-        rho_max = float(self.cfg.rho_max)
+        rho_max = _rho_max(self.cfg)
         rho_l = _clip_bound(rho_l)
         w = drae_weights(lp_j, float(sigma), d, rho_l, rho_max, mode)
         log_w = drae_log_ratio(lp_j, float(sigma), d, mode)
@@ -281,7 +344,10 @@ class RecursiveTarget:
             y = dynamics.normalised_delta(o[sl], n[sl]).to(means)
             tau = between_task_spread(means)
             mean_j, std_j = means[tgt[sl], rows], stds[tgt[sl], rows]
-            if self.kernel == "between-task":
+            if self.kernel == "between-task" and self.bandwidth == "model_rmse":
+                rmse = _heldout_rmse(dynamics).to(means)[tgt[sl]][:, None, :]  # [m, 1, d]
+                lw = model_rmse_log_weight(y, mean_j, rmse, mode)
+            elif self.kernel == "between-task":
                 lw = between_task_log_weight(y, mean_j, std_j, tau, mode)
             else:
                 mean_i, std_i = means[src[sl], rows], stds[src[sl], rows]
@@ -290,7 +356,7 @@ class RecursiveTarget:
             taus.append(tau)
         log_w = torch.cat(logs).to(torch.float32).reshape(shape)
         tau_all = torch.cat(taus).reshape(*shape, d)
-        rho_max = float(self.cfg.rho_max)
+        rho_max = _rho_max(self.cfg)
         lo = _clip_bound(rho_l)
         w = log_ratio_to_weight(log_w, lo, rho_max)
         tau_mean = float(tau_all[mask].mean()) if bool(mask.any()) else math.nan
@@ -300,7 +366,36 @@ class RecursiveTarget:
             **_quantile_diag(w, mask),
         }
 
+    def _classifier_weights(
+        self,
+        source_task: torch.Tensor,
+        target_task: torch.Tensor,
+        obs: torch.Tensor,
+        act: torch.Tensor,
+        next_obs: torch.Tensor,
+        dynamics: DynamicsModel,
+        rho_l: float,
+        mask: torch.Tensor,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """`kernel: classifier`: log w_d from the task classifiers the transfer component
+        fitted this iteration (targets/classifier.py), clipped like every kernel's."""
+        clf = getattr(dynamics, "classifier", None)
+        if clf is None:
+            raise ValueError(
+                f"target {self.name}: kernel=classifier needs the task classifier the transfer "
+                "component fits each iteration (dynamics.classifier is not set)"
+            )
+        log_w = clf.log_ratio(source_task, target_task, obs, act, next_obs).to(torch.float32)
+        log_w = log_w.to(obs.device).reshape(tuple(mask.shape))
+        rho_max = _rho_max(self.cfg)
+        lo = _clip_bound(rho_l)
+        w = log_ratio_to_weight(log_w, lo, rho_max)
+        return w, {**_clip_diag(log_w, mask, lo, rho_max), **_quantile_diag(w, mask)}
+
     # ------------------------------------------------------------ targets
+    def _prepare(self, windows: TransferWindows) -> PreparedWindows:
+        return PreparedWindows(windows, float(self.cfg.max_log_rho_pi))
+
     def _estimate(self, p: PreparedWindows, gamma: float) -> torch.Tensor:
         clip = float(self.cfg.max_abs_value)
         return dr_values(p.reward, p.v, p.q, p.rho_pi, p.w_d, p.bootstrap, gamma, p.done, clip=clip)
@@ -311,14 +406,19 @@ class RecursiveTarget:
 
         For diagnostics such as the value error against Monte-Carlo returns.
         """
-        p = PreparedWindows(windows, float(self.cfg.max_log_rho_pi))
+        p = self._prepare(windows)
+        if self.weighting == "loss":
+            p.w_d = p.valid.to(p.w_d.dtype)  # the bootstrap keeps w_d = 1
         return torch.where(p.valid, self._estimate(p, gamma), 0.0)
 
     @torch.no_grad()
     def targets(self, windows: TransferWindows, gamma: float, rho_l: float = 0.0) -> TargetOutput:
         """Critic targets `r(t) + γ w_d(t) V̂(s_{t+1})` `[B, H]` (0 where padded), diagnostics,
         and ρ_var with the mask of the transitions that count towards ρ_l."""
-        p = PreparedWindows(windows, float(self.cfg.max_log_rho_pi))
+        p = self._prepare(windows)
+        w_d = p.w_d  # the weights as computed (diagnostics, and `weighting: loss`'s rows)
+        if self.weighting == "loss":
+            p.w_d = p.valid.to(w_d.dtype)  # the bootstrap keeps w_d = 1
         est = self._estimate(p, gamma)
         nxt = next_values(est, p.bootstrap, p.done)
         bound = float(self.cfg.max_abs_value)
@@ -329,11 +429,11 @@ class RecursiveTarget:
         keep = keep & p.valid
         rv_mean = rho_l_update([rv], [keep])
         rho_mean, rho_std = p.masked_stats(p.rho_pi)
-        w_mean, w_std = p.masked_stats(p.w_d)
+        w_mean, w_std = p.masked_stats(w_d)
         est_mean, est_std = p.masked_stats(est)
         y_mean, y_std = p.masked_stats(y)
         if self.weight_kind == "drae":
-            at_low = p.w_d <= _clip_bound(rho_l) * (1.0 + 1e-6)
+            at_low = w_d <= _clip_bound(rho_l) * (1.0 + 1e-6)
         else:
             at_low = torch.zeros_like(p.valid)
         diag = {
@@ -353,7 +453,8 @@ class RecursiveTarget:
             "target_std": y_std,
             "target_frac_at_bound": p.frac((y.abs() >= bound) | (est.abs() >= bound)),
         }
-        return TargetOutput(y, diag, rv, keep)
+        rows = torch.where(p.valid, w_d, 0.0) if self.weighting == "loss" else None
+        return TargetOutput(y, diag, rv, keep, rows)
 
     def _critic_targets(
         self, p: PreparedWindows, nxt: torch.Tensor, windows: TransferWindows, gamma: float
@@ -385,16 +486,38 @@ class DRAETarget(RecursiveTarget):
     weight_kind = "drae"
 
 
+def _rho_max(cfg: Any) -> float | None:
+    """`target.rho_max`: the upper clip of w_d, None (null) for none (Algorithm 1)."""
+    value = getattr(cfg, "rho_max", 1.0)
+    return None if value is None else float(value)
+
+
+def _heldout_rmse(dynamics: DynamicsModel) -> torch.Tensor:
+    """p_ψ's held-out RMSE of the predicted mean per task and dimension `[K, d]`
+    (`bandwidth: model_rmse`; the transfer component measures it after every fit)."""
+    rmse = getattr(dynamics, "heldout_rmse", None)
+    if rmse is None:
+        raise ValueError(
+            "bandwidth=model_rmse needs p_ψ's held-out RMSE (dynamics.heldout_rmse), which "
+            "the transfer component measures after each fit"
+        )
+    return torch.as_tensor(rmse)
+
+
 def _clip_bound(rho_l: float) -> float:
     """ρ_l as w_d's lower clip: clamped to [0, 1] (`rho_l: mean` may leave that range)."""
     return min(max(float(rho_l), 0.0), 1.0)
 
 
-def _clip_diag(log_w: torch.Tensor, valid: torch.Tensor, lo: float, hi: float) -> dict[str, float]:
-    """How often the log-weights of the valid steps hit w_d's clips [lo, hi], and their mean."""
+def _clip_diag(
+    log_w: torch.Tensor, valid: torch.Tensor, lo: float, hi: float | None
+) -> dict[str, float]:
+    """How often the log-weights of the valid steps hit w_d's clips [lo, hi], and their mean
+    (`hi` None: no upper clip, so none hits it)."""
     lv = log_w[valid]
     n_valid = max(1, int(valid.sum()))
     log_lo = math.log(lo) if lo > 0 else -math.inf
+    hi = math.inf if hi is None else hi
     return {
         "w_d_frac_clipped_low": float((~(lv > log_lo)).sum()) / n_valid,
         "w_d_frac_clipped_high": float((lv > math.log(hi)).sum()) / n_valid,

@@ -19,6 +19,10 @@ import torch
 
 RHO_VAR_EPS = 1e-8  # |denominator| below this leaves a transition out of the ρ_l mean
 LOG_RATIO_MODES = ("joint", "per_dim")
+# numerical guard of an unclipped weight (`rho_max: null`): exp(60) ≈ 1e26 stays finite in
+# float32 even after a product with values up to `max_abs_value`
+MAX_LOG_WEIGHT = 60.0
+ROW_WEIGHT_MAX = 5.0  # `weighting: loss`: the upper clip of w_d / mean_slot(w_d)
 
 
 def _next_value(nxt: torch.Tensor, dones: torch.Tensor | None, t: int) -> torch.Tensor:
@@ -100,6 +104,68 @@ def is_values(
     return off_policy_values(rewards, rho_pi, w_d, bootstrap, gamma, dones, clip=clip)
 
 
+def dr2_values(
+    reward_model: torch.Tensor,
+    values: torch.Tensor,
+    q_values: torch.Tensor,
+    trace: torch.Tensor,
+    w_d: torch.Tensor,
+    v_target_next: torch.Tensor,
+    v_target_model_next: torch.Tensor,
+    bootstrap: torch.Tensor,
+    gamma: float,
+    dones: torch.Tensor | None = None,
+    *,
+    clip: float | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """`dr2`'s recursion (docs/design.md): the estimates V_DR2(s_t) and the critic targets,
+    both `[B, H]`, doubly robust in the policy and the dynamics:
+
+        y(t)       = r̂_j(t) + γ ( V̄(ŝ'_j) + w_d(t) (V_DR2(s_{t+1}) − V̄(s_{t+1})) )
+        V_DR2(s_t) = V(s_t) + c_t (y(t) − Q(s_t, a_t)),
+
+    backwards from `bootstrap` (V_DR2(s_{t+H}) = V̄(s_{t+H})). `reward_model` is r̂_j, task
+    j's reward at the model's next state ŝ'_j, `v_target_model_next` V̄(ŝ'_j), `trace` c_t
+    (ρπ or min(1, ρπ)). At a terminal step (`dones`) everything after s_{t+1} is 0: the
+    model's next state counts as terminal too, so y(t) = r̂_j(t). `clip` clamps each
+    estimate to [−clip, clip] before it feeds the previous step (targets likewise).
+    With an exact critic (V = V_j^π, Q = Q_j^π, V̄ = V) and an exact model (ŝ'_j task j's
+    next state, so Q = r̂_j + γ V̄(ŝ'_j)) every bracket is 0 whatever w_d and c_t.
+    """
+    horizon = reward_model.shape[1]
+    est = torch.empty_like(reward_model)
+    y = torch.empty_like(reward_model)
+    nxt = bootstrap.to(reward_model.dtype)
+    for t in range(horizon - 1, -1, -1):
+        correction = w_d[:, t] * (nxt - v_target_next[:, t])
+        y_t = reward_model[:, t] + gamma * (v_target_model_next[:, t] + correction)
+        if dones is not None:
+            y_t = torch.where(dones[:, t], reward_model[:, t], y_t)
+        step = values[:, t] + trace[:, t] * (y_t - q_values[:, t])
+        if clip is not None:
+            y_t, step = y_t.clamp(-clip, clip), step.clamp(-clip, clip)
+        y[:, t], est[:, t] = y_t, step
+        nxt = step
+    return est, y
+
+
+def slot_row_weights(
+    w_d: torch.Tensor, slot: torch.Tensor, max_weight: float = ROW_WEIGHT_MAX
+) -> torch.Tensor:
+    """`weighting: loss` (self-normalised weighted DR): each transferred row's loss weight
+    `clip(w_d / mean_slot(w_d), 0, max_weight)` `[K]`, for rows `w_d[K]` of the meta-batch
+    slots `slot[K]`; the mean is over the rows of the row's own slot. A slot whose weights
+    are all 0 gives its rows 0 (no row of it is plausible)."""
+    slot = slot.long()
+    n = int(slot.max()) + 1 if slot.numel() else 0
+    w = w_d.to(torch.float64)
+    total = torch.zeros(n, dtype=w.dtype, device=w.device).index_add_(0, slot, w)
+    count = torch.zeros(n, dtype=w.dtype, device=w.device).index_add_(0, slot, torch.ones_like(w))
+    mean = (total / count.clamp(min=1.0))[slot]
+    out = torch.where(mean > 0, w / torch.where(mean > 0, mean, 1.0), 0.0)
+    return out.clamp(0.0, max_weight).to(w_d.dtype)
+
+
 def next_values(
     estimates: torch.Tensor, bootstrap: torch.Tensor, dones: torch.Tensor | None = None
 ) -> torch.Tensor:
@@ -126,16 +192,20 @@ def policy_ratio(
     return torch.exp(log_rho.clamp(max=max_log_rho)), clipped
 
 
-def log_ratio_to_weight(log_ratio: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+def log_ratio_to_weight(log_ratio: torch.Tensor, lo: float, hi: float | None) -> torch.Tensor:
     """`clip(exp(log_ratio), lo, hi)` computed as `exp(clip(log_ratio, log lo, log hi))`.
 
     Never NaN or inf: NaN counts as −inf (weight `lo`), ±inf are clamped like any value.
-    `lo = 0` is allowed (the lower clamp is then −inf and exp gives exactly 0).
+    `lo = 0` is allowed (the lower clamp is then −inf and exp gives exactly 0). `hi = None`
+    (or inf) is no upper clip (`target.rho_max: null`, Algorithm 1): only the numerical
+    guard log w ≤ MAX_LOG_WEIGHT keeps the weight finite in float32.
     """
-    if not (0.0 <= lo <= hi) or not math.isfinite(hi):
-        raise ValueError(f"need 0 <= lo <= hi < inf, got lo={lo}, hi={hi}")
+    hi_f = math.inf if hi is None else float(hi)
+    if not (0.0 <= lo <= hi_f) or math.isnan(hi_f):
+        raise ValueError(f"need 0 <= lo <= hi, got lo={lo}, hi={hi}")
     log_lo = math.log(lo) if lo > 0 else -math.inf
-    log_hi = math.log(hi) if hi > 0 else -math.inf
+    log_hi = min(math.log(hi_f), MAX_LOG_WEIGHT) if hi_f > 0 else -math.inf
+    hi = hi_f if math.isfinite(hi_f) else math.exp(MAX_LOG_WEIGHT)
     x = torch.nan_to_num(log_ratio, nan=-math.inf)
     return torch.exp(x.clamp(min=log_lo, max=log_hi)).clamp(min=lo, max=hi)
 
@@ -169,7 +239,7 @@ def drae_weights(
     sigma: float | torch.Tensor,
     state_dim: int,
     rho_l: float,
-    rho_max: float = 1.0,
+    rho_max: float | None = 1.0,
     log_ratio: str = "joint",
 ) -> torch.Tensor:
     """DRaE dynamics weight `clip(p^j(s'|s,a) / N(s'; s', σ), ρ_l, ρ_max)` (Alg. 1 line 10).

@@ -21,6 +21,11 @@ Gaussian a width that reflects how much the tasks differ at (s, a).
                    log N(y; μ_j, σ_j² + τ²) − log N(y; μ_i, σ_i² + τ²). As τ → 0 it is
                    direct DR's ratio; with τ it stays finite on deterministic dynamics.
 - `one`:           w_d ≡ 1 (ablation: DR with the policy ratio only).
+- `classifier`:    DARC-style density ratio of two task classifiers (targets/classifier.py).
+
+`between-task` with `bandwidth: model_rmse` uses s_d = p_ψ^j's held-out RMSE of its
+predicted mean in dimension d (how far task j's real next states lie from its prediction)
+instead of σ_j² + τ² (`model_rmse_log_weight`).
 
 `per_dim` reports the geometric mean over the d dimensions (the joint log weight over d).
 """
@@ -31,7 +36,7 @@ import math
 
 import torch
 
-KERNELS = ("paper", "between-task", "smoothed-ratio", "one")
+KERNELS = ("paper", "between-task", "smoothed-ratio", "one", "classifier")
 LOG_RATIO_MODES = ("joint", "per_dim")
 
 
@@ -69,6 +74,20 @@ def between_task_log_weight(
     of s. `min_var` keeps a zero-variance dimension from dividing by zero.
     """
     var = (std_j**2 + tau**2).clamp(min=min_var)
+    return _reduce(-0.5 * (y - mean_j) ** 2 / var, log_ratio)
+
+
+def model_rmse_log_weight(
+    y: torch.Tensor,
+    mean_j: torch.Tensor,
+    rmse_j: torch.Tensor,
+    log_ratio: str = "joint",
+    min_var: float = 1e-12,
+) -> torch.Tensor:
+    """−½ Σ_d (y_d − μ_j,d)² / e_d², e_d = p_ψ^j's held-out RMSE of the predicted mean in
+    dimension d (`bandwidth: model_rmse`): the between-task kernel with the model's measured
+    error as its width, rather than its predicted std."""
+    var = (rmse_j**2).clamp(min=min_var)
     return _reduce(-0.5 * (y - mean_j) ** 2 / var, log_ratio)
 
 

@@ -38,6 +38,7 @@ from drat_cli.api import (
     Batch,
     Relabeler,
     TaskFamily,
+    TransferBatch,
     TransferMode,
     TransferRows,
     ValueTarget,
@@ -46,7 +47,8 @@ from drat_cli.api import (
 from drat_cli.buffers import TaskBuffers
 from drat_cli.device import to_device
 from drat_cli.dynamics import DynamicsEnsemble
-from drat_cli.targets.estimators import rho_l_update
+from drat_cli.targets.classifier import TransitionClassifier
+from drat_cli.targets.estimators import ROW_WEIGHT_MAX, rho_l_update, slot_row_weights
 from drat_cli.transfer.windows import TransferSet, evaluate_windows, sample_budget_windows
 
 
@@ -135,6 +137,21 @@ class SampleTransfer:
                 generator=generator,
                 device=self.device,
             )
+        # `kernel: classifier`: the task classifiers, refitted every iteration (no state)
+        self.classifier: TransitionClassifier | None = None
+        if self.dynamics is not None and bool(getattr(target, "needs_classifier", False)):
+            cfg = getattr(target, "cfg", None)
+            self.classifier = TransitionClassifier(
+                n_tasks=len(family.train_ids),
+                obs_dim=family.obs_dim,
+                action_dim=family.action_dim,
+                hidden=tuple(int(h) for h in getattr(cfg, "classifier_hidden", (64, 64))),
+                noise=float(getattr(cfg, "classifier_noise", 0.1)),
+                max_log_w=float(getattr(cfg, "classifier_max_log_w", 3.0)),
+                device=self.device,
+            )
+        # `bandwidth: model_rmse`: p_ψ's held-out RMSE is measured after every fit
+        self.measure_rmse = getattr(target, "bandwidth", "spread") == "model_rmse"
         self.rho_l = 0.0
         self.first_movable = 0  # MOVE: episodes with smaller ids (the initial data) stay home
         self.transfer_set: TransferSet | None = None
@@ -183,6 +200,8 @@ class SampleTransfer:
         out: dict[str, float] = {}
         if self.dynamics is not None:
             out.update(self.fit_dynamics(store, generator))
+            if self.classifier is not None:
+                out.update(self.fit_classifier(store, generator))
         family = self.family
         targets = family.train_ids if task_ids is None else np.asarray(task_ids, dtype=np.int64)
         batch = self.relabeler.select(family, store, targets, rng, critic)
@@ -221,6 +240,43 @@ class SampleTransfer:
         self.transfer_set = TransferSet.from_batch(batch, self.n_tasks, w_d.cpu())
         if self.target.needs_model_next:
             self.transfer_set.data["model_next_obs"] = self.model_next_obs(self.transfer_set)
+            self.transfer_set.data.update(self.model_rewards(batch, self.transfer_set))
+        return out
+
+    def model_rewards(self, batch: TransferBatch, ts: TransferSet) -> dict[str, torch.Tensor]:
+        """r̂_j `[M, T]`: task j's reward (and dense reward) of (s_t, a_t, ŝ'_j), the fields
+        `model_reward` and `model_dense_reward` of the transfer set (dr2's reward).
+
+        The model predicts observations; the family's reward reads its simulator state. Where
+        the two are the same (state_dim = obs_dim and the stored states equal the
+        observations, as in the point families), ŝ'_j is scored by the family's reward
+        under each row's target task. Elsewhere (the locomotion families' reward reads x,
+        which their observation drops) the relabelled r_j(t) stands in: those rewards read
+        s' only through quantities the model does not predict. Padded steps get 0."""
+        order = np.argsort(batch.target_task, kind="stable")
+        valid = ts.data["valid"].numpy()
+        state = np.asarray(batch.state, dtype=np.float64)[order]
+        obs = np.asarray(batch.obs, dtype=np.float64)[order]
+        family = self.family
+        scoreable = (
+            int(family.state_dim) == int(family.obs_dim)
+            and state.shape == obs.shape
+            and bool(np.allclose(state[valid], obs[valid], rtol=1e-5, atol=1e-5))
+        )
+        if not scoreable:
+            return {
+                "model_reward": ts.data["reward"],
+                "model_dense_reward": ts.data["dense_reward"],
+            }
+        pred = ts.data["model_next_obs"].numpy().astype(np.float64)
+        nxt = np.where(valid[..., None], pred, np.asarray(batch.next_state, np.float64)[order])
+        ids = ts.target_task.numpy()[:, None]
+        action = np.asarray(batch.action, dtype=np.float64)[order]
+        out = {}
+        for name, dense in (("model_reward", False), ("model_dense_reward", True)):
+            r = np.asarray(family.reward(ids, state, action, nxt, dense=dense), np.float64)
+            r = np.where(valid, np.broadcast_to(r, valid.shape), 0.0)
+            out[name] = torch.from_numpy(r).float()
         return out
 
     def model_next_obs(self, ts: TransferSet) -> torch.Tensor:
@@ -246,10 +302,7 @@ class SampleTransfer:
         assert self.dynamics is not None
         s = self.settings
         names = ("obs", "action", "next_obs")
-        views = [store.task_view(int(k), names) for k in self.family.train_ids]
-        cut = [len(v["obs"]) - max(1, len(v["obs"]) // 10) for v in views]
-        fit = {key: [v[key][:n] for v, n in zip(views, cut, strict=True)] for key in names}
-        held = {key: [v[key][n:] for v, n in zip(views, cut, strict=True)] for key in names}
+        fit, held, views, cut = self._split(store)
         out = self.dynamics.fit(
             fit["obs"],
             fit["action"],
@@ -277,7 +330,46 @@ class SampleTransfer:
         nll_train = nll_train[torch.isfinite(nll_train)]
         if nll_train.numel():
             out["dynamics/nll_train"] = float(nll_train.mean())
+        if self.measure_rmse:
+            rmse = self.dynamics.heldout_rmse_per_dim(held["obs"], held["action"], held["next_obs"])
+            self.dynamics.heldout_rmse = rmse
+            finite = rmse[torch.isfinite(rmse)]
+            if finite.numel():
+                out["dynamics/heldout_rmse_mean"] = float(finite.mean())
         return out
+
+    def _split(
+        self, store: TaskBuffers
+    ) -> tuple[dict[str, list[Any]], dict[str, list[Any]], list[dict[str, Any]], list[int]]:
+        """Every train task's own data, split into training and the newest 10 % held out."""
+        names = ("obs", "action", "next_obs")
+        views = [store.task_view(int(k), names) for k in self.family.train_ids]
+        cut = [len(v["obs"]) - max(1, len(v["obs"]) // 10) for v in views]
+        fit = {key: [v[key][:n] for v, n in zip(views, cut, strict=True)] for key in names}
+        held = {key: [v[key][n:] for v, n in zip(views, cut, strict=True)] for key in names}
+        return fit, held, views, cut
+
+    def fit_classifier(self, store: TaskBuffers, generator: torch.Generator) -> dict[str, float]:
+        """Refit the task classifiers (`kernel: classifier`) on the train tasks' own data,
+        with p_ψ's split (newest 10 % held out, early stopping), and hand them to the
+        target through the dynamics model (`dynamics.classifier`)."""
+        assert self.classifier is not None and self.dynamics is not None
+        cfg = getattr(self.target, "cfg", None)
+        fit, held, _, _ = self._split(store)
+        diag = self.classifier.fit(
+            fit["obs"],
+            fit["action"],
+            fit["next_obs"],
+            generator,
+            heldout=(held["obs"], held["action"], held["next_obs"]),
+            steps=int(getattr(cfg, "classifier_steps", 1000)),
+            batch_size=int(getattr(cfg, "classifier_batch_size", 128)),
+            lr=float(getattr(cfg, "classifier_lr", 1e-3)),
+            eval_every=int(getattr(cfg, "classifier_eval_every", 25)),
+            patience=int(getattr(cfg, "classifier_patience", 4)),
+        )
+        self.dynamics.classifier = self.classifier
+        return {f"dynamics/{k}": v for k, v in diag.items()}
 
     # -- every gradient step -------------------------------------------------------------
     def transform_batch(
@@ -325,14 +417,24 @@ class SampleTransfer:
             self._rho_var.append(out.rho_var)
             self._rho_kept.append(out.rho_var_kept)
         valid = w.valid
+        row_slot = slots[:, None].expand(valid.shape)[valid]
+        weight = None
+        row_weights = getattr(out, "row_weights", None)
+        if row_weights is not None:  # `weighting: loss`: w_d / mean_slot(w_d), clipped
+            weight = slot_row_weights(torch.as_tensor(row_weights)[valid], row_slot)
+            at_max = float((weight >= ROW_WEIGHT_MAX).float().mean()) if weight.numel() else 0.0
+            extra = {"row_weight_frac_at_max": at_max}
+            for k, v in extra.items():
+                self._diag_sums[f"target/{k}"] = self._diag_sums.get(f"target/{k}", 0.0) + v
         return TransferRows(
             obs=win["obs"][valid],
             action=win["action"][valid],
-            slot=slots[:, None].expand(valid.shape)[valid],
+            slot=row_slot,
             target=out.targets[valid],
             pre_tanh_action=win["pre_tanh_action"][valid],
             behaviour_logp=win["behaviour_logp"][valid],
             value=w.v[valid],
+            weight=weight,
         )
 
     # -- end of the iteration (Alg. 1 line 13) -------------------------------------------

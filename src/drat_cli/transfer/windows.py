@@ -165,7 +165,7 @@ def evaluate_windows(
         window=win,
     )
     model_next = None
-    if "model_next_obs" in win:  # drae-mb: V̄ at p_ψ^j's predicted next state, same latents
+    if "model_next_obs" in win:  # drae-mb, dr2: V̄ at p_ψ^j's predicted next state, same latents
         model_next = critic.window_values(
             win["obs"],
             win["action"],
@@ -175,6 +175,10 @@ def evaluate_windows(
             False,
             window={**win, "next_obs": win["model_next_obs"]},
         ).v_target_next
+    reward_model = None
+    model_field = f"model_{critic.reward_field}"  # r̂_j in the critic's reward (dr2)
+    if model_field in win:
+        reward_model = critic.reward_scale * win[model_field]
     # an on-policy base's data came from the policy itself: ρπ = 1 exactly (WindowCritic)
     log_pi = win["behaviour_logp"] if critic.behaviour_is_policy else values.log_pi
     return TransferWindows(
@@ -191,4 +195,5 @@ def evaluate_windows(
         source_task=source_task,
         target_task=target_task,
         v_target_model_next=model_next,
+        reward_model_next=reward_model,
     )

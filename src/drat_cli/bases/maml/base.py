@@ -349,7 +349,10 @@ class Maml:
             torch.cat([adv, moved], 1),
             torch.cat([valid, present], 1),
         )
-        w = pad(torch.full((len(slot),), float(self.c.transfer_coef), device=dev), torch.float32)
+        coef = torch.full((len(slot),), float(self.c.transfer_coef), device=dev)
+        if rows.weight is not None:  # `target.weighting: loss`: w_d / mean_slot(w_d), clipped
+            coef = coef * rows.weight[o].to(coef)
+        w = pad(coef, torch.float32)
         return replace(both, weight=torch.cat([s.weight, w], 1))
 
     def _transfer(self, roll: Rollouts, coef: np.ndarray) -> tuple[TransferRows | None, dict]:

@@ -161,7 +161,15 @@ class PearlLearner:
             q_in = torch.cat([q_in, torch.cat([transfer.obs, transfer.action, z_t], dim=-1)])
             q_target = torch.cat([q_target, transfer.target.to(q_target.dtype)])
         q_pred = agent.qf(q_in)
-        qf_loss = F.mse_loss(q_pred[0], q_target) + F.mse_loss(q_pred[1], q_target)
+        if transfer is not None and has_transfer and transfer.weight is not None:
+            # `target.weighting: loss`: each transferred row's squared error times its
+            # weight (w_d / mean_slot(w_d), clipped), own rows 1, over the same row count
+            row_w = torch.cat([q_target.new_ones(n_tasks * b), transfer.weight.to(q_target)])
+            qf_loss = (row_w * (q_pred[0] - q_target) ** 2).mean() + (
+                row_w * (q_pred[1] - q_target) ** 2
+            ).mean()
+        else:
+            qf_loss = F.mse_loss(q_pred[0], q_target) + F.mse_loss(q_pred[1], q_target)
         kl = kl_to_standard_normal(mean, var)
 
         opt = self.optimizers
