@@ -269,3 +269,50 @@ def test_dr2_refuses_windows_without_the_model_fields_and_bad_traces():
         DR2Target(DR2Config(trace="tree"))
     t = DR2Target()
     assert t.needs_model_next and t.needs_dynamics and not t.updates_rho_l  # rho_l: zero
+
+
+# -- r̂_j in the transfer component ------------------------------------------------------
+def test_model_rewards_score_the_models_next_state_where_the_state_is_the_observation():
+    from types import SimpleNamespace
+
+    from drat_cli.transfer.component import SampleTransfer
+
+    def reward(ids, state, action, next_state, dense=False):
+        return ids * 10.0 + next_state[..., 0] + (100.0 if dense else 0.0) + 0 * action[..., 0]
+
+    rng = np.random.default_rng(0)
+    m, t = 2, 3
+    obs = rng.normal(size=(m, t, 2))
+    valid = np.array([[1, 1, 1], [1, 1, 0]], dtype=bool)
+    batch = SimpleNamespace(
+        target_task=np.array([1, 0]),
+        state=obs,
+        obs=obs.astype(np.float32),
+        next_state=obs + 1.0,
+        action=rng.normal(size=(m, t, 1)),
+    )
+    order = [1, 0]  # the transfer set is sorted by target task
+    pred = torch.tensor(rng.normal(size=(m, t, 2)), dtype=torch.float32)
+    ts = SimpleNamespace(
+        data={
+            "valid": torch.tensor(valid[order]),
+            "model_next_obs": pred,
+            "reward": torch.full((m, t), -7.0),
+            "dense_reward": torch.full((m, t), -8.0),
+        },
+        target_task=torch.tensor([0, 1]),
+    )
+    st = object.__new__(SampleTransfer)
+    st.family = SimpleNamespace(state_dim=2, obs_dim=2, reward=reward)
+    out = st.model_rewards(batch, ts)  # type: ignore[arg-type]
+    want = ts.target_task[:, None].float() * 10 + pred[..., 0]
+    want = torch.where(ts.data["valid"], want, 0.0)
+    torch.testing.assert_close(out["model_reward"], want)
+    torch.testing.assert_close(
+        out["model_dense_reward"], torch.where(ts.data["valid"], want + 100, 0.0)
+    )
+    # a family whose reward reads state the observation lacks: the relabelled r_j stands in
+    st.family = SimpleNamespace(state_dim=3, obs_dim=2, reward=reward)
+    out = st.model_rewards(batch, ts)  # type: ignore[arg-type]
+    assert out["model_reward"] is ts.data["reward"]
+    assert out["model_dense_reward"] is ts.data["dense_reward"]

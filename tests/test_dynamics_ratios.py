@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import progress_numbers
-from test_drae_kernels import A, D, K, M, T, ensemble, transfer_set
+from test_drae_kernels import A, D, K, M, ensemble, transfer_set
 
 from drat_cli.api import TransferWindows
 from drat_cli.targets.classifier import TransitionClassifier
