@@ -3,6 +3,8 @@ choosing their base, determinism and resume after a kill."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -161,6 +163,15 @@ def test_transferred_advantages_share_the_task_normalisation_with_its_own():
     assert out.weight.tolist() == [[1.0, 1.0, 0.0, coef, coef], [1.0, 1.0, 1.0, coef, 0.0]]
     assert out.logp[:, 3:].tolist() == [[-1.0, -1.0], [-1.0, 0.0]]
     assert bool(torch.isfinite(out.adv).all())
+    # `target.weighting: loss`: the rows' weights multiply transfer_coef, in slot order
+    weighted = base.with_transferred(
+        own, adv, valid, replace(rows, weight=torch.tensor([0.5, 2.0, 1.5]))
+    )
+    assert weighted.weight.tolist() == [
+        [1.0, 1.0, 0.0, 0.5 * coef, 1.5 * coef],
+        [1.0, 1.0, 1.0, 2.0 * coef, 0.0],
+    ]
+    torch.testing.assert_close(weighted.adv, out.adv)
 
 
 # -- the CLI ------------------------------------------------------------------------------

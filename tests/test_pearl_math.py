@@ -358,3 +358,46 @@ def test_transferred_rows_join_the_losses_transfer_losses_names(losses):
     assert out["loss/policy"].item() == pytest.approx(policy_loss.item(), rel=1e-5)
     with pytest.raises(ValueError, match="transfer_losses"):
         hand_check_learner(agent, transfer_losses="some")
+
+
+def test_transferred_row_weights_scale_their_squared_errors_in_the_q_loss():
+    """`target.weighting: loss`: each transferred row's squared error times its weight,
+    own rows 1, averaged over all rows (the Q loss only)."""
+    from drat_cli.api import TransferRows
+
+    agent = small_agent()
+    learner = hand_check_learner(agent)
+    torch.manual_seed(4)
+    T, b, n = 2, 5, 3
+    obs, next_obs = torch.randn(T, b, 3), torch.randn(T, b, 3)
+    action = torch.rand(T, b, 2) * 2 - 1
+    reward = torch.randn(T, b)
+    terminal = torch.zeros(T, b, dtype=torch.bool)
+    context = torch.randn(T, 6, agent.context_dim)
+    weight = torch.tensor([0.0, 2.5, 0.5])
+    rows = TransferRows(
+        obs=torch.randn(n, 3),
+        action=torch.rand(n, 2) * 2 - 1,
+        slot=torch.tensor([1, 0, 1]),
+        target=torch.randn(n),
+        weight=weight,
+    )
+    gen, ref_gen = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        mean, var = agent.encoder.posterior(context)
+        z = mean + var.sqrt() * torch.randn(mean.shape, generator=ref_gen)
+        zf = z.unsqueeze(1).expand(T, b, 4).reshape(T * b, 4)
+        o, a, o2 = obs.reshape(T * b, 3), action.reshape(T * b, 2), next_obs.reshape(T * b, 3)
+        q_target = 5.0 * reward.reshape(-1) + 0.9 * agent.target_vf(
+            torch.cat([o2, zf], -1)
+        ).squeeze(-1)
+        q_in = torch.cat(
+            [torch.cat([o, a, zf], -1), torch.cat([rows.obs, rows.action, z[rows.slot]], -1)]
+        )
+        y = torch.cat([q_target, rows.target])
+        w = torch.cat([torch.ones(T * b), weight])
+        q1, q2 = agent.qf(q_in)
+        qf_loss = (w * (q1 - y) ** 2).sum() / len(y) + (w * (q2 - y) ** 2).sum() / len(y)
+    latents = learner.infer_latents(context, gen)
+    out = learner.update(obs, action, reward, next_obs, terminal, latents, gen, rows)
+    assert out["loss/qf"].item() == pytest.approx(qf_loss.item(), rel=1e-5)

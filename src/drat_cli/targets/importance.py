@@ -29,7 +29,7 @@ class ISConfig:
     horizon: int = 20  # window length H of the recursion (full trajectories when H >= T)
     dynamics_weight: str = "drae"  # drae (as DRaT, the paper's IST) | direct (as dr) | none
     sigma: float | None = None  # drae weights: reference std σ; None = smallest predicted std
-    rho_max: float = 1.0  # drae weights: upper clip of w_d
+    rho_max: float | None = 1.0  # drae weights: upper clip of w_d; None (null): none
     log_ratio: str = "joint"  # joint | per_dim (log ratio divided by the state dim)
     max_log_rho_pi: float = 3.0  # ρπ = exp(min(log π − log μ, this)) keeps ρπ ≤ e^3 ≈ 20
     max_log_w_d: float = 10.0  # direct weights: numerical guard |log w_d| ≤ this
