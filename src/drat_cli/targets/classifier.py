@@ -109,9 +109,12 @@ class TransitionClassifier:
         if not tasks:
             return {"classifier_steps": 0.0, "classifier_heldout_ce": math.nan}
         every = torch.cat([feats[k] for k in tasks])
-        std = every.std(dim=0, unbiased=False) if every.shape[0] > 1 else torch.ones(n_sas)
+        if every.shape[0] > 1:
+            std = every.std(dim=0, unbiased=False)
+        else:
+            std = torch.ones(n_sas, device=self.device)
         self.mean = every.mean(dim=0)
-        self.std = torch.where(std < 1e-6, torch.ones_like(std), std.to(self.mean))
+        self.std = torch.where(std < 1e-6, torch.ones_like(std), std)
         data = [(feats[k] - self.mean) / self.std for k in tasks]
         labels = torch.tensor(tasks, device=self.device).repeat_interleave(batch_size)
         held = self._held(heldout)
@@ -122,7 +125,7 @@ class TransitionClassifier:
             best = self._heldout_ce(held)[0]
         taken = 0
         for step in range(int(steps)):
-            u = torch.rand(len(tasks), batch_size, generator=generator)
+            u = torch.rand(len(tasks), batch_size, generator=generator).to(self.device)
             x = torch.cat(
                 [
                     d[(u[i] * d.shape[0]).long().clamp(max=d.shape[0] - 1)]
