@@ -305,6 +305,7 @@ def test_model_rewards_score_the_models_next_state_where_the_state_is_the_observ
     st = object.__new__(SampleTransfer)
     st.family = SimpleNamespace(state_dim=2, obs_dim=2, reward=reward)
     out = st.model_rewards(batch, ts)  # type: ignore[arg-type]
+    assert st.reward_model_scored
     want = ts.target_task[:, None].float() * 10 + pred[..., 0]
     want = torch.where(ts.data["valid"], want, 0.0)
     torch.testing.assert_close(out["model_reward"], want)
@@ -314,5 +315,5 @@ def test_model_rewards_score_the_models_next_state_where_the_state_is_the_observ
     # a family whose reward reads state the observation lacks: the relabelled r_j stands in
     st.family = SimpleNamespace(state_dim=3, obs_dim=2, reward=reward)
     out = st.model_rewards(batch, ts)  # type: ignore[arg-type]
-    assert out["model_reward"] is ts.data["reward"]
+    assert out["model_reward"] is ts.data["reward"] and not st.reward_model_scored
     assert out["model_dense_reward"] is ts.data["dense_reward"]

@@ -369,6 +369,7 @@ def test_dr2_smoke_train_logs_finite_numbers(cli, tmp_path, extra):
     cli("train", *SPARSE, "--relabel", "air", "--target", "dr2", "--run-dir", run, *extra)
     last = finite_columns(run)
     assert "target/w_d_mean" in last and "target/target_mean" in last
+    assert last["target/reward_model_scored"] == 1.0  # the point family's state is its obs
     if "target.weighting=loss" in extra:
         assert "target/row_weight_frac_at_max" in last
     if "target.kernel=classifier" in extra:
@@ -428,3 +429,26 @@ def test_drat_check_dr2_passes(cli):
     assert [(r.name, list(r.problems)) for r in results] == [("dr2", [])]
     out = cli("check", "dr2").output
     assert "dr2" in out
+
+
+def test_dr2_on_a_locomotion_family_uses_the_relabelled_reward(cli, tmp_path):
+    """hopper's reward reads x, which its observation drops: r̂_j cannot score ŝ'_j, and
+    the relabelled r_j stands in (the `return` relabeler: tasks share one reward)."""
+    run = tmp_path / "run"
+    cli(
+        "train",
+        "--env",
+        "hopper-params",
+        "--preset",
+        "smoke",
+        "--quiet",
+        "--relabel",
+        "return",
+        "--target",
+        "dr2",
+        "--run-dir",
+        run,
+        "target.trace=retrace",
+    )
+    last = finite_columns(run)
+    assert last["target/reward_model_scored"] == 0.0 and "target/target_mean" in last

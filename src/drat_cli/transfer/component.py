@@ -152,6 +152,7 @@ class SampleTransfer:
             )
         # `bandwidth: model_rmse`: p_ψ's held-out RMSE is measured after every fit
         self.measure_rmse = getattr(target, "bandwidth", "spread") == "model_rmse"
+        self.reward_model_scored = False  # whether r̂_j scored ŝ'_j (model_rewards)
         self.rho_l = 0.0
         self.first_movable = 0  # MOVE: episodes with smaller ids (the initial data) stay home
         self.transfer_set: TransferSet | None = None
@@ -241,6 +242,8 @@ class SampleTransfer:
         if self.target.needs_model_next:
             self.transfer_set.data["model_next_obs"] = self.model_next_obs(self.transfer_set)
             self.transfer_set.data.update(self.model_rewards(batch, self.transfer_set))
+            # logged as target/reward_model_scored: 1 where r̂_j scores ŝ'_j, 0 where r_j stands in
+            self._weight_diag["reward_model_scored"] = float(self.reward_model_scored)
         return out
 
     def model_rewards(self, batch: TransferBatch, ts: TransferSet) -> dict[str, torch.Tensor]:
@@ -263,6 +266,7 @@ class SampleTransfer:
             and state.shape == obs.shape
             and bool(np.allclose(state[valid], obs[valid], rtol=1e-5, atol=1e-5))
         )
+        self.reward_model_scored = scoreable
         if not scoreable:
             return {
                 "model_reward": ts.data["reward"],
