@@ -10,7 +10,14 @@ in the dynamics weight w_d computed once per transfer set by `dynamics_weights`:
 - `dr`:   w_d = p_ψ^j(s'|s,a) / p_ψ^i(s'|s,a), unclipped (a finite guard `max_log_w_d` only).
 - `drae`: w_d = clip(p_ψ^j(s'|s,a) / N(s'; s', σ), ρ_l, ρ_max), ρ_l from Eq. 10 (below),
   by default (`kernel: paper`); `kernel` picks another log-ratio from targets/kernels.py
-  (`between-task`, `smoothed-ratio`, or `one`: w_d ≡ 1), clipped the same way.
+  (`between-task`, with `bandwidth: spread | model_rmse`, `smoothed-ratio`, `classifier`:
+  the DARC-style ratio of targets/classifier.py, or `one`: w_d ≡ 1), clipped the same way;
+  `rho_max: null` leaves it unclipped above (Algorithm 1).
+
+`weighting: loss` (the self-normalised weighted DR) runs the recursion with w_d = 1 and
+returns w_d as per-row loss weights (`TargetOutput.row_weights`), which the transfer
+component turns into w_d / mean_slot(w_d), clipped to [0, 5]; `weighting: target` (the
+default) keeps w_d inside the recursion.
 
 Targets hold no state: ρ_l is the transfer component's (transfer/component.py). Each
 `targets` call returns ρ_var (Eq. 10 with the critic standing in for V_j, and the window's
