@@ -159,6 +159,16 @@ def _kind(group: str) -> str:
     return short[:-1] if short.endswith("s") else short
 
 
+def label(group: str, name: str) -> str:
+    """`relabeler 'air' (drat-cli 0.1.0)`: a plugin as error messages name it."""
+    group = normalise_group(group)
+    try:
+        dist, version = _dist_of(entry_point(group, name))
+    except PluginError:
+        dist, version = "unknown", "unknown"
+    return f"{_kind(group)} {name!r} ({dist} {version})"
+
+
 def _stray_hint(group: str, name: str) -> str:
     """Where an unknown name is registered in a misspelt group, if it is."""
     stray = [s for s in stray_entry_points() if s.name == name]

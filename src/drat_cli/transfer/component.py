@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from drat_cli import registry
 from drat_cli.api import (
     Batch,
     Relabeler,
@@ -49,6 +50,8 @@ from drat_cli.device import to_device
 from drat_cli.dynamics import DynamicsEnsemble
 from drat_cli.targets.classifier import TransitionClassifier
 from drat_cli.targets.estimators import ROW_WEIGHT_MAX, rho_l_update, slot_row_weights
+from drat_cli.transfer.batch_check import batch_problems, refusal
+from drat_cli.transfer.diagnostics import WEIGHT_DIAGNOSTICS, diagnostic_floats
 from drat_cli.transfer.windows import TransferSet, evaluate_windows, sample_budget_windows
 
 
@@ -157,6 +160,9 @@ class SampleTransfer:
         self.first_movable = 0  # MOVE: episodes with smaller ids (the initial data) stay home
         self.transfer_set: TransferSet | None = None
         self._weight_diag: dict[str, float] = {}
+        # the target's declared diagnostics, and the undeclared ones already warned about
+        self.declared = frozenset(target.metrics) | WEIGHT_DIAGNOSTICS
+        self._warned: set[str] = set()
         self._diag_sums: dict[str, float] = {}
         self._diag_count = 0
         self._rho_var: list[torch.Tensor] = []  # this iteration's ρ_var terms and masks
@@ -206,6 +212,8 @@ class SampleTransfer:
         family = self.family
         targets = family.train_ids if task_ids is None else np.asarray(task_ids, dtype=np.int64)
         batch = self.relabeler.select(family, store, targets, rng, critic)
+        if batch is not None and len(batch):
+            self.check_batch(batch)
         if batch is None or len(batch) == 0:
             out["transfer/trajectories"] = 0.0
             return out
@@ -227,7 +235,7 @@ class SampleTransfer:
         if self.mode is TransferMode.HINDSIGHT:
             return out  # the relabeler keeps its pool and rewrites batches when drawn
         dev = self.device
-        w_d, self._weight_diag = self.target.dynamics_weights(
+        w_d, weight_diag = self.target.dynamics_weights(
             torch.as_tensor(batch.source_task).to(dev),
             torch.as_tensor(batch.target_task).to(dev),
             torch.as_tensor(batch.obs, dtype=torch.float32).to(dev),
@@ -237,6 +245,7 @@ class SampleTransfer:
             self.rho_l,
             valid=torch.as_tensor(batch.valid, dtype=torch.bool).to(dev),
         )
+        self._weight_diag = self.diagnostics(weight_diag, "dynamics_weights")
         # the transfer set lives on the host, where windows are drawn
         self.transfer_set = TransferSet.from_batch(batch, self.n_tasks, w_d.cpu())
         if self.target.needs_model_next:
@@ -245,6 +254,18 @@ class SampleTransfer:
             # logged as target/reward_model_scored: 1 where r̂_j scores ŝ'_j, 0 where r_j stands in
             self._weight_diag["reward_model_scored"] = float(self.reward_model_scored)
         return out
+
+    def diagnostics(self, values: dict[str, Any], where: str) -> dict[str, float]:
+        """The value target's diagnostics as floats (drat_cli.transfer.diagnostics)."""
+        return diagnostic_floats(values, where, str(self.target.name), self.declared, self._warned)
+
+    def check_batch(self, batch: TransferBatch) -> None:
+        """Refuse (PluginError naming the relabeler) a batch of the wrong shapes, dtypes,
+        non-finite values or task ids, before anything is trained on it."""
+        problems = batch_problems(batch, self.family, self.family.train_ids)
+        if problems:
+            name = str(self.relabeler.name)
+            raise registry.PluginError(refusal(registry.label("relabelers", name), problems))
 
     def model_rewards(self, batch: TransferBatch, ts: TransferSet) -> dict[str, torch.Tensor]:
         """r̂_j `[M, T]`: task j's reward (and dense reward) of (s_t, a_t, ŝ'_j), the fields
@@ -413,7 +434,7 @@ class SampleTransfer:
             ts.target_task[rows].to(dev),
         )
         out = self.target.targets(w, float(critic.discount), self.rho_l)
-        diag = {**out.diagnostics, **self._weight_diag}
+        diag = {**self.diagnostics(out.diagnostics, "targets"), **self._weight_diag}
         for k, v in diag.items():
             self._diag_sums[f"target/{k}"] = self._diag_sums.get(f"target/{k}", 0.0) + v
         self._diag_count += 1
