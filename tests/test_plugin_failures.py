@@ -164,3 +164,27 @@ def test_a_tensor_diagnostic_reaches_progress_csv_as_a_number(cli, tmp_path, mon
     with (run / "progress.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert float(rows[-1]["target/rho_pi_mean"]) > 0
+
+
+def test_drat_list_shows_a_slow_plugins_import_time(cli, tmp_path, monkeypatch):
+    from importlib.metadata import EntryPoint
+
+    (tmp_path / "slow_plugin.py").write_text("import time\ntime.sleep(1.3)\nFamily = object\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    real = registry._entry_points
+
+    def with_slow(group):
+        found = dict(real(group))
+        if group == "drat.envs":
+            found["slow-env"] = (EntryPoint("slow-env", "slow_plugin:Family", group),)
+        return found
+
+    monkeypatch.setattr(registry, "_entry_points", with_slow)
+    text = " ".join(cli("list", "envs").output.split())
+    assert "slow-env" in text and text.count("slow import") == 1, text  # built-ins: fast
+    import sys
+
+    del sys.modules["slow_plugin"]  # a new drat process imports it anew
+    status = {r.name: r.status for r in registry.list_plugins("envs")}
+    assert status["slow-env"].startswith("ok, slow import: 1.")
+    assert status["point-robot"] == "ok"

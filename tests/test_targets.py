@@ -247,7 +247,9 @@ def test_extreme_dynamics_weights_are_finite(dynamics):
 def test_configs_entry_points_and_registry_yaml():
     for cls, name in ((TDTarget, "td"), (ISTarget, "is"), (DRTarget, "dr"), (DRAETarget, "drae")):
         cfg = cls.Config()
-        assert cfg.name == name and cfg.horizon == 20 and cls(cfg).name == name
+        # td reads single steps: it has no window length to set (`drat config show` shows none)
+        assert cfg.name == name and getattr(cfg, "horizon", None) == (None if name == "td" else 20)
+        assert cls(cfg).name == name
         data = yaml.safe_load((REGISTRY / f"{name}.yaml").read_text())
         assert data == {"target": {"name": name}}  # defaults live in the dataclass only
         assert asdict(cfg)["name"] == name

@@ -261,9 +261,10 @@ def train(
             )
         path = Path(run_dir)
         last = run_training(cfg, path, resume=False, quiet=quiet, console=console)
-    if last:
+    if last:  # a run returns after its last iteration: the count the progress lines use
+        done = int(last["iteration"]) + 1
         console.print(
-            f"finished iteration {int(last['iteration'])}: env steps {int(last['env_steps']):,}, "
+            f"finished {done}/{done} iterations: env steps {int(last['env_steps']):,}, "
             f"test return {last.get('eval/return_test', float('nan')):.3f}, "
             f"train return {last.get('eval/return_train', float('nan')):.3f}"
         )
@@ -406,7 +407,9 @@ def check_cmd(names):
 
 
 def status_style(status: str) -> str:
-    return "" if status == "ok" else "yellow" if status.startswith("shadowed") else "red"
+    if status == "ok":
+        return ""
+    return "yellow" if status.startswith(("shadowed", "ok, slow import")) else "red"
 
 
 def warn_stray_entry_points() -> None:

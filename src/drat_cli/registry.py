@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import difflib
 import re
+import time
 from dataclasses import dataclass
 from functools import cache
 from importlib.metadata import EntryPoint, distributions, entry_points
@@ -254,10 +255,18 @@ def list_plugins(group: str | None = None) -> list[PluginInfo]:
     return rows
 
 
+SLOW_IMPORT_S = 1.0  # `drat list` shows a plugin's import time above this
+
+
 def load_status(ep: EntryPoint) -> str:
-    """ "ok" when the entry point imports, else "error: ..." with the exception."""
+    """ "ok" when the entry point imports (with its import time when that is over
+    SLOW_IMPORT_S: every command that loads the plugin pays it), else "error: ..."."""
+    start = time.perf_counter()
     try:
         ep.load()
-        return "ok"
     except LOAD_ERRORS as exc:
         return f"error: {type(exc).__name__}: {exc}"
+    took = time.perf_counter() - start
+    if took > SLOW_IMPORT_S:
+        return f"ok, slow import: {took:.1f} s"  # every command that loads it waits this long
+    return "ok"

@@ -20,11 +20,8 @@ class TDConfig:
     """Keys under `target:` for `td`."""
 
     name: str = "td"
-    # accepted so that configs of every target share the key; td reads each transferred step
-    # on its own, so its windows are single steps whatever this says
-    horizon: int = 20
-
-    RANGES: ClassVar[dict[str, str]] = {"horizon": ">= 1"}
+    # no `horizon`: td reads each transferred step on its own (windows of one step), so a
+    # window length would be a key that changes nothing
 
 
 class UnweightedTarget:

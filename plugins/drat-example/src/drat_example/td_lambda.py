@@ -2,9 +2,11 @@
 
     G_t = r_t + γ (1 − d_t) [(1 − λ) V̄(s_{t+1}) + λ G_{t+1}],
 
-with G at the step after a window's last valid step taken as V̄ there. λ = 0 is the
-built-in `td` target exactly (`r + γ (1 − d) V̄(s')`); λ = 1 the window's discounted
-return bootstrapped at its end. No importance weights: like `td`, it treats transferred
+with G at the step after a window's last valid step taken as V̄ there. λ = 0 over
+single steps (`target.horizon=1`) is the built-in `td` target exactly (`r + γ (1 − d)
+V̄(s')` on the same rows; a longer window gives the same one-step targets on other rows,
+since windows are drawn differently); λ = 1 the window's discounted return bootstrapped
+at its end. No importance weights: like `td`, it treats transferred
 steps as if they had been collected in the target task.
 
 A value target's `horizon` is the window length the transfer component samples; it is
