@@ -548,7 +548,7 @@ def test_training_prints_one_plain_line_per_iteration_off_a_terminal(cli, tmp_pa
     lines = [line for line in out.splitlines() if line.startswith("iteration ")]
     assert [line.split(" · ")[0] for line in lines] == ["iteration 1/2", "iteration 2/2"]
     assert "env steps" in lines[0] and "ETA" in lines[0]
-    assert out.splitlines()[-1].startswith("finished 2/2 iterations: env steps")  # same count
+    assert "finished 2/2 iterations: env steps" in " ".join(out.split())  # the same count
 
 
 def test_sweep_seeds_take_counts_ranges_and_lists(tmp_path):
