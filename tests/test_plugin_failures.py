@@ -188,3 +188,26 @@ def test_drat_list_shows_a_slow_plugins_import_time(cli, tmp_path, monkeypatch):
     status = {r.name: r.status for r in registry.list_plugins("envs")}
     assert status["slow-env"].startswith("ok, slow import: 1.")
     assert status["point-robot"] == "ok"
+
+
+def test_drat_checks_trial_of_select_finds_a_broken_batch():
+    from drat_cli.relabel_probe import ZeroCritic, probe_family, select_problems, synthetic_store
+
+    for name in ("air", "htr", "return"):
+        rel = registry.load("relabelers", name)()
+        family = probe_family(rel)
+        batch = rel.select(
+            family, synthetic_store(family, np.random.default_rng(0)), family.train_ids,
+            np.random.default_rng(0), ZeroCritic(family.obs_dim, family.action_dim),
+        )  # fmt: skip
+        assert batch is not None and len(batch) > 0, name  # the trial exercises the check
+        assert select_problems(rel) == [], name
+
+    class Broken(AIRRelabel):
+        def select(self, *args, **kwargs):
+            b = super().select(*args, **kwargs)
+            return dataclasses.replace(b, reward=b.reward.sum(axis=1))
+
+    problems = select_problems(Broken())
+    assert len(problems) == 1 and "reward has shape [" in problems[0], problems
+    assert problems[0].startswith("`select` on a small synthetic store of sparse-point-robot")

@@ -250,7 +250,9 @@ def behaviour_problems(group: str, obj: Any, fresh: Callable[[], Any] | None) ->
     if group == "drat.targets":
         return target_problems(obj) + state_problems(obj, "target", fresh)
     if group == "drat.relabelers":
-        return state_problems(obj, "relabel", fresh)
+        from drat_cli.relabel_probe import select_problems
+
+        return state_problems(obj, "relabel", fresh) + select_problems(obj)
     return []
 
 
