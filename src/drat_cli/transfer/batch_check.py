@@ -53,20 +53,15 @@ def batch_problems(batch: Any, family: Any, train_ids: Any) -> list[str]:
             problems.append(f"{name} has shape {_shape(x)}, expected {want} ({dim})")
         elif not np.issubdtype(x.dtype, np.floating):
             problems.append(f"{name} has dtype {x.dtype}, expected a floating dtype")
-    for name in SCALAR_STEP_FIELDS:
+    per_step = [(n, np.floating, "a floating dtype") for n in SCALAR_STEP_FIELDS]
+    per_step += [(n, np.bool_, "bool") for n in BOOL_STEP_FIELDS]
+    for name, kind, kind_text in per_step:
         x = np.asarray(getattr(batch, name))
         fields[name] = x
         if x.shape != (m, t):
             problems.append(f"{name} has shape {_shape(x)}, expected [{m}, {t}] (one per step)")
-        elif not np.issubdtype(x.dtype, np.floating):
-            problems.append(f"{name} has dtype {x.dtype}, expected a floating dtype")
-    for name in BOOL_STEP_FIELDS:
-        x = np.asarray(getattr(batch, name))
-        fields[name] = x
-        if x.shape != (m, t):
-            problems.append(f"{name} has shape {_shape(x)}, expected [{m}, {t}] (one per step)")
-        elif x.dtype != np.bool_:
-            problems.append(f"{name} has dtype {x.dtype}, expected bool")
+        elif not np.issubdtype(x.dtype, kind):
+            problems.append(f"{name} has dtype {x.dtype}, expected {kind_text}")
     if problems:
         return problems
     valid = fields["valid"]
