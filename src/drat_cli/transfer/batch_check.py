@@ -53,6 +53,7 @@ def batch_problems(batch: Any, family: Any, train_ids: Any) -> list[str]:
             problems.append(f"{name} has shape {_shape(x)}, expected {want} ({dim})")
         elif not np.issubdtype(x.dtype, np.floating):
             problems.append(f"{name} has dtype {x.dtype}, expected a floating dtype")
+    per_step: list[tuple[str, type, str]]
     per_step = [(n, np.floating, "a floating dtype") for n in SCALAR_STEP_FIELDS]
     per_step += [(n, np.bool_, "bool") for n in BOOL_STEP_FIELDS]
     for name, kind, kind_text in per_step:
