@@ -54,7 +54,10 @@ class TaskSet:
 
     `goals[k]` is task k's goal (shape `[n, goal_dim]`, goal_dim 0 when the family has none);
     `params[name][k]` is task k's multiplier array for a physics field such as `body_mass`
-    (empty dict when dynamics do not vary). Task ids index these arrays.
+    (each `[n, ...]`, the field's shape per task; empty dict when dynamics do not vary).
+    Task ids index these arrays: train and test tasks together, `len(task_set)` = n. A
+    family's `sample_task_set(n, rng)` returns one and `family.tasks` holds it; a
+    reward indexes it with task ids of any shape (`goals[task_ids]`).
     """
 
     goals: np.ndarray
@@ -258,16 +261,20 @@ class Episodes:
     collected on and `seq[M]` its episode id (ids grow with arrival: larger is more recent).
     """
 
+    # name -> [M, T, ...]: the stored fields asked for (`transition_fields`: obs, action,
+    # pre_tanh_action, next_obs, state, next_state, reward, dense_reward, terminal,
+    # behaviour_logp), zero on padded steps; rewards are those of the episode's own task
     data: dict[str, np.ndarray]
-    valid: np.ndarray
-    length: np.ndarray
-    source: np.ndarray
-    seq: np.ndarray
+    valid: np.ndarray  # [M, T] bool, the steps that exist
+    length: np.ndarray  # [M] int64, valid steps per episode
+    source: np.ndarray  # [M] int64, the task each episode is stored under
+    seq: np.ndarray  # [M] int64, episode ids in the store
 
     def __len__(self) -> int:
         return int(self.length.shape[0])
 
     def take(self, idx: np.ndarray) -> Episodes:
+        """The episodes at positions `idx` (integer indices into the M rows)."""
         idx = np.asarray(idx, dtype=np.int64)
         return Episodes(
             {k: v[idx] for k, v in self.data.items()},
@@ -279,6 +286,7 @@ class Episodes:
 
     @staticmethod
     def concat(parts: Sequence[Episodes]) -> Episodes:
+        """The episodes of `parts` one after the other (same fields and T in every part)."""
         return Episodes(
             {k: np.concatenate([p.data[k] for p in parts]) for k in parts[0].data},
             np.concatenate([p.valid for p in parts]),
@@ -318,21 +326,25 @@ class TransferBatch:
     Shapes: `[M, T, ...]` for M trajectories of (padded) length T; `valid[M, T]` masks the
     steps that exist. `target_task[M]` and `source_task[M]` are task ids. `reward` is the
     reward under the target task (the family's reward), `dense_reward` its dense version.
+    Every field is a numpy array (the dtypes below are the store's; `transfer_batch`
+    builds one from `Episodes` read from the store). `tensors()` gives the per-step fields
+    as torch tensors. In TRANSFER mode every `target_task` is one of the `train_ids` that
+    `select` was given.
     """
 
-    obs: np.ndarray
-    action: np.ndarray
-    pre_tanh_action: np.ndarray
-    next_obs: np.ndarray
-    state: np.ndarray
-    next_state: np.ndarray
-    reward: np.ndarray
-    dense_reward: np.ndarray
-    terminal: np.ndarray
-    behaviour_logp: np.ndarray
-    valid: np.ndarray
-    source_task: np.ndarray
-    target_task: np.ndarray  # -1 for a hindsight episode (its own task, see `goal`)
+    obs: np.ndarray  # [M, T, obs_dim] float32
+    action: np.ndarray  # [M, T, action_dim] float32, in [-1, 1]
+    pre_tanh_action: np.ndarray  # [M, T, action_dim] float32, the action before its tanh
+    next_obs: np.ndarray  # [M, T, obs_dim] float32
+    state: np.ndarray  # [M, T, state_dim] float64, what the family's reward reads
+    next_state: np.ndarray  # [M, T, state_dim] float64
+    reward: np.ndarray  # [M, T] float, the target task's reward (0 on padded steps)
+    dense_reward: np.ndarray  # [M, T] float, its dense version (the reward in dense families)
+    terminal: np.ndarray  # [M, T] bool, s_{t+1} is terminal
+    behaviour_logp: np.ndarray  # [M, T] float32, log μ(a_t | s_t) stored at collection
+    valid: np.ndarray  # [M, T] bool, the steps that exist (a prefix of each row)
+    source_task: np.ndarray  # [M] int64, the task each trajectory was collected on
+    target_task: np.ndarray  # [M] int64, a train task; -1 for a hindsight episode (see `goal`)
     goal: np.ndarray | None = None  # [M, goal_dim] hindsight goals (HTR), else None
     episode: np.ndarray | None = None  # [M] the rows' episode ids in the store, if read there
 
@@ -687,7 +699,9 @@ class Base(Protocol):
 
     Built as `Base(cfg, family, backend, relabeler, target)` with the whole run config;
     it makes its environments with `backend.make(family, n)` and runs the sample transfer
-    through `drat_cli.transfer.SampleTransfer(relabeler, target, family, ...)`.
+    through `drat_cli.plugin.SampleTransfer(relabeler, target, family, settings, generator,
+    device)`, giving it its `TaskBuffers` store and its `WindowCritic` (docs/plugins.md,
+    "A base", walks through the example plugin's `sac` base).
     """
 
     Config: ClassVar[type]  # a dataclass of its `base:` keys, with `name`

@@ -35,7 +35,10 @@ FieldSpec = tuple[tuple[int, ...], torch.dtype]
 
 
 def transition_fields(obs_dim: int, state_dim: int, action_dim: int) -> dict[str, FieldSpec]:
-    """Field name → (per-transition shape, dtype)."""
+    """Field name → (per-transition shape, dtype): the fields of every stored transition
+    (obs, action, pre_tanh_action, next_obs `float32`; state, next_state `float64`;
+    reward, dense_reward, behaviour_logp `float32` scalars; terminal `bool`). A base builds
+    its `TaskBuffers` with these, and relabelers read them back as `Episodes.data`."""
     f32 = torch.float32
     return {
         "obs": ((obs_dim,), f32),
@@ -55,6 +58,18 @@ def transition_fields(obs_dim: int, state_dim: int, action_dim: int) -> dict[str
 
 class TaskBuffers:
     """Replay storage for `n_tasks` tasks; `size[k]` transitions are valid for task k.
+
+    The one trajectory store of a run: a base adds each collected trajectory with
+    `add_path(task, path)` (arrays `[L, ...]` named as `transition_fields`), draws its
+    meta-batches with `sample(task_ids, n, generator)` (`[len(task_ids), n, ...]` tensors)
+    and hands the store to `SampleTransfer.prepare`. Relabelers read it as an
+    `EpisodeStore`: `recent_episodes(n)`, `latest_episodes(task_ids, k)` (episode ids)
+    and `episodes(ids, T, names)`, an `Episodes` of numpy arrays (`.data[name]`
+    `[M, T, ...]`, `.valid[M, T]`, `.length[M]`, `.source[M]`, `.seq[M]`). The transfer
+    component also reads `task_view(k)` (p_ψ's training data), `n_episodes` and, for MOVE
+    relabelers, `move_episodes`. Public state: `n_episodes` (episodes ever added, the
+    next id), `size[n_tasks]` (valid transitions per task), `data[name]`
+    (`[rows, capacity, ...]` tensors, one row per stored task; read through the methods).
 
     Storage rows exist only for `tasks` (default: all), the tasks that are ever written (a
     base stores train tasks only; test tasks cost nothing). With `index_episodes` (the

@@ -22,6 +22,21 @@ Building blocks a plugin may subclass or call:
   relabelling helpers the built-in relabelers use.
 - `PreparedWindows`: a value target's view of `TransferWindows` with masks applied.
 - `UnweightedTarget`: a value target's members when it has no dynamics weight and no state.
+
+What a base is built from (docs/plugins.md, "A base", walks through the example plugin's
+`sac` base, which imports nothing else of drat):
+
+- `SampleTransfer` / `TransferSettings`: DRaT's sample transfer behind four calls, and its
+  settings (read from the base's config section with `TransferSettings.from_config`).
+- `TaskBuffers` / `transition_fields`: the one trajectory store a base keeps and hands to
+  the transfer component (relabelers read it as an `EpisodeStore`).
+- `WindowCritic`, `WindowValues`, `TransferRows`: the view of its critic a base lends the
+  transfer component and the critic rows it gets back.
+- `evaluation_tasks`: the tasks an evaluation of a split runs on.
+- `resolve_device`, `to_device`, `randn_like_on`: `run.device` and reproducible draws.
+
+The reference section of docs/plugins.md is generated from the docstrings of every name
+in `__all__` (`python -m drat_cli.plugin_docs`); a test keeps the two equal.
 """
 
 from __future__ import annotations
@@ -52,6 +67,9 @@ from drat_cli.api import (
     WindowCritic,
     WindowValues,
 )
+from drat_cli.bases import evaluation_tasks
+from drat_cli.buffers import TaskBuffers, transition_fields
+from drat_cli.device import randn_like_on, resolve_device, to_device
 from drat_cli.envs.common import FamilyConfig, TaskFamilyBase, XYGoalRewards
 from drat_cli.envs.mujoco_family import MujocoFamilyConfig, MujocoTaskFamily
 from drat_cli.relabel.episodes import (
@@ -63,6 +81,7 @@ from drat_cli.relabel.episodes import (
 )
 from drat_cli.targets.estimators import PreparedWindows
 from drat_cli.targets.td import UnweightedTarget
+from drat_cli.transfer import SampleTransfer, TransferSettings
 
 __all__ = [
     "PLUGIN_GROUPS",
@@ -97,8 +116,54 @@ __all__ = [
     "WindowCritic",
     "WindowValues",
     "XYGoalRewards",
+    "SampleTransfer",
+    "TransferSettings",
+    "TaskBuffers",
+    "transition_fields",
+    "evaluation_tasks",
     "dense_rewards",
     "reward_matrix",
     "step_rewards",
     "transfer_batch",
+    "resolve_device",
+    "to_device",
+    "randn_like_on",
 ]
+
+# the names above that are values, not classes or functions, and so carry no docstring of
+# their own: their documentation (docs/plugins.md's reference section reads it)
+VALUE_DOCS: dict[str, str] = {
+    "PLUGIN_GROUPS": (
+        "`tuple[str, ...]`: the five entry-point groups drat discovers plugins in, "
+        "`drat.envs`, `drat.backends`, `drat.bases`, `drat.relabelers` and `drat.targets`. "
+        "An entry point in any other `drat.*` group is never read (drat warns about it)."
+    ),
+    "Batch": (
+        "`dict[str, torch.Tensor]`: a meta-batch as a base draws it, named fields "
+        "`[n_slots, n, ...]` (obs, action, reward, next_obs, terminal, ...); what "
+        "`Relabeler.transform_batch` rewrites in place (HINDSIGHT relabelers)."
+    ),
+}
+
+# what the reference says of a name beyond its own docstring (where that docstring lives in
+# a module whose text is the transfer component's own)
+NOTES: dict[str, str] = {
+    "SampleTransfer": """How a base uses it (the example plugin's `sac` base does exactly this):
+
+- build it once: `SampleTransfer(relabeler, target, family,
+  TransferSettings.from_config(cfg.base), generator, device)`, `generator` the base's CPU
+  `torch.Generator`, `device` its networks' (`resolve_device(cfg.run.device)`); add its
+  `metrics` to the base's own;
+- after the initial collection: `initial_collection_done(store)`;
+- every iteration, after collecting: `prepare(store, critic, rng, generator)`, with the
+  base's `TaskBuffers` and `WindowCritic` (returns progress metrics: p_ψ's fit,
+  `transfer/trajectories`);
+- every gradient step: `transform_batch(context, batch, rng, generator)` on the freshly
+  drawn meta-batch (a no-op but for HINDSIGHT relabelers), then
+  `critic_rows(slot_tasks[S], z[S, latent], critic, rng)`, a `TransferRows` (or None)
+  on `device` whose rows join the critic loss of slot `rows.slot` with fixed targets
+  `rows.target` (in the critic's units: `reward_scale` applied);
+- at the end of the iteration: `end_iteration(critic, rng)` (ρ_l, the target's
+  diagnostics, value errors; progress metrics);
+- `state_dict()` / `load_state_dict(state)` in the base's own, for an exact resume.""",
+}
