@@ -3,12 +3,15 @@ of its own), is seen by list and train."""
 
 from __future__ import annotations
 
+import ast
+import json
+import math
 import shutil
 import sys
 from pathlib import Path
 
 import pytest
-from conftest import pip_install_into
+from conftest import pip_install_into, progress_numbers
 
 from drat_cli import registry
 
@@ -47,7 +50,11 @@ def plugin_in_process(plugin_site, monkeypatch):
 def test_list_sees_the_plugins(cli, plugin_in_process):
     out = cli("list").output
     lines = out.splitlines()
-    for name, group in (("example-line", "drat.envs"), ("random", "drat.relabelers")):
+    for name, group in (
+        ("example-line", "drat.envs"),
+        ("random", "drat.relabelers"),
+        ("sac", "drat.bases"),
+    ):
         row = [ln for ln in lines if f" {name} " in ln]
         assert row, out
         assert group in row[0] and "drat-example" in row[0] and "0.1.0" in row[0]
@@ -215,3 +222,74 @@ def test_a_plugin_preset_file_holds_only_its_own_families():
         "P: `envs.point-robot` is not a family of this distribution; a plugin's preset file "
         "may set only its own families (example-line)."
     )
+
+
+# the skeleton base, on the plugin's family at the smoke preset (the plugin's smoke section
+# sizes it), with AIR's relabelling and DRaE's targets
+SAC_RUN = (
+    "--env",
+    "example-line",
+    "--base",
+    "sac",
+    "--relabel",
+    "air",
+    "--target",
+    "drae",
+    "--preset",
+    "smoke",
+    "--quiet",
+)
+
+
+def test_the_skeleton_base_imports_only_the_public_api():
+    source = ROOT / "plugins" / "drat-example" / "src" / "drat_example" / "sac.py"
+    modules = set()
+    for node in ast.walk(ast.parse(source.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            modules.add(node.module)
+        elif isinstance(node, ast.Import):
+            modules.update(a.name for a in node.names)
+    drat = {m for m in modules if m.split(".")[0] == "drat_cli"}
+    assert drat == {"drat_cli.plugin"}, drat
+
+
+def test_the_skeleton_base_passes_check(cli, plugin_in_process):
+    from drat_cli.plugincheck import check_plugin
+
+    result = check_plugin("drat.bases", "sac")
+    assert result.problems == () and result.distribution == "drat-example"
+    out = cli("check", "sac").output
+    assert "sac" in out and "drat.bases" in out and "ok" in out
+
+
+def test_the_skeleton_base_trains_evaluates_and_resumes_exactly(
+    cli, crash, plugin_in_process, tmp_path
+):
+    straight = tmp_path / "straight"
+    cli("train", *SAC_RUN, "--run-dir", straight, "run.iterations=3")
+    rows = progress_numbers(straight)
+    assert [int(r["iteration"]) for r in rows] == [0, 1, 2]
+    for r in rows:  # AIR's D_j reached the critic, weighed by DRaE with a fitted p_ψ
+        assert float(r["transfer/trajectories"]) > 0 and float(r["transfer/rows"]) > 0
+        assert math.isfinite(float(r["target/rho_l"]))
+        assert math.isfinite(float(r["dynamics/heldout_nll_mean"]))
+        assert math.isfinite(float(r["loss/qf"])) and math.isfinite(float(r["eval/return_test"]))
+    meta = json.loads((straight / "metadata.json").read_text())
+    assert meta["plugins"]["base"]["name"] == "sac"
+    assert meta["plugins"]["base"]["distribution"] == "drat-example"
+
+    ckpt = straight / "checkpoints" / "latest.pt"
+    cli("eval", ckpt, "--seed", 5, "--episodes", 2)
+    first = json.loads((ckpt.parent / "eval.json").read_text())
+    assert first["iteration"] == 2 and len(first["per_task"]) == 4  # the smoke test tasks
+    assert math.isfinite(first["mean"])
+    cli("eval", ckpt, "--seed", 5, "--episodes", 2)
+    assert json.loads((ckpt.parent / "eval.json").read_text())["per_task"] == first["per_task"]
+
+    # killed in iteration 1 before its checkpoint: resumed from iteration 0's, it gives the
+    # uninterrupted run's numbers (timing columns aside)
+    killed = tmp_path / "killed"
+    crash("before-checkpoint", 1, "train", *SAC_RUN, "--run-dir", killed, "run.iterations=3")
+    assert len(progress_numbers(killed)) == 2
+    cli("train", "--resume", killed, "--quiet")
+    assert progress_numbers(killed) == rows
