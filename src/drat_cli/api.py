@@ -662,7 +662,15 @@ class WindowCritic(CriticView, Protocol):
         # the windows' fields `[B, H, ...]` by name (obs, reward, terminal, valid, step: t of
         # each step in its trajectory, ...); None where a caller has none to give
         window: Mapping[str, torch.Tensor] | None = None,
-    ) -> WindowValues: ...
+    ) -> WindowValues:
+        """The critic on `B` windows of `H` steps, window b under latent `z[b]` (`z[B,
+        latent]`), without gradient: `WindowValues` of `[B, H]` tensors on the windows'
+        device. `obs` / `next_obs` are `[B, H, obs_dim]`, `action` / `pre_tanh_action`
+        `[B, H, action_dim]` (log π is of the stored pre-tanh action). With
+        `needs_critic=False` only `v_target_next` is read (the rest may be zeros).
+        `window` holds the windows' other fields `[B, H, ...]` by name (obs, reward,
+        terminal, valid, step: each step's index in its trajectory, ...), or None."""
+        ...
 
     def infer_z(self, task_ids: np.ndarray) -> torch.Tensor:
         """[K, latent] z ~ q(z | context) from each task's encoder buffer."""
@@ -702,6 +710,9 @@ class Base(Protocol):
     through `drat_cli.plugin.SampleTransfer(relabeler, target, family, settings, generator,
     device)`, giving it its `TaskBuffers` store and its `WindowCritic` (docs/plugins.md,
     "A base", walks through the example plugin's `sac` base).
+    Optional: `draws_tasks_with_replacement: bool` (class attribute, default True), how a
+    gradient step draws its `base.meta_batch` tasks; drat's notice when the meta-batch
+    exceeds the train tasks says what that means for the run.
     """
 
     Config: ClassVar[type]  # a dataclass of its `base:` keys, with `name`
