@@ -210,4 +210,5 @@ def test_drat_checks_trial_of_select_finds_a_broken_batch():
 
     problems = select_problems(Broken())
     assert len(problems) == 1 and "reward has shape [" in problems[0], problems
-    assert problems[0].startswith("`select` on a small synthetic store of sparse-point-robot")
+    assert problems[0].startswith("`select(family, store, train_ids, rng, critic)` on a small")
+    assert "synthetic store of sparse-point-robot returned a TransferBatch" in problems[0]

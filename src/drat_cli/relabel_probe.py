@@ -106,7 +106,8 @@ def select_problems(relabeler: Any) -> list[str]:
     rng = np.random.default_rng(0)
     store = synthetic_store(family, rng)
     critic = ZeroCritic(family.obs_dim, family.action_dim)
-    where = f"`select` on a small synthetic store of {family.name}"
+    call = "`select(family, store, train_ids, rng, critic)`"
+    where = f"{call} on a small synthetic store of {family.name}"
     try:
         batch = relabeler.select(family, store, family.train_ids, rng, critic)
     except Exception as exc:  # the plugin's own failure is what the check reports
