@@ -12,6 +12,7 @@ against, on that device; collection's simulator stays on the host.
 from __future__ import annotations
 
 import json
+import os
 import platform
 import statistics
 import time
@@ -59,12 +60,15 @@ def mlp_gemms(
     return out
 
 
-def pearl_update_gemms(obs_dim: int, action_dim: int, cfg: dict[str, Any]) -> list[Gemm]:
-    """Every GEMM of one PearlLearner.update, from the layer sizes (see learner.py)."""
+def pearl_update_gemms(
+    obs_dim: int, action_dim: int, cfg: dict[str, Any], context_dim: int | None = None
+) -> list[Gemm]:
+    """Every GEMM of one PearlLearner.update, from the layer sizes (see learner.py);
+    `context_dim` defaults to (s, a, r) transitions."""
     n = cfg["meta_batch"] * cfg["batch_size"]
     nc = cfg["meta_batch"] * cfg["embedding_batch_size"]
     lat, h, depth = cfg["latent_dim"], cfg["net_size"], cfg["net_depth"]
-    ctx = obs_dim + action_dim + 1
+    ctx = obs_dim + action_dim + 1 if context_dim is None else context_dim
     hidden = [h] * depth
     g: list[Gemm] = []
     # encoder: forward and backward (weights, inputs of all but the first layer)
@@ -116,6 +120,12 @@ def gemm_rate(gemms: list[Gemm], repeats: int = 3, device: str | torch.device = 
             torch.matmul(a, b, out=c)
     synchronize(dev)
     return flops * repeats / (time.perf_counter() - t0)
+
+
+def square_gemm_rate(n: int = 1024, repeats: int = 3, device: str | torch.device = "cpu") -> float:
+    """FLOP/s of an n × n × n float32 GEMM: what this machine's matrix units do on a GEMM
+    large enough that its overhead and memory traffic no longer count."""
+    return gemm_rate([Gemm(n, n, n)], repeats=repeats, device=device)
 
 
 def build_pearl(env: str, overrides: dict[str, Any], seed: int = 0, device: str = "cpu"):
@@ -199,6 +209,138 @@ def bench_collection(
         "per_round": rates,
         "reference_env_steps_per_s": "2.8-4.6 thousand (oyster, one forward per task per step)",
         "target_env_steps_per_s": 20000,
+    }
+
+
+PRESETS = ("cpu", "quick", "paper")
+PRESET_ENV = "point-robot-goal-params-sparse"  # the family docs/results.md compares on
+SIZE_KEYS = tuple(PAPER)
+
+
+def bench_preset_updates(
+    preset: str,
+    env: str = PRESET_ENV,
+    threads: tuple[int, ...] = (1, 2),
+    rounds: int = 5,
+    steps_per_round: int = 10,
+    device: str = "cpu",
+) -> dict[str, Any]:
+    """The PEARL update at `preset`'s sizes on `env`, for each thread count: gradient steps
+    per second and two fractions of this machine's GEMM rate, both measured in this run.
+
+    - `fraction_of_own_gemm_rate`: the update's FLOPs per second over the rate of its own
+      GEMM shapes run back to back (how much of a step is anything but its GEMMs);
+    - `fraction_of_square_gemm_rate`: the same FLOPs per second over a 1024³ GEMM's rate
+      (how much of what the matrix units do on large GEMMs the update reaches; small shapes
+      run slower than large ones even with no overhead at all).
+
+    Their ratio, `own_over_square`, is how fast the update's shapes run next to a large GEMM.
+    Steps, the shapes' GEMMs and the square GEMM alternate round by round, so that noise
+    of a shared machine hits them alike; medians over rounds.
+    """
+    from drat_cli.config import compose
+    from drat_cli.train import build
+
+    run = ["run.seed=0", f"run.device={device}", "base.num_initial_steps=200"]
+    cfg = compose(env, "pearl", "none", "td", preset=preset, overrides=run)
+    base = build(cfg).base
+    dev = base.device
+    sizes = {k: cfg.base[k] for k in SIZE_KEYS}
+    sizes = {k: list(v) if k == "encoder_hidden" else int(v) for k, v in sizes.items()}
+    fam = base.family
+    gemms = pearl_update_gemms(fam.obs_dim, fam.action_dim, sizes, base.agent.context_dim)
+    flops = sum(g.flops for g in gemms)
+    base.initial_collection()
+    before = torch.get_num_threads()
+    per_threads: dict[str, Any] = {}
+    try:
+        for n_threads in threads:
+            torch.set_num_threads(n_threads)
+            for _ in range(3):
+                base.gradient_step()
+            steps, own, square = [], [], []
+            for _ in range(rounds):
+                synchronize(dev)
+                t0 = time.perf_counter()
+                for _ in range(steps_per_round):
+                    base.gradient_step()
+                synchronize(dev)
+                steps.append((time.perf_counter() - t0) / steps_per_round)
+                own.append(gemm_rate(gemms, device=dev))
+                square.append(square_gemm_rate(device=dev))
+            step, own_rate, square_rate = (statistics.median(x) for x in (steps, own, square))
+            achieved = flops / step
+            per_threads[str(n_threads)] = {
+                "gradient_steps_per_s": 1.0 / step,
+                "seconds_per_step": step,
+                "achieved_gflops": achieved / 1e9,
+                "own_gemm_rate_gflops": own_rate / 1e9,
+                "square_gemm_rate_gflops": square_rate / 1e9,
+                "fraction_of_own_gemm_rate": achieved / own_rate,
+                "fraction_of_square_gemm_rate": achieved / square_rate,
+                "own_over_square": own_rate / square_rate,
+                "per_round": {
+                    "seconds_per_step": steps,
+                    "own_gemm_gflops": [r / 1e9 for r in own],
+                    "square_gemm_gflops": [r / 1e9 for r in square],
+                },
+            }
+    finally:
+        torch.set_num_threads(before)
+    return {
+        "preset": preset,
+        "env": env,
+        "sizes": sizes,
+        "context_dim": base.agent.context_dim,
+        "device": str(dev),
+        "update_gflop": flops / 1e9,
+        "gemms_per_update": len(gemms),
+        "square_gemm": 1024,
+        "threads": per_threads,
+    }
+
+
+def run_preset_bench(
+    out_dir: Path, preset: str, quick: bool = False, device: str = "cpu", env: str = PRESET_ENV
+) -> dict[str, Any]:
+    """pearl_<preset>.json (cpu) or pearl_<preset>_<device>.json in `out_dir`."""
+    from drat_cli.config import ConfigError
+    from drat_cli.device import resolve_device
+    from drat_cli.perf import tune_allocator
+
+    if preset not in PRESETS:
+        raise ConfigError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}.")
+    tune_allocator()
+    try:
+        dev = resolve_device(device)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    result: dict[str, Any] = {
+        "machine": machine_info(dev),
+        "quick": quick,
+        "updates": bench_preset_updates(
+            preset,
+            env,
+            rounds=2 if quick else 7,
+            steps_per_round=3 if quick else 10,
+            device=dev.type,
+        ),
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    name = f"pearl_{preset}.json" if dev.type == "cpu" else f"pearl_{preset}_{dev.type}.json"
+    (out_dir / name).write_text(json.dumps(result, indent=2) + "\n")
+    result["file"] = str(out_dir / name)
+    return result
+
+
+def machine_info(dev: torch.device) -> dict[str, Any]:
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor(),
+        "cpus": os.cpu_count(),
+        "torch": torch.__version__,
+        "device": str(dev),
+        "gpu": torch.cuda.get_device_name(dev) if dev.type == "cuda" else None,
     }
 
 

@@ -673,11 +673,54 @@ def sweep_cmd(
     show_default=True,
     help="where the networks run (cuda: results in pearl_cuda.json)",
 )
+@click.option(
+    "--preset",
+    type=click.Choice(["cpu", "quick", "paper"]),
+    default=None,
+    help="the PEARL update at this preset's sizes, 1 and 2 threads (pearl_PRESET.json)",
+)
+@click.option(
+    "--env",
+    default="point-robot-goal-params-sparse",
+    show_default=True,
+    help="the family whose sizes --preset measures",
+)
 @friendly_errors
-def bench_cmd(quick, out_dir, device):
-    """PEARL gradient steps/s vs this machine's GEMM rate, and collection env steps/s."""
-    from drat_cli.bench import run_pearl_bench
+def bench_cmd(quick, out_dir, device, preset, env):
+    """PEARL gradient steps/s vs this machine's GEMM rate, and collection env steps/s.
 
+    With --preset: the update at that preset's sizes, for 1 and 2 threads, as fractions of
+    the GEMM rate of its own shapes and of a 1024³ GEMM's (docs/benchmarks.md)."""
+    from drat_cli.bench import run_pearl_bench, run_preset_bench
+
+    if preset is not None:
+        with console.status(f"benchmarking the PEARL update at the {preset} preset ({device})"):
+            res = run_preset_bench(Path(out_dir), preset, quick=quick, device=device, env=env)
+        up = res["updates"]
+        table = Table(
+            title=f"PEARL update, {preset} preset, {env}, {up['device']} "
+            f"({up['update_gflop']:.2f} GFLOP a step; results in {res['file']})"
+        )
+        for col in (
+            "threads",
+            "steps / s",
+            "ms / step",
+            "of own shapes' GEMM rate",
+            "of a 1024³ GEMM's rate",
+            "own shapes / 1024³",
+        ):
+            table.add_column(col, justify="right")
+        for n, r in up["threads"].items():
+            table.add_row(
+                n,
+                f"{r['gradient_steps_per_s']:.1f}",
+                f"{r['seconds_per_step'] * 1e3:.2f}",
+                f"{r['fraction_of_own_gemm_rate']:.0%}",
+                f"{r['fraction_of_square_gemm_rate']:.0%}",
+                f"{r['own_over_square']:.0%}",
+            )
+        console.print(table)
+        return
     with console.status(f"benchmarking PEARL updates and collection ({device})"):
         result = run_pearl_bench(Path(out_dir), quick=quick, device=device)
     up, col = result["updates"], result["collection"]
