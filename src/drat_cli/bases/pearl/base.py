@@ -219,6 +219,9 @@ class Pearl:
             generator=self.gen,
             device=self.device,
         )
+        # meta-batch, batch and context sizes, read once (a config lookup per gradient step
+        # costs as much as a small op)
+        self._sizes = (int(c.meta_batch), int(c.batch_size), int(c.embedding_batch_size))
         self.metrics = ("collect/steps", *METRICS, *self.transfer.metrics)
         self.display = DISPLAY
 
@@ -297,11 +300,10 @@ class Pearl:
     def draw_batch(self, indices: np.ndarray) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Context `[S, L, ctx]` and the RL batch of the slots' tasks, as the relabeler's batch
         transform leaves them (HTR's hindsight slots; unchanged otherwise)."""
-        c = self.c
-        context = self.critic.context_fields(indices, int(c.embedding_batch_size))
+        context = self.critic.context_fields(indices, self._sizes[2])
         batch = self.replay.sample(
             indices,
-            int(c.batch_size),
+            self._sizes[1],
             self.gen,
             names=("obs", "action", self.critic_key, "next_obs", "terminal"),
         )
@@ -313,7 +315,7 @@ class Pearl:
         return rows, batch
 
     def gradient_step(self) -> dict[str, torch.Tensor]:
-        indices = self.rng.choice(self.family.train_ids, size=int(self.c.meta_batch))
+        indices = self.rng.choice(self.family.train_ids, size=self._sizes[0])
         context, batch = self.draw_batch(indices)
         latents = self.learner.infer_latents(context, self.gen)
         # the transfer component's rows come back on its device, the networks' one

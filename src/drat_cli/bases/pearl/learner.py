@@ -63,6 +63,20 @@ def grad_norm(params: Iterable[torch.Tensor]) -> torch.Tensor:
     return torch.nn.utils.get_total_norm(grads).detach()
 
 
+def grad_norms(*groups: list[torch.Tensor]) -> list[torch.Tensor]:
+    """`grad_norm` of each group, the per-tensor norms of all of them in one foreach call
+    (the same numbers as one `grad_norm` a group)."""
+    grads = [[p.grad for p in params if p.grad is not None] for params in groups]
+    flat = [g for group in grads for g in group]
+    norms = list(torch._foreach_norm(flat, 2.0)) if flat else []
+    out, start = [], 0
+    for group in grads:
+        part = norms[start : start + len(group)]
+        start += len(group)
+        out.append(torch.linalg.vector_norm(torch.stack(part)) if part else torch.zeros(()))
+    return out
+
+
 def make_adam(params: Iterable[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
     try:
         return torch.optim.Adam(params, lr=lr, fused=True)
@@ -176,7 +190,7 @@ class PearlLearner:
         opt["context"].zero_grad(set_to_none=True)
         opt["qf"].zero_grad(set_to_none=True)
         (qf_loss + self.kl_lambda * kl).backward()
-        qf_norm, context_norm = grad_norm(self._qf_params), grad_norm(self._encoder_params)
+        qf_norm, context_norm = grad_norms(self._qf_params, self._encoder_params)
         opt["qf"].step()
         opt["context"].step()
 
@@ -190,19 +204,19 @@ class PearlLearner:
                 p.requires_grad_(True)
         v_target = (q_new - log_pi).detach()
         vf_loss = F.mse_loss(v_pred, v_target)
-        opt["vf"].zero_grad(set_to_none=True)
-        vf_loss.backward()
-        vf_norm = grad_norm(self._vf_params)
-        opt["vf"].step()
-        with torch.no_grad():
-            torch._foreach_lerp_(self._target_params, self._vf_params, self.tau)
-
         policy_loss = (log_pi - q_new).mean()
         policy_loss = policy_loss + self.mean_reg * (pi_mean**2).mean()
         policy_loss = policy_loss + self.std_reg * (pi_log_std**2).mean()
+        # V's and the policy's graphs share no parameter and V's target is detached, so one
+        # backward pass through both gives each exactly its own loss's gradients; V steps
+        # (and V̄ follows) before the policy, as in the reference, neither reading the other
+        opt["vf"].zero_grad(set_to_none=True)
         opt["policy"].zero_grad(set_to_none=True)
-        policy_loss.backward()
-        policy_norm = grad_norm(self._policy_params)
+        (vf_loss + policy_loss).backward()
+        vf_norm, policy_norm = grad_norms(self._vf_params, self._policy_params)
+        opt["vf"].step()
+        with torch.no_grad():
+            torch._foreach_lerp_(self._target_params, self._vf_params, self.tau)
         opt["policy"].step()
 
         return {

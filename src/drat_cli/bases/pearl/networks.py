@@ -41,8 +41,10 @@ class MLP(nn.Module):
         nn.init.uniform_(self.last.bias, -init_w, init_w)
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
+        # in place: a linear layer's backward needs its input, not its output, so the ReLU
+        # may overwrite it (one activation buffer less per layer, the same numbers)
         for layer in self.hidden:
-            x = F.relu(layer(x))
+            x = F.relu(layer(x), inplace=True)
         return x
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -81,10 +83,10 @@ class TwinQ(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: [N, in] → [2, N] (Q1 and Q2)."""
         n = x.shape[0]
-        h = F.relu(torch.addmm(self.b0, x, self.w0))  # [N, 2*H0]
+        h = F.relu(torch.addmm(self.b0, x, self.w0), inplace=True)  # [N, 2*H0]
         h = h.view(n, 2, -1).transpose(0, 1)  # [2, N, H0]
         for w, b in zip(self.ws, self.bs, strict=True):
-            h = F.relu(torch.baddbmm(b, h, w))
+            h = F.relu(torch.baddbmm(b, h, w), inplace=True)
         return torch.baddbmm(self.b_out, h, self.w_out).squeeze(-1)
 
 
@@ -147,8 +149,11 @@ def product_of_gaussians(
     the prior N(0, I), which is what an empty context means.
     """
     precision = 1.0 / sigma_sq.clamp_min(MIN_FACTOR_VARIANCE)
-    if mask is not None:
-        precision = precision * mask.unsqueeze(-1).to(precision.dtype)
+    if mask is None:  # every factor counts, so no row is empty (each precision is > 0)
+        total = precision.sum(-2)
+        var = 1.0 / total
+        return var * (mu * precision).sum(-2), var
+    precision = precision * mask.unsqueeze(-1).to(precision.dtype)
     total = precision.sum(-2)
     empty = total <= 0
     var = 1.0 / torch.where(empty, torch.ones_like(total), total)
