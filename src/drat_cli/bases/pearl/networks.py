@@ -178,7 +178,11 @@ class ContextEncoder(nn.Module):
         self, context: torch.Tensor, mask: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """context [..., L, in] → posterior (mean, var) [..., latent]."""
-        params = self.net(context)
+        # the MLP on the rows flattened to 2-D: `F.linear` then runs as one addmm per layer
+        # (bias fused) where a 3-D input takes matmul and a separate bias add, and
+        # backward has fewer reshapes; the same numbers
+        params = self.net(context.reshape(-1, context.shape[-1]))
+        params = params.view(*context.shape[:-1], params.shape[-1])
         mu = params[..., : self.latent_dim]
         sigma_sq = F.softplus(params[..., self.latent_dim :])
         return product_of_gaussians(mu, sigma_sq, mask)
