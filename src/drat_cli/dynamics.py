@@ -100,7 +100,9 @@ class DynamicsEnsemble(nn.Module):
         self.heldout_rmse: torch.Tensor | None = None
         self.classifier: Any = None
         self.to(device)  # before the optimiser, which then holds the moved parameters
-        self.optimizer = torch.optim.Adam(self.parameters(), lr=lr, weight_decay=weight_decay)
+        self.optimizer = torch.optim.Adam(
+            self.parameters(), lr=lr, weight_decay=weight_decay, foreach=True
+        )  # foreach: the single-tensor loop's numbers, a few ops instead of a loop of them
 
     # ----------------------------------------------------------------- networks
     def _soft_clamp(self, raw: torch.Tensor) -> torch.Tensor:

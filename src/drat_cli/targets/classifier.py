@@ -119,7 +119,7 @@ class TransitionClassifier:
         labels = torch.tensor(tasks, device=self.device).repeat_interleave(batch_size)
         held = self._held(heldout)
         params = [*self.sas.parameters(), *self.sa.parameters()]
-        opt = torch.optim.Adam(params, lr=lr)
+        opt = torch.optim.Adam(params, lr=lr, foreach=True)  # the loop's numbers, fewer ops
         best, since, kept = math.inf, 0, [p.detach().clone() for p in params]
         if held is not None:
             best = self._heldout_ce(held)[0]

@@ -49,9 +49,12 @@ def prox_penalty(model: torch.nn.Module, anchor: torch.nn.Module) -> torch.Tenso
 
 
 def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
+    """target ← (1 − τ) target + τ source, as `t.mul_(1 − τ).add_(s, alpha=τ)` per tensor
+    (the same roundings; not `lerp`, which rounds otherwise), one foreach op each."""
     with torch.no_grad():
-        for t, s in zip(target.parameters(), source.parameters(), strict=True):
-            t.mul_(1.0 - tau).add_(s, alpha=tau)
+        targets, sources = list(target.parameters()), list(source.parameters())
+        torch._foreach_mul_(targets, 1.0 - tau)
+        torch._foreach_add_(targets, sources, alpha=tau)
 
 
 class TD3:
@@ -71,8 +74,9 @@ class TD3:
         self.gamma, self.tau = float(gamma), float(tau)
         self.policy_noise, self.noise_clip = float(policy_noise), float(noise_clip)
         self.policy_freq = int(policy_freq)
-        self.actor_opt = torch.optim.Adam(nets.actor.parameters(), lr=lr)
-        self.critic_opt = torch.optim.Adam(nets.critic.parameters(), lr=lr)
+        # foreach: bit for bit the single-tensor loop (CPU's default), in a few ops
+        self.actor_opt = torch.optim.Adam(nets.actor.parameters(), lr=lr, foreach=True)
+        self.critic_opt = torch.optim.Adam(nets.critic.parameters(), lr=lr, foreach=True)
 
     def train(
         self,
