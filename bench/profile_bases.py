@@ -5,7 +5,8 @@
 Builds each base (`--preset cpu`, seed 0, no transfer: methods `maml` and `mql`), does its
 initial collection and one iteration, then profiles one more iteration on one torch
 thread and prints the functions with the most cumulative time in drat_cli (and torch's
-optimiser and autograd entry points), as a share of the iteration.
+optimiser and autograd entry points), as a share of the iteration's wall time (on a
+shared machine, wall time includes waits for the CPU; the shares stay comparable).
 """
 
 from __future__ import annotations
@@ -43,9 +44,13 @@ def main() -> None:
         prof.enable()
         base.train_iteration(1)
         prof.disable()
-        total = time.process_time() - c0
-        print(f"== {name} on {args.env}: one iteration, {total:.2f} s CPU (under cProfile)")
+        cpu = time.process_time() - c0
         stats = pstats.Stats(prof)
+        total = max(row[3] for row in stats.stats.values())  # type: ignore[attr-defined]
+        print(
+            f"== {name} on {args.env}: one iteration, {total:.2f} s wall, {cpu:.2f} s CPU "
+            "(under cProfile; shares of the wall time)"
+        )
         rows = []
         for (file, line, func), (_, ncalls, _, cum, _) in stats.stats.items():  # type: ignore[attr-defined]
             where = f"{file}:{line}({func})"
