@@ -52,7 +52,8 @@ def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) ->
     """target ← (1 − τ) target + τ source, as `t.mul_(1 − τ).add_(s, alpha=τ)` per tensor
     (the same roundings; not `lerp`, which rounds otherwise), one foreach op each."""
     with torch.no_grad():
-        targets, sources = list(target.parameters()), list(source.parameters())
+        targets: list[torch.Tensor] = list(target.parameters())
+        sources: list[torch.Tensor] = list(source.parameters())
         torch._foreach_mul_(targets, 1.0 - tau)
         torch._foreach_add_(targets, sources, alpha=tau)
 

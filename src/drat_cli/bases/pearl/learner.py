@@ -17,7 +17,7 @@ step; they read the gradients and change nothing.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -63,7 +63,7 @@ def grad_norm(params: Iterable[torch.Tensor]) -> torch.Tensor:
     return torch.nn.utils.get_total_norm(grads).detach()
 
 
-def grad_norms(*groups: list[torch.Tensor]) -> list[torch.Tensor]:
+def grad_norms(*groups: Sequence[torch.Tensor]) -> list[torch.Tensor]:
     """`grad_norm` of each group, the per-tensor norms of all of them in one foreach call
     (the same numbers as one `grad_norm` a group)."""
     grads = [[p.grad for p in params if p.grad is not None] for params in groups]
