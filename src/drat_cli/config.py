@@ -626,7 +626,22 @@ def load_resolved(text: str, where: str) -> DictConfig:
     for section, name in names.items():
         if not isinstance(name, str):
             raise ConfigError(f"{where}: {section}.name must be a plugin name, not {name!r}.")
+    drop_retired_keys(data)
     cfg = compose(names["env"], names["base"], names["relabel"], names["target"], check=False)
     cfg = _merge(cfg, data, where)
     check_ranges(cfg, where)
     return cfg
+
+
+# keys a built-in plugin no longer has, which saved configs of earlier runs still hold; they
+# never changed a number (td read single steps whatever `horizon` said), so they are dropped
+RETIRED_KEYS = {("target", "td"): ("horizon",)}
+
+
+def drop_retired_keys(data: dict[str, Any]) -> None:
+    """Remove RETIRED_KEYS from a saved config's sections, in place."""
+    for (section, name), keys in RETIRED_KEYS.items():
+        node = data.get(section)
+        if isinstance(node, dict) and node.get("name") == name:
+            for key in keys:
+                node.pop(key, None)
