@@ -300,7 +300,7 @@ def test_transfer_batch_carries_relabelled_rewards_logps_sources_and_masks():
 def test_air_relabels_to_the_highest_percentile_not_the_highest_return():
     rng = np.random.default_rng(0)
     family = CountingFamily(LinearFamily([10.0, 1.0, 1.0]))
-    rel = Stored(AIRRelabel())
+    rel = Stored(AIRRelabel(AIRRelabel.Config(candidates="per_task", pool_size=0)))
     for _ in range(5):
         rel.observe(0, constant_path([0.9, 0.1, 0.0], 4, rng))
     rel.observe(1, constant_path([0.9, 0.1, 0.0], 4, rng))
@@ -530,7 +530,14 @@ def test_one_vectorised_reward_call_per_kind_per_select(name):
         assert family.calls == {"reward": 0, "dense": 0, "goals": 1, "goals_dense": 1}
     else:
         dense_calls = 1 if inner.sparse else 0  # a dense family's dense reward is its reward
-        assert family.calls == {"reward": 1, "dense": dense_calls, "goals": 0, "goals_dense": 0}
+        # AIR's pool: one more call, the pooled trajectories' rewards under their targets
+        calls = 2 if name == "air" else 1
+        assert family.calls == {
+            "reward": calls,
+            "dense": dense_calls,
+            "goals": 0,
+            "goals_dense": 0,
+        }
 
 
 @pytest.mark.parametrize("name", sorted(CLASSES))
@@ -577,7 +584,8 @@ class ValueCritic(StubCritic):
         super().__init__()
         self.value_calls: list[tuple[np.ndarray, np.ndarray]] = []
 
-    def start_values(self, task_ids, start_obs):
+    def start_values(self, task_ids, start_obs, kind="q"):
+        assert kind in ("q", "v")
         self.value_calls.append((np.asarray(task_ids).copy(), np.asarray(start_obs).copy()))
         return 10.0 * np.asarray(task_ids, float)[:, None] + np.asarray(start_obs)[None, :, 0]
 

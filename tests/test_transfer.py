@@ -232,8 +232,12 @@ def test_recursive_targets_see_ones_for_padding_and_the_slots_z():
     # 12 valid rows per slot: 3 full windows on task 1's slots (trajectory of 6 steps),
     # 4 on task 0's (its trajectory has 3 steps, padding is not a row): 3 + 3 + 3 + 3
     assert np.bincount(rows.slot.numpy(), minlength=3).tolist() == [12, 12, 12]
-    slots_of_windows = np.repeat(np.arange(3), [4, 3, 3])
-    torch.testing.assert_close(z_seen, z[slots_of_windows])
+    # windows come grouped by slot, each under its slot's z (a window clipped at either
+    # end of its trajectory holds fewer rows, so the counts per slot vary: at least 3)
+    slot_of_window = (z_seen[:, None, :] == z[None, :, :]).all(-1).int().argmax(-1)
+    torch.testing.assert_close(z_seen, z[slot_of_window])
+    assert slot_of_window.diff().ge(0).all() and set(slot_of_window.tolist()) == {0, 1, 2}
+    assert (np.bincount(slot_of_window.numpy()) >= [3, 3, 3]).all()
     out = transfer.end_iteration(critic, rng)
     assert out["target/rho_var_count"] >= 0 and out["target/rho_l"] == transfer.rho_l
 
@@ -334,7 +338,13 @@ def test_checkpoint_holds_the_transfer_state_and_one_copy_of_the_trajectories(cl
     payload = checkpoint.load(run / "checkpoints" / "latest.pt")
     transfer = payload["base"]["transfer"]
     assert {"relabeler", "target", "rho_l", "dynamics", "dynamics_optim"} <= set(transfer)
-    assert transfer["relabeler"] == {}  # AIR keeps nothing: it reads the replay buffers
+    # AIR's pool holds episode ids only (the trajectories stay in the replay buffers), and
+    # the id of the next trajectory that is not yet a candidate
+    rel = transfer["relabeler"]
+    assert set(rel) == {"seen", "pool_episode", "pool_target"}
+    assert rel["seen"] == payload["base"]["replay"]["n_episodes"]
+    assert rel["pool_episode"].dtype == rel["pool_target"].dtype == torch.int64
+    assert 0 < len(rel["pool_episode"]) == len(rel["pool_target"])
     assert "relabeler" not in payload and "target" not in payload
     replay = payload["base"]["replay"]
     assert set(replay["data"]) == set(transition_fields(1, 1, 1))

@@ -7,6 +7,10 @@ env:            # keys of the family's Config
   log_scale_limit: 3.0
   goal_distance: 2.0
   goal_radius: 0.8
+relabelers:     # per-relabeler refinements for this family, applied right after the relabeler's YAML
+  air:          # a candidate that reaches no goal under its chosen task (return 0) is not
+                # transferred: a sparse target learns nothing from it (docs/design.md)
+    min_return: 0.0
 bases:          # per-base refinements for this family, applied right after the base's own YAML
   pearl:        # oyster configs/ant-goal.json
     meta_batch: 10

@@ -6,6 +6,10 @@ env:            # keys of the family's Config
   task_seed: 1337
   log_scale_limit: 3.0
   goal_radius: 0.2
+relabelers:     # per-relabeler refinements for this family, applied right after the relabeler's YAML
+  air:          # a candidate that reaches no goal under its chosen task (return 0) is not
+                # transferred: a sparse target learns nothing from it (docs/design.md)
+    min_return: 0.0
 bases:          # per-base refinements for this family, applied right after the base's own YAML
   pearl:        # oyster sparse-point-robot.json adapted to T = 50: step counts x 2.5 (same
                 # trajectory counts; eval 20 trajectories), discount 0.9 -> 0.96 so the

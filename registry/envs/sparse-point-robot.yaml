@@ -5,6 +5,10 @@ env:            # keys of the family's Config
   n_test_tasks: 20
   task_seed: 1337
   goal_radius: 0.2
+relabelers:     # per-relabeler refinements for this family, applied right after the relabeler's YAML
+  air:          # a candidate that reaches no goal under its chosen task (return 0) is not
+                # transferred: a sparse target learns nothing from it (docs/design.md)
+    min_return: 0.0
 bases:          # per-base refinements for this family, applied right after the base's own YAML
   pearl:        # oyster configs/sparse-point-robot.json (max_path_length 20)
     num_initial_steps: 200

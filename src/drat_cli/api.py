@@ -397,9 +397,13 @@ class CriticView(Protocol):
         """n transitions per task from its encoder buffer: obs, action, reward, next_obs."""
         ...
 
-    def start_values(self, task_ids: np.ndarray, start_obs: np.ndarray) -> np.ndarray:
+    def start_values(
+        self, task_ids: np.ndarray, start_obs: np.ndarray, kind: str = "q"
+    ) -> np.ndarray:
         """[K, N]: V(s0_n, z_k) for N start observations `[N, obs_dim]` under each of the K
-        tasks' latents z_k ~ q(z | that task's own context) (AIR's advantage baseline)."""
+        tasks' latents z_k ~ q(z | that task's own context) (AIR's advantage baseline).
+        `kind` q: min(Q1, Q2)(s0, π_det(s0, z), z), Generalized Hindsight's V; v: the base's
+        state-value estimate. A base with one kind of value only gives it for both."""
         ...
 
 

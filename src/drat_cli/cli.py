@@ -176,6 +176,7 @@ def compose_from_options(
         overrides=overrides,
         backend=backend,
         sources=sources,
+        method=label,
     )
 
 

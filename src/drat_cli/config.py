@@ -3,7 +3,9 @@
 Layers, later wins:
 
     plugin Config defaults ← env YAML ← base YAML ← the env YAML's `bases.<base>` section
-    ← relabeler YAML ← target YAML ← --preset (its generic part and its `bases.<base>`
+    ← relabeler YAML ← the env YAML's `relabelers.<relabeler>` section ← target YAML
+    ← the method's `settings` (registry/methods/<method>.yaml, its sections for the chosen
+    base, relabeler and target) ← --preset (its generic part and its `bases.<base>`
     section, then `envs.<env>` and its `bases.<base>`) ← --config FILE ← key=value overrides
 
 A plugin's YAML comes from its own distribution (`drat_registry/`, see
@@ -454,9 +456,11 @@ def compose(
     backend: str | None = None,
     check: bool = True,
     sources: list[str] | None = None,
+    method: str | None = None,
 ) -> DictConfig:
     """The resolved run config for these plugins (see the module docstring for the order),
-    range-checked unless `check` is False; the layers applied are appended to `sources`."""
+    range-checked unless `check` is False; the layers applied are appended to `sources`.
+    `method`: the registry method the run is (its label), whose `settings` apply."""
     applied: list[str] = [] if sources is None else sources
     chosen = {"env": env, "base": base, "relabel": relabel, "target": target}
     classes = {}
@@ -483,6 +487,7 @@ def compose(
 
     env_where, env_data = plugin_yaml("envs", env)
     env_yaml, env_bases = _split_section(env_data or {}, "bases", env_where)
+    env_yaml, env_relabelers = _split_section(env_yaml, "relabelers", env_where)
     if env_data is not None:
         apply(env_yaml, env_where)
     base_where, base_yaml = plugin_yaml("bases", base)
@@ -494,6 +499,10 @@ def compose(
         where, layer = plugin_yaml(kind, chosen[section])
         if layer:
             apply(layer, where)
+        if section == "relabel" and relabel in env_relabelers:
+            apply({"relabel": env_relabelers[relabel]}, f"{env_where} (relabelers.{relabel})")
+    for section, kind, label in method_settings(method, chosen):
+        apply(section, f"registry/methods/{method}.yaml (settings.{kind}.{label})")
     if preset:
         for name, data in preset_layers(preset):
             where = f"registry/presets/{name}.yaml"
@@ -553,6 +562,33 @@ def method_spec(method: str) -> dict[str, Any]:
             f"registry/methods/{method}.yaml must hold `method:` with `relabel` and `target`."
         )
     return spec
+
+
+METHOD_SETTING_KINDS = {"base": "bases", "relabel": "relabelers", "target": "targets"}
+
+
+def method_settings(
+    method: str | None, chosen: dict[str, str]
+) -> list[tuple[dict[str, Any], str, str]]:
+    """The layers a registry method's `settings` gives these plugins: `settings.bases.<base>`,
+    `settings.relabelers.<relabeler>`, `settings.targets.<target>` (a method may set keys of
+    the plugins it runs, e.g. `drat-paper` AIR's candidates and pool); (layer, kind, name)."""
+    if not method or method not in registry_names("methods"):
+        return []
+    data = read_named_yaml("methods", "method", method)
+    where = f"registry/methods/{method}.yaml"
+    settings = data.get("settings") or {}
+    if not isinstance(settings, dict):
+        raise ConfigError(f"{where}: `settings` must be a mapping.")
+    out = []
+    for section, kind in METHOD_SETTING_KINDS.items():
+        _, per_plugin = _split_section(settings, kind, where)
+        name = chosen[section]
+        if name in per_plugin:
+            if not isinstance(per_plugin[name], dict):
+                raise ConfigError(f"{where}: `settings.{kind}.{name}` must be a mapping.")
+            out.append(({section: per_plugin[name]}, kind, name))
+    return out
 
 
 def method_plugins(method: str, env: str) -> tuple[str, str]:
@@ -626,7 +662,11 @@ def load_resolved(text: str, where: str) -> DictConfig:
     for section, name in names.items():
         if not isinstance(name, str):
             raise ConfigError(f"{where}: {section}.name must be a plugin name, not {name!r}.")
-    cfg = compose(names["env"], names["base"], names["relabel"], names["target"], check=False)
+    run = data.get("run") if isinstance(data.get("run"), dict) else {}
+    method = run.get("method") if isinstance(run.get("method"), str) else None
+    cfg = compose(
+        names["env"], names["base"], names["relabel"], names["target"], check=False, method=method
+    )
     cfg = _merge(cfg, data, where)
     check_ranges(cfg, where)
     return cfg

@@ -226,8 +226,8 @@ def run_sweep(
     totals = {}
     for env in envs:  # fail fast on bad names or overrides, before any process starts
         for method in methods:
-            base, rel, tgt, _ = resolve_run_plugins(env, None, None, None, method)
-            cfg = compose(env, base, rel, tgt, preset=preset, overrides=overrides)
+            base, rel, tgt, label = resolve_run_plugins(env, None, None, None, method)
+            cfg = compose(env, base, rel, tgt, preset=preset, overrides=overrides, method=label)
             totals[(env, method)] = int(cfg.run.iterations)
     if sweep_dir.exists() and not sweep_dir.is_dir():
         raise ConfigError(f"--sweep-dir {str(sweep_dir)!r} is a file, not a directory.")

@@ -68,6 +68,9 @@ class TransferSettings:
     dynamics_eval_every: int = 10
     dynamics_patience: int = 3
     value_error_rows: int = 64  # transferred trajectories the value errors are measured on
+    # where windows start: steps (every step index equally likely) | inside (windows fit
+    # inside their trajectory, before); transfer.windows.sample_budget_windows
+    window_starts: str = "steps"
 
     @classmethod
     def from_config(cls, c: Any) -> TransferSettings:
@@ -80,6 +83,7 @@ class TransferSettings:
             dynamics_shared=bool(c.dynamics_shared),
             dynamics_eval_every=int(c.dynamics_eval_every),
             dynamics_patience=int(c.dynamics_patience),
+            window_starts=str(getattr(c, "transfer_window_starts", "steps")),
         )
 
 
@@ -399,7 +403,9 @@ class SampleTransfer:
         if ts is None or len(ts) == 0:
             return None
         budget = int(self.settings.transfer_batch_size)
-        win, slots, rows = sample_budget_windows(ts, slot_tasks, budget, self.horizon, rng)
+        win, slots, rows = sample_budget_windows(
+            ts, slot_tasks, budget, self.horizon, rng, self.settings.window_starts
+        )
         if len(slots) == 0:
             return None
         dev = self.device

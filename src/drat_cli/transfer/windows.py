@@ -75,25 +75,44 @@ def sample_windows(
 
 
 def sample_budget_windows(
-    ts: TransferSet, slot_tasks: np.ndarray, budget: int, horizon: int, rng: np.random.Generator
+    ts: TransferSet,
+    slot_tasks: np.ndarray,
+    budget: int,
+    horizon: int,
+    rng: np.random.Generator,
+    starts: str = "steps",
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
     """Windows of `horizon` steps holding exactly `budget` valid steps for every meta-batch
     slot whose task has data (the equal transferred-row budget, docs/design.md).
 
-    A slot first gets ⌈budget / H⌉ windows (`windows_per_slot`); the steps past its budget
-    are marked invalid, so the last window is cut short and its recursion bootstraps from
-    V̄ at the cut. Padded steps (a trajectory shorter than H) are not rows: a slot still
-    short of its budget draws ⌈missing / H⌉ more windows, until every slot has `budget`.
-    Windows come back grouped by slot, in the order drawn. Same returns as `sample_windows`.
+    A slot first gets ⌈budget / H⌉ windows (`windows_per_slot`: H rows each, the last one
+    shorter), so that it never holds more than `budget` rows. `starts`:
+
+    - `steps` (default): a window of length h starts uniformly in [−h + 1, L − 1] of its
+      trajectory (L valid steps) and is clipped to it, so every step of the trajectory lies
+      in it with the same probability h / (L + h − 1): every step index is equally likely
+      to be a transferred row, whatever H. A clipped window holds fewer than h rows; its
+      recursion bootstraps from V̄ where it ends. For H = 1 the draws are `inside`'s.
+    - `inside` (before): a window starts uniformly where it fits inside its trajectory
+      (the whole trajectory when it is shorter than H), so steps near either end are
+      covered less (at H = 20 and L = 50, steps 40–49 hold 6 % of the rows, not 20 %).
+
+    Padded steps are not rows: a slot still short of its budget draws windows for what is
+    missing, until every slot has `budget`. Windows come back grouped by slot, in the order
+    drawn. Same returns as `sample_windows`.
     """
     counts = ts.count[slot_tasks]
     need = np.where(counts > 0, int(budget), 0).astype(np.int64)
     parts: list[tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]] = []
     while (need > 0).any():
         needy = np.flatnonzero(need > 0)
-        n_win = [len(windows_per_slot(int(n), horizon)) for n in need[needy]]
+        sizes = [windows_per_slot(int(n), horizon) for n in need[needy]]
+        n_win = [len(w) for w in sizes]
         slots = np.repeat(needy, n_win)
-        win, slots_t, rows_t = _draw(ts, slot_tasks, slots, horizon, rng)
+        lengths = np.concatenate([np.asarray(w, dtype=np.int64) for w in sizes])
+        win, slots_t, rows_t = _draw(
+            ts, slot_tasks, slots, horizon, rng, lengths if starts == "steps" else None
+        )
         valid = win["valid"].numpy()
         # valid steps counted in order over each slot's windows (contiguous after repeat)
         flat = np.cumsum(valid.reshape(-1)).reshape(valid.shape)
@@ -126,18 +145,32 @@ def _draw(
     slots: np.ndarray,
     horizon: int,
     rng: np.random.Generator,
+    window_lengths: np.ndarray | None = None,
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
-    """One window of `horizon` steps for each entry of `slots` (slot indices with data)."""
+    """One window of `horizon` steps for each entry of `slots` (slot indices with data).
+
+    `window_lengths[B]` given (`starts: steps`): window b covers `window_lengths[b]` ≤ H
+    steps from a start uniform in [−h + 1, L − 1], clipped to the trajectory, its rows
+    first and invalid steps after. None (`starts: inside`): a start uniform where H steps
+    fit in the trajectory."""
     counts = ts.count[slot_tasks]
     pick = np.floor(rng.random(len(slots)) * counts[slots]).astype(np.int64)
     rows = ts.offset[slot_tasks[slots]] + pick
     rows_t = torch.from_numpy(rows)
     lengths = ts.length[rows_t].numpy()
-    span = np.maximum(lengths - horizon, 0)
-    start = np.floor(rng.random(len(rows)) * (span + 1)).astype(np.int64)
-    steps = torch.from_numpy(start[:, None] + np.arange(horizon)[None, :])
     T = ts.data["valid"].shape[1]
-    in_range = steps < T
+    if window_lengths is None:
+        span = np.maximum(lengths - horizon, 0)
+        start = np.floor(rng.random(len(rows)) * (span + 1)).astype(np.int64)
+        steps = torch.from_numpy(start[:, None] + np.arange(horizon)[None, :])
+        in_range = steps < T
+    else:
+        h = np.asarray(window_lengths, dtype=np.int64)
+        first = np.floor(rng.random(len(rows)) * (lengths + h - 1)).astype(np.int64) - (h - 1)
+        end = np.minimum(first + h, lengths)
+        start = np.maximum(first, 0)
+        steps = torch.from_numpy(start[:, None] + np.arange(horizon)[None, :])
+        in_range = steps < torch.from_numpy(np.minimum(end, T))[:, None]
     steps_c = steps.clamp_max(T - 1)
     out = {name: t[rows_t[:, None], steps_c] for name, t in ts.data.items()}
     out["valid"] = out["valid"] & in_range

@@ -73,6 +73,10 @@ class MamlConfig:
     # DRaT's transfer into the inner step: transferred rows per task, their weight relative
     # to an own row, and the Q̂ the DR recursion uses (critic_view.py)
     transfer_batch_size: int = 64
+    # where transferred windows start (transfer.windows.sample_budget_windows): steps (every
+    # step index equally likely to be a transferred row) | inside (windows fit inside their
+    # trajectory: the steps near its ends are under-covered; `drat-paper` keeps it)
+    transfer_window_starts: str = "steps"
     transfer_coef: float = 1.0
     q_hat: str = "td"
     dynamics_hidden: list[int] = field(default_factory=lambda: [128, 128])
@@ -127,6 +131,7 @@ class MamlConfig:
         "gae_lambda": "[0, 1]",
         "outer": "{ppo, trpo}",
         "q_hat": "{td, value}",
+        "transfer_window_starts": "{steps, inside}",
     }
 
 

@@ -97,8 +97,12 @@ class MamlCritic:
 
     # -- api.CriticView, for relabelers ---------------------------------------------------
     @torch.no_grad()
-    def start_values(self, task_ids: np.ndarray, start_obs: np.ndarray) -> np.ndarray:
-        """[K, N]: V̂_k(s0_n) at t = 0 (AIR's advantage tie-break)."""
+    def start_values(
+        self, task_ids: np.ndarray, start_obs: np.ndarray, kind: str = "q"
+    ) -> np.ndarray:
+        """[K, N]: V̂_k(s0_n) at t = 0 (AIR's advantage tie-break); the linear baseline is
+        this base's only value, so it stands for both `kind`s (it has no Q critic)."""
+        del kind
         dev = self.coef.device
         s0 = torch.as_tensor(np.asarray(start_obs), dtype=torch.float64).to(dev)
         step = torch.zeros(s0.shape[0], dtype=torch.long, device=dev)

@@ -75,6 +75,10 @@ class PearlConfig:
     # mixed into each task's critic batch, and the per-task dynamics ensemble p_ψ (used by
     # the dr and drae targets)
     transfer_batch_size: int = 64  # transferred transitions per task batch
+    # where transferred windows start (transfer.windows.sample_budget_windows): steps (every
+    # step index equally likely to be a transferred row) | inside (windows fit inside their
+    # trajectory: the steps near its ends are under-covered; `drat-paper` keeps it)
+    transfer_window_starts: str = "steps"
     dynamics_hidden: list[int] = field(default_factory=lambda: [128, 128])
     dynamics_train_steps: int = 100  # Adam steps per iteration on each task's own buffer
     dynamics_batch_size: int = 128  # transitions per task per step
@@ -128,6 +132,7 @@ class PearlConfig:
         "replay_buffer_size": ">= horizon",
         "critic_reward": "{family, dense}",
         "transfer_losses": "{all, critic}",
+        "transfer_window_starts": "{steps, inside}",
     }
 
 

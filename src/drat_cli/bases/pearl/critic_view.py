@@ -154,13 +154,23 @@ class PearlCritic:
         return out
 
     @torch.no_grad()
-    def start_values(self, task_ids: np.ndarray, start_obs: np.ndarray) -> np.ndarray:
-        """[K, N]: V(s0_n, z_k), z_k ~ q(z | task k's own context), for AIR's advantages."""
+    def start_values(
+        self, task_ids: np.ndarray, start_obs: np.ndarray, kind: str = "q"
+    ) -> np.ndarray:
+        """[K, N]: V(s0_n, z_k), z_k ~ q(z | task k's own context), for AIR's advantages:
+        `kind` q, min(Q1, Q2)(s0, tanh(μ(s0, z)), z) at the policy's deterministic action
+        (Generalized Hindsight's); v, PEARL's value network V(s0, z)."""
         z = self._infer_z(np.asarray(task_ids))  # [K, latent]
         s0 = torch.as_tensor(np.asarray(start_obs), dtype=torch.float32).to(z.device)  # [N, d]
         k, n = z.shape[0], s0.shape[0]
         zz = z[:, None, :].expand(k, n, z.shape[-1]).reshape(k * n, -1)
-        v = self.agent.vf(torch.cat([s0.repeat(k, 1), zz], -1)).view(k, n)
+        sz = torch.cat([s0.repeat(k, 1), zz], -1)
+        if kind == "v":
+            v = self.agent.vf(sz).view(k, n)
+        else:
+            mean, _ = self.agent.policy.distribution(sz)
+            q = self.agent.qf(torch.cat([s0.repeat(k, 1), torch.tanh(mean), zz], -1))
+            v = q.min(0).values.view(k, n)
         return v.cpu().numpy().astype(np.float64)
 
     def own_context(self, task_ids: np.ndarray, n: int) -> dict[str, np.ndarray]:
