@@ -31,10 +31,17 @@ VARIANTS = {
     # hfr as it was: relabelled copies, not moves, training the Q loss only
     "copy": ("relabel.move=false", "base.transfer_losses=critic"),
     # before issue 11's fair baselines: transferred rows in the Q loss only, AIR's ties by
-    # raw return (the tie-break key exists for the air relabeler only)
-    "before11": ("base.transfer_losses=critic",),
+    # raw return (the tie-break key exists for the air relabeler only); and windows that
+    # fit inside their trajectory, as before equal step coverage
+    "before11": ("base.transfer_losses=critic", "base.transfer_window_starts=inside"),
 }
-AIR_BEFORE11 = ("relabel.tie_break=return",)
+# AIR before: ties by raw return, one candidate per task, no pool, no min_return
+AIR_BEFORE11 = (
+    "relabel.tie_break=return",
+    "relabel.candidates=per_task",
+    "relabel.pool_size=0",
+    "relabel.min_return=null",
+)
 ALL = sorted(p.stem for p in GOLDEN.glob("*.csv"))
 FAST = {
     "point-robot-goal-params-sparse-drat",

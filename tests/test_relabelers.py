@@ -634,3 +634,111 @@ def test_air_advantage_is_the_scaled_discounted_return_minus_the_start_value():
 def test_air_refuses_an_unknown_tie_break():
     with pytest.raises(ValueError, match="tie_break must be one of return, advantage"):
         AIRRelabel(AIRRelabel.Config(tie_break="random"))
+
+
+# -- air: Generalized Hindsight's candidates, pool and min_return ---------------------------
+def goal_path(family, task: int, rng: np.random.Generator) -> dict:
+    """A path that sits on task `task`'s goal from its second step on (sparse return > 0)."""
+    return constant_path(family.tasks.goals[task], family.max_path_length, rng)
+
+
+def test_air_candidates_all_relabels_every_new_trajectory_once():
+    rng = np.random.default_rng(4)
+    family = LinearFamily([1.0, 1.0])
+    rel = Stored(AIRRelabel(AIRRelabel.Config(pool_size=0)))
+    for _ in range(3):  # three new trajectories of task 0 that score best under task 1
+        rel.observe(0, constant_path([0.0, 5.0], 4, rng))
+    rel.observe(1, constant_path([-1.0, 1.0], 4, rng))  # ranks alike, returns more at home
+    batch = rel.select(family, family.train_ids, rng, None)
+    assert batch.source_task.tolist() == [0, 0, 0] and batch.target_task.tolist() == [1, 1, 1]
+    assert batch.episode.tolist() == [0, 1, 2]
+    # nothing new since: no candidate, and without a pool nothing to transfer
+    assert rel.select(family, family.train_ids, rng, None) is None
+    rel.observe(0, constant_path([0.0, 5.0], 4, rng))
+    assert rel.select(family, family.train_ids, rng, None).episode.tolist() == [4]
+    per_task = Stored(AIRRelabel(AIRRelabel.Config(candidates="per_task", pool_size=0)), rel.store)
+    assert per_task.select(family, family.train_ids, rng, None).episode.tolist() == [4]
+
+
+def test_air_pool_is_a_fifo_per_target_that_drops_what_the_store_overwrote():
+    rng = np.random.default_rng(5)
+    family = LinearFamily([1.0, 1.0, 1.0])
+    # each task's buffer holds 16 steps: 4 trajectories of 4 steps
+    store = TaskBuffers(3, transition_fields(3, 3, 1), 16)
+    rel = Stored(AIRRelabel(AIRRelabel.Config(pool_size=2)), store)
+    rel.observe(2, constant_path([0.0, 0.0, 1.0], 4, rng))  # stays home: the cache
+    ids = []
+    for i in range(3):  # task 0's trajectories, best under task 1, each selected in turn
+        rel.observe(0, constant_path([0.0, 5.0 + i, 0.0], 4, rng))
+        ids.append(store.n_episodes - 1)
+        batch = rel.select(family, family.train_ids, rng, None)
+        assert batch.target_task.tolist() == [1] * min(i + 1, 2)
+        assert batch.episode.tolist() == ids[-2:]  # the 2 newest, oldest first
+        assert_batch_rewards(batch, family)
+    # one under task 2: its own FIFO; task 1's pool is unchanged
+    rel.observe(1, constant_path([0.0, 0.0, 7.0], 4, rng))
+    batch = rel.select(family, family.train_ids, rng, None)
+    assert list(zip(batch.episode.tolist(), batch.target_task.tolist(), strict=True)) == [
+        (ids[1], 1),
+        (ids[2], 1),
+        (store.n_episodes - 1, 2),
+    ]
+    # task 0's buffer wraps: its two oldest trajectories are overwritten, ids[1] with them
+    for _ in range(3):
+        rel.observe(0, constant_path([0.0, 0.0, 0.0], 4, rng))
+    batch = rel.select(family, family.train_ids, rng, None)
+    assert ids[1] not in batch.episode.tolist() and ids[2] in batch.episode.tolist()
+    state = rel.state_dict()
+    assert state["pool_episode"].tolist() == batch.episode.tolist()
+    assert state["pool_target"].tolist() == batch.target_task.tolist()
+
+
+def test_air_pool_survives_checkpoint_and_resume_bit_exactly():
+    """A relabeler restored from its state_dict (torch.load, weights_only) after two
+    selections builds the same next D_j as the one that ran straight through."""
+    family, critic = point_robot(n_train=4), ValueCritic()
+    rng = np.random.default_rng(9)
+    straight = make_relabeler("air", pool_size=3, cache_size=20)
+    fill(straight, family, rng, per_task=2)
+    resumed = None
+    for step in range(4):
+        if step == 2:  # checkpoint here, resume in a fresh relabeler on the same store
+            buf = io.BytesIO()
+            torch.save(straight.state_dict(), buf)
+            buf.seek(0)
+            resumed = make_relabeler("air", straight.store, pool_size=3, cache_size=20)
+            resumed.load_state_dict(torch.load(buf, weights_only=True))
+        a = straight.select(family, family.train_ids, np.random.default_rng(step), critic)
+        if resumed is not None:
+            b = resumed.select(family, family.train_ids, np.random.default_rng(step), critic)
+            assert_same_batch(a, b)
+            mine, theirs = resumed.state_dict(), straight.state_dict()
+            assert mine.keys() == theirs.keys()
+            assert all(
+                torch.equal(torch.as_tensor(mine[k]), torch.as_tensor(theirs[k])) for k in mine
+            )
+        assert a is not None
+        for task in (0, 3):  # new trajectories between iterations: one store, both see them
+            straight.observe(task, walk_path(family, rng))
+    assert len(straight.state_dict()["pool_episode"]) > 4  # the pool outgrew one iteration
+
+
+def test_air_min_return_drops_exactly_the_zero_return_candidates():
+    """Sparse family: task 1's extra trajectory sits on task 2's goal (return > 0 there);
+    every other candidate reaches nothing (return 0 everywhere) and, by the advantage rule,
+    moves to task 0 (the lowest V). `min_return: 0` transfers the one with a return only."""
+    rng = np.random.default_rng(2)
+    family = point_robot(sparse=True, n_train=4)
+    base = make_relabeler("air", pool_size=0)
+    for task in family.train_ids:
+        base.observe(int(task), constant_path([5.0, 5.0], family.max_path_length, rng))
+    base.observe(1, goal_path(family, 2, rng))
+    rewarded = base.store.n_episodes - 1
+    off = base.select(family, family.train_ids, rng, ValueCritic())
+    on = make_relabeler("air", base.store, pool_size=0, min_return=0.0)
+    kept = on.select(family, family.train_ids, rng, ValueCritic())
+    ret = off.reward.sum(-1)
+    assert (ret > 0).sum() == 1 and len(off) == 4  # tasks 1, 2, 3's nothing + the goal one
+    assert kept.episode.tolist() == [rewarded] and kept.target_task.tolist() == [2]
+    assert kept.reward.sum() > 0
+    assert sorted(off.episode[ret == 0].tolist()) == [1, 2, 3]

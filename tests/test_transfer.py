@@ -19,7 +19,7 @@ from drat_cli.relabel.htr import HTRRelabel
 from drat_cli.targets.importance import ISTarget
 from drat_cli.targets.td import TDTarget
 from drat_cli.transfer import SampleTransfer, TransferSettings, component
-from drat_cli.transfer.windows import TransferSet, sample_windows
+from drat_cli.transfer.windows import TransferSet, sample_budget_windows, sample_windows
 
 N_TASKS, T, OBS = 4, 6, 3
 FIELD_CODES = {
@@ -416,3 +416,73 @@ def test_fit_dynamics_reports_both_nlls_and_honours_patience(patience):
         assert out["dynamics/steps"] == 200 and out["dynamics/frac_members_stopped_early"] == 0
     else:
         assert out["dynamics/steps"] <= 200 and out["dynamics/steps"] % 5 == 0
+
+
+# -- equal step coverage (SPEC §3): every step index equally likely to be a transferred row --
+def long_store(n_traj: int = 12, length: int = 50, n_tasks: int = 3) -> TransferSet:
+    """`n_traj` trajectories of `length` steps spread over targets 0..n_tasks-1."""
+    zeros = np.zeros((n_traj, length), np.float32)
+    vec = np.zeros((n_traj, length, 2), np.float32)
+    batch = TransferBatch(
+        obs=vec,
+        action=vec,
+        pre_tanh_action=vec,
+        next_obs=vec,
+        state=vec,
+        next_state=vec,
+        reward=zeros,
+        dense_reward=zeros,
+        terminal=np.zeros((n_traj, length), bool),
+        behaviour_logp=zeros,
+        valid=np.ones((n_traj, length), bool),
+        source_task=np.full(n_traj, n_tasks),
+        target_task=np.arange(n_traj) % n_tasks,
+    )
+    return TransferSet.from_batch(batch, n_tasks + 1, None)
+
+
+def coverage(starts: str, horizon: int, budget: int = 32, draws: int = 20, seed: int = 0):
+    """Share of each target's transferred rows on steps 0–9, …, 40–49 (`[targets, 5]`) and
+    the rows each slot got, over `draws` meta-batches of 300 slots (100 per target)."""
+    ts = long_store()
+    slot_tasks = np.repeat(np.arange(3), 100)
+    rng = np.random.default_rng(seed)
+    hist = np.zeros((3, 5))
+    for _ in range(draws):
+        win, slots, _ = sample_budget_windows(ts, slot_tasks, budget, horizon, rng, starts)
+        valid = win["valid"].numpy()
+        per_slot = np.bincount(slots.numpy(), weights=valid.sum(-1), minlength=len(slot_tasks))
+        assert (per_slot == budget).all()  # the equal row budget, whatever the sampler
+        task = slot_tasks[slots.numpy()][:, None].repeat(valid.shape[1], 1)[valid]
+        np.add.at(hist, (task, win["step"].numpy()[valid] // 10), 1)
+    return hist / hist.sum(1, keepdims=True)
+
+
+# within 1.5 points of 20 % per 10-step bin (the sampling error over 64,000 rows a target is
+# about 0.3 points for TD, under 1 point for the correlated rows of H = 20 windows)
+COVERAGE_TOLERANCE = 0.015
+
+
+@pytest.mark.parametrize("horizon", [1, 20], ids=["td", "H20"])
+def test_every_step_index_is_equally_likely_a_transferred_row_for_every_target(horizon):
+    share = coverage("steps", horizon)
+    assert np.abs(share - 0.2).max() < COVERAGE_TOLERANCE, share.round(3)
+
+
+def test_windows_that_fit_inside_their_trajectory_under_cover_its_ends():
+    """The sampler before (`inside`, drat-paper's): at H = 20 with windows [20, 12], steps
+    40–49 hold about 6 % of the rows and steps 0–9 about 11 %; TD's single steps are even."""
+    share = coverage("inside", 20)
+    assert (share[:, 4] < 0.08).all() and (share[:, 0] < 0.13).all(), share.round(3)
+    assert np.abs(coverage("inside", 1) - 0.2).max() < COVERAGE_TOLERANCE
+
+
+def test_single_step_windows_draw_the_same_rows_as_before():
+    """TD (H = 1): the new starts are the old ones draw for draw (its numbers are unchanged)."""
+    ts = long_store()
+    slot_tasks = np.array([0, 1, 2, 1])
+    a = sample_budget_windows(ts, slot_tasks, 16, 1, np.random.default_rng(3), "steps")
+    b = sample_budget_windows(ts, slot_tasks, 16, 1, np.random.default_rng(3), "inside")
+    for x, y in zip(a[1:], b[1:], strict=True):
+        assert torch.equal(x, y)
+    assert a[0].keys() == b[0].keys() and all(torch.equal(a[0][k], b[0][k]) for k in a[0])

@@ -101,18 +101,16 @@ def sample_budget_windows(
     missing, until every slot has `budget`. Windows come back grouped by slot, in the order
     drawn. Same returns as `sample_windows`.
     """
+    if starts == "steps":
+        return _step_windows(ts, slot_tasks, budget, horizon, rng)
     counts = ts.count[slot_tasks]
     need = np.where(counts > 0, int(budget), 0).astype(np.int64)
     parts: list[tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]] = []
     while (need > 0).any():
         needy = np.flatnonzero(need > 0)
-        sizes = [windows_per_slot(int(n), horizon) for n in need[needy]]
-        n_win = [len(w) for w in sizes]
+        n_win = [len(windows_per_slot(int(n), horizon)) for n in need[needy]]
         slots = np.repeat(needy, n_win)
-        lengths = np.concatenate([np.asarray(w, dtype=np.int64) for w in sizes])
-        win, slots_t, rows_t = _draw(
-            ts, slot_tasks, slots, horizon, rng, lengths if starts == "steps" else None
-        )
+        win, slots_t, rows_t = _draw(ts, slot_tasks, slots, horizon, rng)
         valid = win["valid"].numpy()
         # valid steps counted in order over each slot's windows (contiguous after repeat)
         flat = np.cumsum(valid.reshape(-1)).reshape(valid.shape)
@@ -145,37 +143,68 @@ def _draw(
     slots: np.ndarray,
     horizon: int,
     rng: np.random.Generator,
-    window_lengths: np.ndarray | None = None,
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
-    """One window of `horizon` steps for each entry of `slots` (slot indices with data).
-
-    `window_lengths[B]` given (`starts: steps`): window b covers `window_lengths[b]` ≤ H
-    steps from a start uniform in [−h + 1, L − 1], clipped to the trajectory, its rows
-    first and invalid steps after. None (`starts: inside`): a start uniform where H steps
-    fit in the trajectory."""
+    """One window of `horizon` steps for each entry of `slots` (slot indices with data),
+    starting uniformly where it fits inside its trajectory (`starts: inside`)."""
     counts = ts.count[slot_tasks]
     pick = np.floor(rng.random(len(slots)) * counts[slots]).astype(np.int64)
     rows = ts.offset[slot_tasks[slots]] + pick
+    lengths = ts.length[torch.from_numpy(rows)].numpy()
+    span = np.maximum(lengths - horizon, 0)
+    start = np.floor(rng.random(len(rows)) * (span + 1)).astype(np.int64)
+    return _gather(ts, rows, start, None, horizon), torch.from_numpy(slots), torch.from_numpy(rows)
+
+
+def _gather(
+    ts: TransferSet, rows: np.ndarray, start: np.ndarray, end: np.ndarray | None, horizon: int
+) -> dict[str, torch.Tensor]:
+    """The windows' fields `[B, H, ...]`: row `rows[b]` from step `start[b]` on; steps from
+    `end[b]` on (when given) or past the trajectory are invalid."""
     rows_t = torch.from_numpy(rows)
-    lengths = ts.length[rows_t].numpy()
+    steps = torch.from_numpy(start[:, None] + np.arange(horizon)[None, :])
     T = ts.data["valid"].shape[1]
-    if window_lengths is None:
-        span = np.maximum(lengths - horizon, 0)
-        start = np.floor(rng.random(len(rows)) * (span + 1)).astype(np.int64)
-        steps = torch.from_numpy(start[:, None] + np.arange(horizon)[None, :])
-        in_range = steps < T
-    else:
-        h = np.asarray(window_lengths, dtype=np.int64)
-        first = np.floor(rng.random(len(rows)) * (lengths + h - 1)).astype(np.int64) - (h - 1)
-        end = np.minimum(first + h, lengths)
-        start = np.maximum(first, 0)
-        steps = torch.from_numpy(start[:, None] + np.arange(horizon)[None, :])
-        in_range = steps < torch.from_numpy(np.minimum(end, T))[:, None]
+    in_range = steps < T
+    if end is not None:
+        in_range &= steps < torch.from_numpy(end)[:, None]
     steps_c = steps.clamp_max(T - 1)
     out = {name: t[rows_t[:, None], steps_c] for name, t in ts.data.items()}
     out["valid"] = out["valid"] & in_range
     out["w_d"] = ts.w_d[rows_t[:, None], steps_c]
-    return out, torch.from_numpy(slots), rows_t
+    return out
+
+
+def _step_windows(
+    ts: TransferSet, slot_tasks: np.ndarray, budget: int, horizon: int, rng: np.random.Generator
+) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """`sample_budget_windows` with `starts: steps`. A window of length h ≤ H (H, or what
+    its slot still misses) covers [max(s, 0), min(s + h, L)) for s uniform in
+    [−h + 1, L − 1]: at least one row, never more than the slot misses, so no window is
+    cut and each step of the trajectory is in it with probability h / (L + h − 1). Rounds
+    of such draws (index arithmetic only) fill every slot's budget; one gather follows."""
+    counts = ts.count[slot_tasks]
+    need = np.where(counts > 0, int(budget), 0).astype(np.int64)
+    length = ts.length.numpy()
+    drawn: list[tuple[np.ndarray, ...]] = []
+    while (need > 0).any():
+        needy = np.flatnonzero(need > 0)
+        sizes = [windows_per_slot(int(n), horizon) for n in need[needy]]
+        slots = np.repeat(needy, [len(w) for w in sizes])
+        h = np.concatenate([np.asarray(w, dtype=np.int64) for w in sizes])
+        pick = np.floor(rng.random(len(slots)) * counts[slots]).astype(np.int64)
+        rows = ts.offset[slot_tasks[slots]] + pick
+        L = length[rows]
+        first = np.floor(rng.random(len(rows)) * (L + h - 1)).astype(np.int64) - (h - 1)
+        start, end = np.maximum(first, 0), np.minimum(first + h, L)
+        need -= np.bincount(slots, weights=end - start, minlength=len(need)).astype(np.int64)
+        drawn.append((slots, rows, start, end))
+    if not drawn:
+        empty = torch.zeros(0, dtype=torch.long)
+        return {}, empty, empty
+    slots, rows, start, end = (np.concatenate(x) for x in zip(*drawn, strict=True))
+    order = np.argsort(slots, kind="stable")  # grouped by slot, in the order drawn
+    slots, rows, start, end = slots[order], rows[order], start[order], end[order]
+    win = _gather(ts, rows, start, end, horizon)
+    return win, torch.from_numpy(slots), torch.from_numpy(rows)
 
 
 @torch.no_grad()
