@@ -13,6 +13,7 @@ import torch
 import yaml
 from conftest import progress_numbers
 
+from drat_cli import checkpoint
 from drat_cli.train import FAULT_POINTS
 
 SMOKE = ("--env", "point-robot", "--method", "pearl", "--preset", "smoke", "--quiet")
@@ -274,6 +275,7 @@ def test_module_entry_point(tmp_path):
     ("method", "extra"),
     [
         pytest.param("drat", (), id="drat"),
+        pytest.param("air", (), id="air"),  # AIR's pool of relabelled trajectories
         pytest.param("hfr", (), id="hfr"),  # moves episodes between tasks' buffers
         pytest.param("hfr", ("relabel.move=false",), id="hfr-copy"),
         pytest.param("htr", (), id="htr"),
@@ -290,3 +292,14 @@ def test_resume_restores_transfer_state(cli, crash, tmp_path, method, extra):
     straight = progress_numbers(tmp_path / "straight")
     assert progress_numbers(killed) == straight
     assert float(straight[-1]["transfer/trajectories"]) > 0
+    if method in ("drat", "air"):  # the resumed run's D_j: AIR's pool, as the straight run's
+        pools = [
+            checkpoint.load(run / "checkpoints" / "latest.pt")["base"]["transfer"]["relabeler"]
+            for run in (tmp_path / "straight", killed)
+        ]
+        assert pools[0].keys() == pools[1].keys() == {"seen", "pool_episode", "pool_target"}
+        assert all(
+            torch.equal(torch.as_tensor(pools[0][k]), torch.as_tensor(pools[1][k]))
+            for k in pools[0]
+        )
+        assert len(pools[0]["pool_episode"]) > 0
