@@ -11,10 +11,16 @@ so far the recursive targets' (`ist`, `dr`, `drat`) for equal transferred-row bu
 every method with transferred rows when they began to train V and the policy too
 (`base.transfer_losses=all`) and AIR began to break ties by advantage (issue 11). When
 `drat` took the `drae-mb` target, its fixtures became `drat-paper`'s (AIR + `drae`, the
-same numbers) and `drat` got new ones.
+same numbers) and `drat` got new ones. When AIR began to run as Generalized Hindsight does
+(every new trajectory a candidate, a FIFO pool per target, V(s0, z) = min Q at the
+deterministic action, `min_return: 0` on sparse families) and windows began to cover every
+step index equally (`base.transfer_window_starts: steps`), the fixtures of the methods that
+use them were refreshed: sparse `air`, `dr`, `drat`, `ist` and hopper `air`, `drat`;
+`drat-paper` keeps the old settings (its registry YAML's `settings`), so its fixtures stand.
 A fixture `ENV-M.VARIANT.csv` is the same run with the overrides `VARIANTS[VARIANT]`: `hfr.copy`
 holds the numbers `hfr` recorded before moves existed, and `M.before11` the numbers before
-issue 11's baselines, which the keys in `VARIANTS` (and `AIR_BEFORE11`) keep.
+issue 11's baselines, which the keys in `VARIANTS` (and `AIR_BEFORE11`) keep: these also
+restore AIR's one candidate per task without a pool and the windows that fit inside.
 Three representative methods run in `make test`; the whole set is `slow`.
 """
 
