@@ -170,3 +170,37 @@ def test_a_preset_section_for_an_unknown_family_is_an_error(tmp_path, monkeypatc
     monkeypatch.setattr(config, "registry_root", lambda: tmp_path)
     with pytest.raises(ConfigError, match=r"envs\.maml` is not a task family"):
         compose("point-robot", "pearl", "none", "td", preset="p")
+
+
+def test_a_methods_settings_and_a_familys_relabeler_section_refine_the_plugins():
+    """drat-paper keeps the paper's AIR and the old windows through its registry file's
+    `settings`; the sparse family sets AIR's min_return; air and drat get GH's AIR."""
+    from drat_cli.cli import compose_from_options
+
+    sparse = "point-robot-goal-params-sparse"
+    sources: list[str] = []
+    paper = compose_from_options(
+        sparse, None, None, None, "drat-paper", None, None, None, (), sources=sources
+    )
+    assert (paper.relabel.candidates, paper.relabel.pool_size) == ("per_task", 0)
+    assert paper.relabel.min_return is None and paper.relabel.start_value == "v"
+    assert paper.base.transfer_window_starts == "inside"
+    assert "registry/methods/drat-paper.yaml (settings.relabelers.air)" in sources
+    assert sources.index("registry/envs/point-robot-goal-params-sparse.yaml (relabelers.air)") < (
+        sources.index("registry/methods/drat-paper.yaml (settings.relabelers.air)")
+    )
+    for method in ("air", "drat"):
+        cfg = compose_from_options(sparse, None, None, None, method, None, None, None, ())
+        assert (cfg.relabel.candidates, cfg.relabel.pool_size, cfg.relabel.min_return) == (
+            "all",
+            40,
+            0.0,
+        )
+        assert cfg.base.transfer_window_starts == "steps" and cfg.relabel.start_value == "q"
+    dense = compose_from_options("point-robot", None, None, None, "air", None, None, None, ())
+    assert dense.relabel.min_return is None
+    # an override still wins over the method's settings
+    over = compose_from_options(
+        sparse, None, None, None, "drat-paper", None, None, None, ("relabel.pool_size=5",)
+    )
+    assert over.relabel.pool_size == 5

@@ -501,8 +501,8 @@ def compose(
             apply(layer, where)
         if section == "relabel" and relabel in env_relabelers:
             apply({"relabel": env_relabelers[relabel]}, f"{env_where} (relabelers.{relabel})")
-    for section, kind, label in method_settings(method, chosen):
-        apply(section, f"registry/methods/{method}.yaml (settings.{kind}.{label})")
+    for layer, kind, label in method_settings(method, chosen):
+        apply(layer, f"registry/methods/{method}.yaml (settings.{kind}.{label})")
     if preset:
         for name, data in preset_layers(preset):
             where = f"registry/presets/{name}.yaml"
@@ -662,8 +662,9 @@ def load_resolved(text: str, where: str) -> DictConfig:
     for section, name in names.items():
         if not isinstance(name, str):
             raise ConfigError(f"{where}: {section}.name must be a plugin name, not {name!r}.")
-    run = data.get("run") if isinstance(data.get("run"), dict) else {}
-    method = run.get("method") if isinstance(run.get("method"), str) else None
+    run = data.get("run")
+    method = run.get("method") if isinstance(run, dict) else None
+    method = method if isinstance(method, str) else None
     cfg = compose(
         names["env"], names["base"], names["relabel"], names["target"], check=False, method=method
     )
