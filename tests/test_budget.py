@@ -63,20 +63,35 @@ def test_budget_windows_cut_the_last_window_and_skip_padding(budget, horizon):
     assert bool(valid.any(-1).all())  # no empty window
     # valid steps form a prefix of every window (a cut bootstraps from V̄ there)
     assert bool((valid.cummin(-1).values == valid).all())
-    # long trajectories only: exactly ⌈budget / H⌉ windows, the last one cut
+    # long trajectories only, windows inside them (`inside`, before): exactly ⌈budget / H⌉
+    # windows, the last one cut
     long = coded_batch([0, 1], [1, 2], lengths=[6, 6])
+    h = min(horizon, 6)
     w2, s2, _ = sample_budget_windows(
         TransferSet.from_batch(long, N_TASKS, None),
         np.array([1, 2]),
         budget,
-        min(horizon, 6),
+        h,
         np.random.default_rng(0),
+        "inside",
     )
-    h = min(horizon, 6)
     n_win = -(-budget // h)
     assert np.bincount(s2.numpy()).tolist() == [n_win, n_win]
     lengths = w2["valid"].sum(-1).tolist()
     assert lengths[:n_win] == [h] * (n_win - 1) + [budget - h * (n_win - 1)]
+    # `steps` (the default): windows clipped to their trajectory hold at most H rows each,
+    # at least ⌈budget / H⌉ windows a slot, and the budget exactly
+    w3, s3, _ = sample_budget_windows(
+        TransferSet.from_batch(long, N_TASKS, None),
+        np.array([1, 2]),
+        budget,
+        h,
+        np.random.default_rng(0),
+    )
+    rows3 = w3["valid"].sum(-1)
+    assert bool((rows3 >= 1).all() and (rows3 <= h).all())
+    assert (np.bincount(s3.numpy()) >= n_win).all()
+    assert np.bincount(s3.numpy(), weights=rows3.numpy()).tolist() == [budget, budget]
 
 
 def test_td_budget_draws_as_before():

@@ -36,9 +36,9 @@ from drat_cli.train import build
 from drat_cli.transfer import SampleTransfer, TransferSettings
 
 META = torch.device("meta")
-# state the bases keep on the host whatever run.device says: the trajectory store and the
-# CPU generators' states
-HOST = ("replay", "encoder_buffer", "gen")
+# state the bases keep on the host whatever run.device says: the trajectory store, the CPU
+# generators' states and the relabeler's (AIR's pool: episode ids into the store)
+HOST = ("replay", "encoder_buffer", "gen", "relabeler")
 
 
 def m(*shape: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:

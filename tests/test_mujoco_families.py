@@ -372,10 +372,12 @@ def test_point_mass_needs_more_than_a_few_steps():
 @pytest.mark.parametrize("cls", ALL_FAMILIES, ids=lambda c: c.name)
 def test_registry_yaml_matches_family_config(cls):
     doc = yaml.safe_load((REGISTRY / f"{cls.name}.yaml").read_text())
-    assert set(doc) == {"env", "bases"}
+    assert set(doc) <= {"env", "bases", "relabelers"} and {"env", "bases"} <= set(doc)
     fields = {f.name: f.default for f in dataclasses.fields(cls.Config)}
     assert doc["env"] == fields
     assert set(doc["bases"]["pearl"]) <= PEARL_KEYS
+    if cls.sparse:  # AIR transfers no zero-return candidate on a sparse family
+        assert doc["relabelers"] == {"air": {"min_return": 0.0}}
 
 
 @pytest.mark.parametrize("name", ["point-robot", "sparse-point-robot"])

@@ -148,7 +148,8 @@ def _read_yaml(text: str, where: str) -> dict[str, Any]:
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{where} is not valid YAML: {exc}") from exc
+        # one line: PyYAML's message spans several (the mark's line and column)
+        raise ConfigError(f"{where} is not valid YAML: {' '.join(str(exc).split())}") from exc
     except RecursionError:
         raise ConfigError(f"{where} is nested too deeply to be a drat config.") from None
     if data is None:

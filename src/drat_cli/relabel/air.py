@@ -219,6 +219,10 @@ class AIRRelabel(StoreRelabeler):
         """One reward call for the return matrix over candidates ∪ window (one more for the
         pool's rewards under their targets); no randomness."""
         targets = np.sort(np.asarray(train_ids, dtype=np.int64))
+        if int(store.n_episodes) < self.seen:  # a store that started afresh: nothing pooled
+            self.seen = 0
+            self.pool_episode = self.pool_episode[:0]
+            self.pool_target = self.pool_target[:0]
         ids = self.candidate_ids(store, targets)
         self.seen = int(store.n_episodes)
         chosen = self.choose(family, store, targets, ids, critic)

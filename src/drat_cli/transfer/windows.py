@@ -92,7 +92,8 @@ def sample_budget_windows(
       trajectory (L valid steps) and is clipped to it, so every step of the trajectory lies
       in it with the same probability h / (L + h − 1): every step index is equally likely
       to be a transferred row, whatever H. A clipped window holds fewer than h rows; its
-      recursion bootstraps from V̄ where it ends. For H = 1 the draws are `inside`'s.
+      recursion bootstraps from V̄ where it ends. A window at least as long as its
+      trajectory is the whole trajectory. For H = 1 the draws are `inside`'s.
     - `inside` (before): a window starts uniformly where it fits inside its trajectory
       (the whole trajectory when it is shorter than H), so steps near either end are
       covered less (at H = 20 and L = 50, steps 40–49 hold 6 % of the rows, not 20 %).
@@ -179,8 +180,10 @@ def _step_windows(
     """`sample_budget_windows` with `starts: steps`. A window of length h ≤ H (H, or what
     its slot still misses) covers [max(s, 0), min(s + h, L)) for s uniform in
     [−h + 1, L − 1]: at least one row, never more than the slot misses, so no window is
-    cut and each step of the trajectory is in it with probability h / (L + h − 1). Rounds
-    of such draws (index arithmetic only) fill every slot's budget; one gather follows."""
+    cut and each step of the trajectory is in it with probability h / (L + h − 1); a
+    window at least as long as its trajectory (h ≥ L) is the whole trajectory (every step,
+    probability 1: whole-trajectory recursions stay whole). Rounds of such draws (index
+    arithmetic only) fill every slot's budget; one gather follows."""
     counts = ts.count[slot_tasks]
     need = np.where(counts > 0, int(budget), 0).astype(np.int64)
     length = ts.length.numpy()
@@ -195,6 +198,8 @@ def _step_windows(
         L = length[rows]
         first = np.floor(rng.random(len(rows)) * (L + h - 1)).astype(np.int64) - (h - 1)
         start, end = np.maximum(first, 0), np.minimum(first + h, L)
+        whole = h >= L  # a window as long as its trajectory is the whole of it
+        start, end = np.where(whole, 0, start), np.where(whole, L, end)
         need -= np.bincount(slots, weights=end - start, minlength=len(need)).astype(np.int64)
         drawn.append((slots, rows, start, end))
     if not drawn:

@@ -488,6 +488,9 @@ class Maml:
                     "rng": self.rng.bit_generator.state,
                     "gen": self.gen.get_state(),
                     "transfer": self.transfer.state_dict(),
+                    # the store is refilled every iteration and not saved; its episode ids
+                    # go on from here on resume, as the relabeler's state expects (AIR)
+                    "store_episodes": int(self.store.n_episodes),
                 }
             )
         return state
@@ -503,3 +506,4 @@ class Maml:
         self.rng.bit_generator.state = state["rng"]
         self.gen.set_state(state["gen"])
         self.transfer.load_state_dict(state["transfer"])
+        self.store.n_episodes = int(state.get("store_episodes", 0))  # older checkpoints: 0
