@@ -11,10 +11,16 @@ so far the recursive targets' (`ist`, `dr`, `drat`) for equal transferred-row bu
 every method with transferred rows when they began to train V and the policy too
 (`base.transfer_losses=all`) and AIR began to break ties by advantage (issue 11). When
 `drat` took the `drae-mb` target, its fixtures became `drat-paper`'s (AIR + `drae`, the
-same numbers) and `drat` got new ones.
+same numbers) and `drat` got new ones. When AIR began to run as Generalized Hindsight does
+(every new trajectory a candidate, a FIFO pool per target, V(s0, z) = min Q at the
+deterministic action, `min_return: 0` on sparse families) and windows began to cover every
+step index equally (`base.transfer_window_starts: steps`), the fixtures of the methods that
+use them were refreshed: sparse `air`, `dr`, `drat`, `ist` and hopper `air`, `drat`;
+`drat-paper` keeps the old settings (its registry YAML's `settings`), so its fixtures stand.
 A fixture `ENV-M.VARIANT.csv` is the same run with the overrides `VARIANTS[VARIANT]`: `hfr.copy`
 holds the numbers `hfr` recorded before moves existed, and `M.before11` the numbers before
-issue 11's baselines, which the keys in `VARIANTS` (and `AIR_BEFORE11`) keep.
+issue 11's baselines, which the keys in `VARIANTS` (and `AIR_BEFORE11`) keep: these also
+restore AIR's one candidate per task without a pool and the windows that fit inside.
 Three representative methods run in `make test`; the whole set is `slow`.
 """
 
@@ -31,10 +37,17 @@ VARIANTS = {
     # hfr as it was: relabelled copies, not moves, training the Q loss only
     "copy": ("relabel.move=false", "base.transfer_losses=critic"),
     # before issue 11's fair baselines: transferred rows in the Q loss only, AIR's ties by
-    # raw return (the tie-break key exists for the air relabeler only)
-    "before11": ("base.transfer_losses=critic",),
+    # raw return (the tie-break key exists for the air relabeler only); and windows that
+    # fit inside their trajectory, as before equal step coverage
+    "before11": ("base.transfer_losses=critic", "base.transfer_window_starts=inside"),
 }
-AIR_BEFORE11 = ("relabel.tie_break=return",)
+# AIR before: ties by raw return, one candidate per task, no pool, no min_return
+AIR_BEFORE11 = (
+    "relabel.tie_break=return",
+    "relabel.candidates=per_task",
+    "relabel.pool_size=0",
+    "relabel.min_return=null",
+)
 ALL = sorted(p.stem for p in GOLDEN.glob("*.csv"))
 FAST = {
     "point-robot-goal-params-sparse-drat",

@@ -19,7 +19,7 @@ from drat_cli.relabel.htr import HTRRelabel
 from drat_cli.targets.importance import ISTarget
 from drat_cli.targets.td import TDTarget
 from drat_cli.transfer import SampleTransfer, TransferSettings, component
-from drat_cli.transfer.windows import TransferSet, sample_windows
+from drat_cli.transfer.windows import TransferSet, sample_budget_windows, sample_windows
 
 N_TASKS, T, OBS = 4, 6, 3
 FIELD_CODES = {
@@ -232,8 +232,12 @@ def test_recursive_targets_see_ones_for_padding_and_the_slots_z():
     # 12 valid rows per slot: 3 full windows on task 1's slots (trajectory of 6 steps),
     # 4 on task 0's (its trajectory has 3 steps, padding is not a row): 3 + 3 + 3 + 3
     assert np.bincount(rows.slot.numpy(), minlength=3).tolist() == [12, 12, 12]
-    slots_of_windows = np.repeat(np.arange(3), [4, 3, 3])
-    torch.testing.assert_close(z_seen, z[slots_of_windows])
+    # windows come grouped by slot, each under its slot's z (a window clipped at either
+    # end of its trajectory holds fewer rows, so the counts per slot vary: at least 3)
+    slot_of_window = (z_seen[:, None, :] == z[None, :, :]).all(-1).int().argmax(-1)
+    torch.testing.assert_close(z_seen, z[slot_of_window])
+    assert slot_of_window.diff().ge(0).all() and set(slot_of_window.tolist()) == {0, 1, 2}
+    assert (np.bincount(slot_of_window.numpy()) >= [3, 3, 3]).all()
     out = transfer.end_iteration(critic, rng)
     assert out["target/rho_var_count"] >= 0 and out["target/rho_l"] == transfer.rho_l
 
@@ -334,7 +338,13 @@ def test_checkpoint_holds_the_transfer_state_and_one_copy_of_the_trajectories(cl
     payload = checkpoint.load(run / "checkpoints" / "latest.pt")
     transfer = payload["base"]["transfer"]
     assert {"relabeler", "target", "rho_l", "dynamics", "dynamics_optim"} <= set(transfer)
-    assert transfer["relabeler"] == {}  # AIR keeps nothing: it reads the replay buffers
+    # AIR's pool holds episode ids only (the trajectories stay in the replay buffers), and
+    # the id of the next trajectory that is not yet a candidate
+    rel = transfer["relabeler"]
+    assert set(rel) == {"seen", "pool_episode", "pool_target"}
+    assert rel["seen"] == payload["base"]["replay"]["n_episodes"]
+    assert rel["pool_episode"].dtype == rel["pool_target"].dtype == torch.int64
+    assert 0 < len(rel["pool_episode"]) == len(rel["pool_target"])
     assert "relabeler" not in payload and "target" not in payload
     replay = payload["base"]["replay"]
     assert set(replay["data"]) == set(transition_fields(1, 1, 1))
@@ -406,3 +416,73 @@ def test_fit_dynamics_reports_both_nlls_and_honours_patience(patience):
         assert out["dynamics/steps"] == 200 and out["dynamics/frac_members_stopped_early"] == 0
     else:
         assert out["dynamics/steps"] <= 200 and out["dynamics/steps"] % 5 == 0
+
+
+# -- equal step coverage (SPEC §3): every step index equally likely to be a transferred row --
+def long_store(n_traj: int = 12, length: int = 50, n_tasks: int = 3) -> TransferSet:
+    """`n_traj` trajectories of `length` steps spread over targets 0..n_tasks-1."""
+    zeros = np.zeros((n_traj, length), np.float32)
+    vec = np.zeros((n_traj, length, 2), np.float32)
+    batch = TransferBatch(
+        obs=vec,
+        action=vec,
+        pre_tanh_action=vec,
+        next_obs=vec,
+        state=vec,
+        next_state=vec,
+        reward=zeros,
+        dense_reward=zeros,
+        terminal=np.zeros((n_traj, length), bool),
+        behaviour_logp=zeros,
+        valid=np.ones((n_traj, length), bool),
+        source_task=np.full(n_traj, n_tasks),
+        target_task=np.arange(n_traj) % n_tasks,
+    )
+    return TransferSet.from_batch(batch, n_tasks + 1, None)
+
+
+def coverage(starts: str, horizon: int, budget: int = 32, draws: int = 40, seed: int = 0):
+    """Share of each target's transferred rows on steps 0–9, …, 40–49 (`[targets, 5]`) and
+    the rows each slot got, over `draws` meta-batches of 300 slots (100 per target)."""
+    ts = long_store()
+    slot_tasks = np.repeat(np.arange(3), 100)
+    rng = np.random.default_rng(seed)
+    hist = np.zeros((3, 5))
+    for _ in range(draws):
+        win, slots, _ = sample_budget_windows(ts, slot_tasks, budget, horizon, rng, starts)
+        valid = win["valid"].numpy()
+        per_slot = np.bincount(slots.numpy(), weights=valid.sum(-1), minlength=len(slot_tasks))
+        assert (per_slot == budget).all()  # the equal row budget, whatever the sampler
+        task = slot_tasks[slots.numpy()][:, None].repeat(valid.shape[1], 1)[valid]
+        np.add.at(hist, (task, win["step"].numpy()[valid] // 10), 1)
+    return hist / hist.sum(1, keepdims=True)
+
+
+# within 2 points of 20 % per 10-step bin, for 128,000 rows a target (the seeded draws here
+# stay within 0.6 points; `inside` misses by 14 points at H = 20)
+COVERAGE_TOLERANCE = 0.02
+
+
+@pytest.mark.parametrize("horizon", [1, 20], ids=["td", "H20"])
+def test_every_step_index_is_equally_likely_a_transferred_row_for_every_target(horizon):
+    share = coverage("steps", horizon)
+    assert np.abs(share - 0.2).max() < COVERAGE_TOLERANCE, share.round(3)
+
+
+def test_windows_that_fit_inside_their_trajectory_under_cover_its_ends():
+    """The sampler before (`inside`, drat-paper's): at H = 20 with windows [20, 12], steps
+    40–49 hold about 6 % of the rows and steps 0–9 about 11 %; TD's single steps are even."""
+    share = coverage("inside", 20)
+    assert (share[:, 4] < 0.08).all() and (share[:, 0] < 0.13).all(), share.round(3)
+    assert np.abs(coverage("inside", 1, draws=10) - 0.2).max() < COVERAGE_TOLERANCE
+
+
+def test_single_step_windows_draw_the_same_rows_as_before():
+    """TD (H = 1): the new starts are the old ones draw for draw (its numbers are unchanged)."""
+    ts = long_store()
+    slot_tasks = np.array([0, 1, 2, 1])
+    a = sample_budget_windows(ts, slot_tasks, 16, 1, np.random.default_rng(3), "steps")
+    b = sample_budget_windows(ts, slot_tasks, 16, 1, np.random.default_rng(3), "inside")
+    for x, y in zip(a[1:], b[1:], strict=True):
+        assert torch.equal(x, y)
+    assert a[0].keys() == b[0].keys() and all(torch.equal(a[0][k], b[0][k]) for k in a[0])

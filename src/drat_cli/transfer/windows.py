@@ -75,17 +75,35 @@ def sample_windows(
 
 
 def sample_budget_windows(
-    ts: TransferSet, slot_tasks: np.ndarray, budget: int, horizon: int, rng: np.random.Generator
+    ts: TransferSet,
+    slot_tasks: np.ndarray,
+    budget: int,
+    horizon: int,
+    rng: np.random.Generator,
+    starts: str = "steps",
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
     """Windows of `horizon` steps holding exactly `budget` valid steps for every meta-batch
     slot whose task has data (the equal transferred-row budget, docs/design.md).
 
-    A slot first gets ⌈budget / H⌉ windows (`windows_per_slot`); the steps past its budget
-    are marked invalid, so the last window is cut short and its recursion bootstraps from
-    V̄ at the cut. Padded steps (a trajectory shorter than H) are not rows: a slot still
-    short of its budget draws ⌈missing / H⌉ more windows, until every slot has `budget`.
-    Windows come back grouped by slot, in the order drawn. Same returns as `sample_windows`.
+    A slot first gets ⌈budget / H⌉ windows (`windows_per_slot`: H rows each, the last one
+    shorter), so that it never holds more than `budget` rows. `starts`:
+
+    - `steps` (default): a window of length h starts uniformly in [−h + 1, L − 1] of its
+      trajectory (L valid steps) and is clipped to it, so every step of the trajectory lies
+      in it with the same probability h / (L + h − 1): every step index is equally likely
+      to be a transferred row, whatever H. A clipped window holds fewer than h rows; its
+      recursion bootstraps from V̄ where it ends. A window at least as long as its
+      trajectory is the whole trajectory. For H = 1 the draws are `inside`'s.
+    - `inside` (before): a window starts uniformly where it fits inside its trajectory
+      (the whole trajectory when it is shorter than H), so steps near either end are
+      covered less (at H = 20 and L = 50, steps 40–49 hold 6 % of the rows, not 20 %).
+
+    Padded steps are not rows: a slot still short of its budget draws windows for what is
+    missing, until every slot has `budget`. Windows come back grouped by slot, in the order
+    drawn. Same returns as `sample_windows`.
     """
+    if starts == "steps":
+        return _step_windows(ts, slot_tasks, budget, horizon, rng)
     counts = ts.count[slot_tasks]
     need = np.where(counts > 0, int(budget), 0).astype(np.int64)
     parts: list[tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]] = []
@@ -127,22 +145,71 @@ def _draw(
     horizon: int,
     rng: np.random.Generator,
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
-    """One window of `horizon` steps for each entry of `slots` (slot indices with data)."""
+    """One window of `horizon` steps for each entry of `slots` (slot indices with data),
+    starting uniformly where it fits inside its trajectory (`starts: inside`)."""
     counts = ts.count[slot_tasks]
     pick = np.floor(rng.random(len(slots)) * counts[slots]).astype(np.int64)
     rows = ts.offset[slot_tasks[slots]] + pick
-    rows_t = torch.from_numpy(rows)
-    lengths = ts.length[rows_t].numpy()
+    lengths = ts.length[torch.from_numpy(rows)].numpy()
     span = np.maximum(lengths - horizon, 0)
     start = np.floor(rng.random(len(rows)) * (span + 1)).astype(np.int64)
+    return _gather(ts, rows, start, None, horizon), torch.from_numpy(slots), torch.from_numpy(rows)
+
+
+def _gather(
+    ts: TransferSet, rows: np.ndarray, start: np.ndarray, end: np.ndarray | None, horizon: int
+) -> dict[str, torch.Tensor]:
+    """The windows' fields `[B, H, ...]`: row `rows[b]` from step `start[b]` on; steps from
+    `end[b]` on (when given) or past the trajectory are invalid."""
+    rows_t = torch.from_numpy(rows)
     steps = torch.from_numpy(start[:, None] + np.arange(horizon)[None, :])
     T = ts.data["valid"].shape[1]
     in_range = steps < T
+    if end is not None:
+        in_range &= steps < torch.from_numpy(end)[:, None]
     steps_c = steps.clamp_max(T - 1)
     out = {name: t[rows_t[:, None], steps_c] for name, t in ts.data.items()}
     out["valid"] = out["valid"] & in_range
     out["w_d"] = ts.w_d[rows_t[:, None], steps_c]
-    return out, torch.from_numpy(slots), rows_t
+    return out
+
+
+def _step_windows(
+    ts: TransferSet, slot_tasks: np.ndarray, budget: int, horizon: int, rng: np.random.Generator
+) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """`sample_budget_windows` with `starts: steps`. A window of length h ≤ H (H, or what
+    its slot still misses) covers [max(s, 0), min(s + h, L)) for s uniform in
+    [−h + 1, L − 1]: at least one row, never more than the slot misses, so no window is
+    cut and each step of the trajectory is in it with probability h / (L + h − 1); a
+    window at least as long as its trajectory (h ≥ L) is the whole trajectory (every step,
+    probability 1: whole-trajectory recursions stay whole). Rounds of such draws (index
+    arithmetic only) fill every slot's budget; one gather follows."""
+    counts = ts.count[slot_tasks]
+    need = np.where(counts > 0, int(budget), 0).astype(np.int64)
+    length = ts.length.numpy()
+    drawn: list[tuple[np.ndarray, ...]] = []
+    while (need > 0).any():
+        needy = np.flatnonzero(need > 0)
+        sizes = [windows_per_slot(int(n), horizon) for n in need[needy]]
+        slots = np.repeat(needy, [len(w) for w in sizes])
+        h = np.concatenate([np.asarray(w, dtype=np.int64) for w in sizes])
+        pick = np.floor(rng.random(len(slots)) * counts[slots]).astype(np.int64)
+        rows = ts.offset[slot_tasks[slots]] + pick
+        L = length[rows]
+        first = np.floor(rng.random(len(rows)) * (L + h - 1)).astype(np.int64) - (h - 1)
+        start, end = np.maximum(first, 0), np.minimum(first + h, L)
+        whole = h >= L  # a window as long as its trajectory is the whole of it
+        start, end = np.where(whole, 0, start), np.where(whole, L, end)
+        need -= np.bincount(slots, weights=end - start, minlength=len(need)).astype(np.int64)
+        drawn.append((slots, rows, start, end))
+    if not drawn:
+        empty = torch.zeros(0, dtype=torch.long)
+        return {}, empty, empty
+    slots, rows, start, end = (np.concatenate(x) for x in zip(*drawn, strict=True))
+    order = np.argsort(slots, kind="stable")  # grouped by slot, in the order drawn
+    slots, rows, start, end = slots[order], rows[order], start[order], end[order]
+    win = _gather(ts, rows, start, end, horizon)
+    return win, torch.from_numpy(slots), torch.from_numpy(rows)
 
 
 @torch.no_grad()
