@@ -47,7 +47,9 @@ class ZeroCritic:
             "next_obs": obs.copy(),
         }
 
-    def start_values(self, task_ids: np.ndarray, start_obs: np.ndarray) -> np.ndarray:
+    def start_values(
+        self, task_ids: np.ndarray, start_obs: np.ndarray, kind: str = "q"
+    ) -> np.ndarray:
         return np.zeros((len(task_ids), len(start_obs)))
 
 

@@ -229,10 +229,17 @@ class SACCritic:
 
     # what relabelers call (CriticView): AIR's advantages, HFR's utilities
     @torch.no_grad()
-    def start_values(self, task_ids: np.ndarray, start_obs: np.ndarray) -> np.ndarray:
-        """`[K, N]`: V(s0_n), the same under every task (no task inference)."""
+    def start_values(
+        self, task_ids: np.ndarray, start_obs: np.ndarray, kind: str = "q"
+    ) -> np.ndarray:
+        """`[K, N]`: the value of s0_n, the same under every task (no task inference);
+        `kind` q: min(Q1, Q2)(s0, π_det(s0)) (Generalized Hindsight's), v: V(s0)."""
         s0 = torch.as_tensor(np.asarray(start_obs), dtype=torch.float32).to(self.device)
-        v = self.nets.vf(s0).squeeze(-1).cpu().numpy().astype(np.float64)
+        if kind == "q":
+            a, _, _ = self.nets.sample(s0, self.gen, deterministic=True)
+            v = self.nets.q_min(s0, a).cpu().numpy().astype(np.float64)
+        else:
+            v = self.nets.vf(s0).squeeze(-1).cpu().numpy().astype(np.float64)
         return np.broadcast_to(v, (len(task_ids), len(v))).copy()
 
     @torch.no_grad()
