@@ -8,7 +8,8 @@ On the test tasks of the point-robot families under a preset (default `cpu`): st
 still (all-zero actions) and a goal-aware P-controller on position and velocity,
 a = clip(3 (g - xy) - v, -1, 1). Neither adapts, so one trajectory per task is the
 whole evaluation; the P-controller is told the goal, which no agent is. On hopper-params
-(no goals) only standing still; a trajectory's return stops at its termination.
+(no goals) only standing still; a trajectory's return stops at its termination. The
+controllers live in `drat_cli.reference_policies` (`drat estimate` uses them too).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 
 from drat_cli import registry
 from drat_cli.config import compose
+from drat_cli.reference_policies import p_controller, zero_policy
 
 ENVS = ("point-robot-params", "point-robot-goal-params-sparse", "hopper-params")
 GOAL_ENVS = ENVS[:2]  # the families the P-controller is defined for
@@ -42,15 +44,6 @@ def rollout_returns(family, backend, policy, seed: int) -> np.ndarray:
         alive &= ~np.asarray(out.terminated, dtype=bool)
         state = out.state
     return total
-
-
-def zero_policy(goals: np.ndarray, state: np.ndarray, action_dim: int) -> np.ndarray:
-    return np.zeros((len(goals), action_dim))
-
-
-def p_controller(goals: np.ndarray, state: np.ndarray, action_dim: int) -> np.ndarray:
-    del action_dim
-    return np.clip(3.0 * (goals - state[:, :2]) - state[:, 3:5], -1.0, 1.0)
 
 
 def main() -> None:

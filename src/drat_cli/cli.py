@@ -666,5 +666,155 @@ def bench_cmd(quick, out_dir, device):
     console.print(table)
 
 
+# -- estimate --------------------------------------------------------------------------
+def _floats(text: str, what: str) -> list[float]:
+    from drat_cli.config import ConfigError
+
+    try:
+        values = [float(x) for x in str(text).split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError(
+            f"{what} {text!r} is not a comma-separated list of numbers (such as 0,0.1,0.3)."
+        ) from None
+    if not values:
+        raise ConfigError(f"{what} needs at least one number.")
+    return values
+
+
+@main.command("estimate")
+@click.option("--env", "env", required=True, help="task family (a settable simulator state)")
+@click.option(
+    "--target",
+    "targets",
+    multiple=True,
+    required=True,
+    help="value target to judge, NAME or NAME,KEY=VALUE,... (repeat for several)",
+)
+@click.option(
+    "--checkpoint",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="a run's checkpoint: its policy, critic and dynamics model (same family)",
+)
+@click.option("--pairs", type=int, default=20, show_default=True, help="(source, target) pairs")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--oracle-model", is_flag=True, help="the simulator's own dynamics as p_ψ")
+@click.option("--eta", default="0,0.1,0.3", show_default=True, help="critic noise levels η")
+@click.option(
+    "--mismatch", default="0,1,2,3", show_default=True, help="env.log_scale_limit levels"
+)
+@click.option("--preset", default="cpu", show_default=True, help="registry preset")
+@click.option("--pi-std", type=float, default=0.1, show_default=True, help="π's action noise")
+@click.option("--mu-std", type=float, default=0.3, show_default=True, help="μ's action noise")
+@click.option(
+    "--trajectories", type=int, default=8, show_default=True, help="μ trajectories per task"
+)
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="where estimate.{md,json,png} go [estimates/ENV-sSEED]",
+)
+@click.option("--quiet", is_flag=True, help="no progress display")
+@friendly_errors
+def estimate_cmd(
+    env,
+    targets,
+    checkpoint,
+    pairs,
+    seed,
+    oracle_model,
+    eta,
+    mismatch,
+    preset,
+    pi_std,
+    mu_std,
+    trajectories,
+    out_dir,
+    quiet,
+):
+    """Judge value targets against the simulator's truth, without training.
+
+    For (source i, target j) pairs of train tasks, sets task j's simulator to the stored
+    states of task i's trajectories and averages rollouts of π for Q_j^π and V_j^π; reports
+    each target's signed bias, RMSE and RMSE / spread of its critic targets per dynamics
+    mismatch and critic noise η (docs/estimate.md).
+    """
+    from drat_cli.estimate import EstimateSettings, plan, run_estimate, write_outputs
+
+    out = Path(out_dir) if out_dir else Path("estimates") / f"{env}-s{seed}"
+    settings = EstimateSettings(
+        env=env,
+        targets=list(targets),
+        out=out,
+        checkpoint=Path(checkpoint) if checkpoint else None,
+        pairs=pairs,
+        seed=seed,
+        oracle_model=oracle_model,
+        etas=_floats(eta, "--eta"),
+        mismatch=_floats(mismatch, "--mismatch"),
+        preset=preset,
+        pi_std=pi_std,
+        mu_std=mu_std,
+        trajectories=trajectories,
+    )
+    p = plan(settings)
+    result = _with_progress(lambda report: run_estimate(p, report), quiet)
+    paths = write_outputs(result, out)
+    table = Table(title=f"drat estimate · {env} · {result['model']} model · seed {seed}")
+    for col in ("mismatch", "η", "target", "bias [95% CI]", "RMSE [95% CI]", "RMSE/spread"):
+        table.add_column(col, justify="left" if col == "target" else "right")
+    for lv in result["levels"]:
+        for r in lv["results"]:
+            m = "none" if r["mismatch"] is None else f"{r['mismatch']:g}"
+            table.add_row(
+                m,
+                f"{r['eta']:g}",
+                escape(r["target"]),
+                f"{r['bias']:.3g} [{r['bias_ci'][0]:.3g}, {r['bias_ci'][1]:.3g}]",
+                f"{r['rmse']:.3g} [{r['rmse_ci'][0]:.3g}, {r['rmse_ci'][1]:.3g}]",
+                f"{r['rel_rmse']:.3f}",
+            )
+        table.add_section()
+    console.print(table)
+    for lv in result["levels"]:
+        t = lv["truth"]
+        m = "none" if lv["mismatch"] is None else f"{lv['mismatch']:g}"
+        console.print(
+            f"mismatch {m}: truth K = {t['k']}, SE/spread = {t['q_se_rms_over_spread']:.4f}, "
+            f"{t['rollouts']} rollouts in {t['seconds']:.1f} s",
+            highlight=False,
+        )
+    console.print(f"wrote {paths['md']}, {paths['json']}, {paths['png']}", highlight=False)
+
+
+def _with_progress(work, quiet: bool):
+    """Run `work(report)`: a rich progress bar in a terminal, one plain line per step
+    otherwise, nothing with --quiet."""
+    if quiet:
+        return work(lambda what, done, total: None)
+    if console.is_terminal:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        with Progress(
+            TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(), console=console
+        ) as bar:
+            task = bar.add_task("starting", total=1)
+
+            def report(what, done, total):
+                bar.update(task, description=escape(what), completed=done, total=max(total, 1))
+
+            return work(report)
+    last = {"what": None}
+
+    def plain(what, done, total):
+        if what != last["what"]:
+            last["what"] = what
+            click.echo(what)
+
+    return work(plain)
+
+
 def entry() -> None:  # pragma: no cover - console script shim
     sys.exit(main())
