@@ -700,9 +700,7 @@ def _floats(text: str, what: str) -> list[float]:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--oracle-model", is_flag=True, help="the simulator's own dynamics as p_ψ")
 @click.option("--eta", default="0,0.1,0.3", show_default=True, help="critic noise levels η")
-@click.option(
-    "--mismatch", default="0,1,2,3", show_default=True, help="env.log_scale_limit levels"
-)
+@click.option("--mismatch", default="0,1,2,3", show_default=True, help="env.log_scale_limit levels")
 @click.option("--preset", default="cpu", show_default=True, help="registry preset")
 @click.option("--pi-std", type=float, default=0.1, show_default=True, help="π's action noise")
 @click.option("--mu-std", type=float, default=0.3, show_default=True, help="μ's action noise")

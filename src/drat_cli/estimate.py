@@ -382,9 +382,10 @@ class OracleDynamics:
 
     @staticmethod
     def _key(o: np.ndarray, a: np.ndarray) -> bytes:
-        return np.ascontiguousarray(o, dtype=np.float32).tobytes() + np.ascontiguousarray(
-            a, dtype=np.float32
-        ).tobytes()
+        return (
+            np.ascontiguousarray(o, dtype=np.float32).tobytes()
+            + np.ascontiguousarray(a, dtype=np.float32).tobytes()
+        )
 
     def _lookup(self, obs: Any, act: Any) -> tuple[Any, Any, tuple[int, ...]]:
         import torch
@@ -617,8 +618,18 @@ def true_values(
         info["pilot"] = {"spread": spread_pilot, "rms_std": float(np.sqrt(np.mean(pilot.std**2)))}
     progress = (lambda d, n: report("truth rollouts", d, n)) if report is not None else None
     res = mc_values(sim, pi, task_arr, full_arr, k, spec, rng, progress)
-    values, se = res.mean, res.std / math.sqrt(k)
     gamma, scale = float(spec.gamma), float(spec.reward_scale)
+    # the pilot's K is a guess: where the standard error of Q is still above SE_TARGET of
+    # Q's spread, roll out more (once, up to k_max in all) and pool the two runs
+    spread_now = _q_spread(rows, q_next_id, res.mean, scale, gamma, r_step)
+    se_now = _q_se_rms(rows, q_next_id, res.std / math.sqrt(k), gamma)
+    if not deterministic and spread_now > 0 and se_now > SE_TARGET * spread_now and k < k_max:
+        k_all = min(k_max, math.ceil(k * (se_now / (SE_TARGET * spread_now)) ** 2 * 1.1))
+        more = mc_values(sim, pi, task_arr, full_arr, k_all - k, spec, rng, progress)
+        res = pool(res, more)
+        info["k_topped_up_from"] = k
+        k = k_all
+    values, se = res.mean, res.std / math.sqrt(k)
     take = np.where(v_id >= 0, v_id, 0)
     v_all = np.where(v_id >= 0, values[take], 0.0)
     vq = np.where(q_next_id >= 0, values[np.maximum(q_next_id, 0)], 0.0)
@@ -667,6 +678,37 @@ def true_values(
     )
     del extra
     return truth, q, values, se
+
+
+def _q_spread(
+    rows: Rows,
+    q_next_id: np.ndarray,
+    values: np.ndarray,
+    scale: float,
+    gamma: float,
+    r_step: np.ndarray,
+) -> float:
+    vq = np.where(q_next_id >= 0, values[np.maximum(q_next_id, 0)], 0.0)
+    q = scale * r_step + gamma * vq
+    return float(np.std(q[rows.valid])) if rows.valid.any() else 0.0
+
+
+def _q_se_rms(rows: Rows, q_next_id: np.ndarray, se: np.ndarray, gamma: float) -> float:
+    sq = np.where(q_next_id >= 0, gamma * se[np.maximum(q_next_id, 0)], 0.0)
+    return float(np.sqrt(np.mean(sq[rows.valid] ** 2))) if rows.valid.any() else 0.0
+
+
+def pool(a: Any, b: Any) -> Any:
+    """Two MCResults of the same queries as one (K = K_a + K_b)."""
+    from drat_cli.truth import MCResult
+
+    ka, kb = a.k, b.k
+    k = ka + kb
+    mean = (ka * a.mean + kb * b.mean) / k
+    ss = (ka - 1) * a.std**2 + (kb - 1) * b.std**2
+    ss += ka * (a.mean - mean) ** 2 + kb * (b.mean - mean) ** 2
+    std = np.sqrt(np.maximum(ss, 0.0) / max(1, k - 1))
+    return MCResult(mean, std, k, a.rollouts + b.rollouts, a.steps + b.steps, a.seconds + b.seconds)
 
 
 def family_state_rows(sim: Any, rows: Rows) -> np.ndarray:

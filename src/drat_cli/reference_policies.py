@@ -47,7 +47,10 @@ def straight_line_controller(goals: np.ndarray, state: np.ndarray, action_dim: i
 
 # the reference controller of each family drat ships (`drat estimate` refuses the others)
 REFERENCE_CONTROLLERS: dict[str, tuple[str, Controller]] = {
-    "point-robot": ("straight-line controller a = clip(3 (g - s), -1, 1)", straight_line_controller),
+    "point-robot": (
+        "straight-line controller a = clip(3 (g - s), -1, 1)",
+        straight_line_controller,
+    ),
     "sparse-point-robot": (
         "straight-line controller a = clip(3 (g - s), -1, 1)",
         straight_line_controller,
@@ -90,4 +93,6 @@ class GaussianPolicy:
             same = np.all(np.asarray(action) == m, axis=-1)
             return np.where(same, 0.0, -np.inf)
         z = (np.asarray(action) - m) / self.std
-        return -0.5 * np.sum(z * z, axis=-1) - self.action_dim * (math.log(self.std) + 0.5 * _LOG_2PI)
+        return -0.5 * np.sum(z * z, axis=-1) - self.action_dim * (
+            math.log(self.std) + 0.5 * _LOG_2PI
+        )

@@ -26,7 +26,7 @@ class StateError(ValueError):
 
 
 def settable_kind(family: Any) -> str | None:
-    """"analytic" or "mujoco" when the family's whole state can be set, else None."""
+    """ "analytic" or "mujoco" when the family's whole state can be set, else None."""
     backends = tuple(getattr(family, "backends", ()))
     if "analytic" in backends and hasattr(family, "analytic_step"):
         return "analytic"
@@ -160,60 +160,78 @@ def mc_values(
     """V_j^π of `full_states[n]` under tasks `task_ids[n]`: the mean of `k` rollouts each.
 
     Every rollout runs `spec.length` steps or until the family terminates it (the value of
-    a terminal state is 0); the K × n rollouts run `spec.batch` slots at a time, queries
-    sorted by task so that few slots change physics between chunks. `sim` must have at
-    least `min(spec.batch, k·n)` slots. `progress(done, total)` is called after each chunk.
+    a terminal state is 0). The K × n rollouts share the simulator's slots: a slot whose
+    rollout ends takes the next one at once (its task and state set), so every batched
+    step advances `sim.n` live rollouts until the queue runs dry; rollouts are queued
+    sorted by task, so that few slots change physics. `progress(done, total)` is called
+    every 50 steps.
     """
     import time
 
     t0 = time.perf_counter()
     n = len(task_ids)
-    order = np.argsort(np.asarray(task_ids), kind="stable")
-    query = np.repeat(order, k)
+    task_ids = np.asarray(task_ids, dtype=np.int64)
+    order = np.argsort(task_ids, kind="stable")
+    query = np.repeat(order, k)  # rollout r estimates V of query[r]
     total = len(query)
     returns = np.zeros(total)
     steps = 0
-    family = sim.family
-    for start in range(0, total, sim.n):
-        idx = query[start : start + sim.n]
-        m = len(idx)
-        tasks = np.asarray(task_ids)[idx]
-        if m < sim.n:  # the last chunk: fill the other slots with copies, stepped never
-            tasks = np.concatenate([tasks, np.full(sim.n - m, tasks[-1])])
+    ns = sim.n
+    roll = np.full(ns, -1, dtype=np.int64)  # the rollout each slot runs (-1: none)
+    age = np.zeros(ns, dtype=np.int64)
+    disc = np.ones(ns)
+    tasks = np.array(sim.task_ids, dtype=np.int64)
+    nxt = 0  # the next rollout to start
+    done_count = 0
+    scale, gamma, length = float(spec.reward_scale), float(spec.gamma), int(spec.length)
+
+    def fill(free: np.ndarray) -> None:
+        nonlocal nxt
+        take = free[: max(0, min(len(free), total - nxt))]
+        if not len(take):
+            return
+        r = np.arange(nxt, nxt + len(take))
+        nxt += len(take)
+        roll[take] = r
+        age[take] = 0
+        disc[take] = 1.0
+        tasks[take] = task_ids[query[r]]
         sim.set_tasks(tasks)
-        states = full_states[idx]
-        if m < sim.n:
-            states = np.concatenate([states, np.repeat(states[-1:], sim.n - m, axis=0)])
-        sim.set_state(states)
-        alive = np.zeros(sim.n, dtype=bool)
-        alive[:m] = True
-        ret = np.zeros(sim.n)
-        disc = 1.0
-        for _ in range(spec.length):
-            state = sim.state()
-            action = policy.sample(tasks, state, rng)
-            out = sim.step(action, alive)
-            r = out.dense_reward if spec.dense else out.reward
-            ret += np.where(alive, disc * spec.reward_scale * r, 0.0)
-            steps += int(alive.sum())
-            alive &= ~np.asarray(out.terminated, dtype=bool)
-            disc *= spec.gamma
-            if not alive.any():
-                break
-        returns[start : start + m] = ret[:m]
-        if progress is not None:
-            progress(min(start + m, total), total)
+        sim.set_state(full_states[query[r]], take)
+
+    fill(np.arange(ns))
+    it = 0
+    while True:
+        active = roll >= 0
+        if not active.any():
+            break
+        action = policy.sample(tasks, sim.state(), rng)
+        out = sim.step(action, active)
+        r = out.dense_reward if spec.dense else out.reward
+        live = np.flatnonzero(active)
+        np.add.at(returns, roll[live], disc[live] * scale * np.asarray(r)[live])
+        steps += len(live)
+        disc[live] *= gamma
+        age[live] += 1
+        end = active & (np.asarray(out.terminated, dtype=bool) | (age >= length))
+        ended = np.flatnonzero(end)
+        if len(ended):
+            done_count += len(ended)
+            roll[ended] = -1
+            fill(ended)
+        it += 1
+        if progress is not None and it % 50 == 0:
+            progress(done_count, total)
+    if progress is not None:
+        progress(total, total)
     sums = np.bincount(query, weights=returns, minlength=n)
     sq = np.bincount(query, weights=returns * returns, minlength=n)
     mean = sums / k
     var = np.maximum(sq / k - mean * mean, 0.0) * (k / (k - 1) if k > 1 else 0.0)
-    del family
     return MCResult(mean, np.sqrt(var), k, total, steps, time.perf_counter() - t0)
 
 
-def choose_k(
-    pilot_std: np.ndarray, spread: float, target: float = 0.02, k_max: int = 256
-) -> int:
+def choose_k(pilot_std: np.ndarray, spread: float, target: float = 0.02, k_max: int = 256) -> int:
     """The K whose standard error (RMS over queries of std/√K) is `target` of `spread`."""
     if spread <= 0.0 or not np.isfinite(spread):
         return 1
