@@ -239,7 +239,8 @@ class Collected:
     full: np.ndarray  # [N, T + 1, S] simulator states before each step (and after the last)
     state: np.ndarray  # [N, T + 1, state_dim]
     obs: np.ndarray  # [N, T + 1, obs_dim]
-    action: np.ndarray  # [N, T, action_dim]
+    action: np.ndarray  # [N, T, action_dim] the action stepped
+    pre_tanh: np.ndarray  # [N, T, action_dim] before the policy's squashing (= action, else)
     logp: np.ndarray  # [N, T] log μ(a_t | s_t) under the trajectory's own task
     terminal: np.ndarray  # [N, T] s_{t+1} is terminal
     valid: np.ndarray  # [N, T]
@@ -256,6 +257,7 @@ def collect(sim: Any, family: Any, mu: Any, n_traj: int, rng: np.random.Generato
     state = np.zeros((n, T + 1, family.state_dim))
     obs = np.zeros((n, T + 1, family.obs_dim))
     action = np.zeros((n, T, family.action_dim))
+    pre_tanh = np.zeros((n, T, family.action_dim))
     logp = np.zeros((n, T))
     terminal = np.zeros((n, T), dtype=bool)
     valid = np.zeros((n, T), dtype=bool)
@@ -263,12 +265,12 @@ def collect(sim: Any, family: Any, mu: Any, n_traj: int, rng: np.random.Generato
     full[:, 0], state[:, 0] = sim.get_state(), sim.state()
     obs[:, 0] = _observe(sim, family, state[:, 0])
     for t in range(T):
-        s_t = state[:, t]
-        a = mu.sample(ids, s_t, rng)
-        logp[:, t] = mu.log_prob(ids, s_t, a)
+        a, pre, lp = mu.draw(ids, sim.policy_input(mu), rng)
+        logp[:, t] = lp
         out = sim.step(a, alive)
         valid[:, t] = alive
         action[:, t] = a
+        pre_tanh[:, t] = pre
         state[:, t + 1] = out.state
         obs[:, t + 1] = out.obs
         full[:, t + 1] = sim.get_state()
@@ -277,7 +279,7 @@ def collect(sim: Any, family: Any, mu: Any, n_traj: int, rng: np.random.Generato
         alive &= ~term
         if not alive.any():
             break
-    return Collected(ids, full, state, obs, action, logp, terminal, valid, valid.sum(-1))
+    return Collected(ids, full, state, obs, action, pre_tanh, logp, terminal, valid, valid.sum(-1))
 
 
 def _observe(sim: Any, family: Any, state: np.ndarray) -> np.ndarray:
@@ -312,6 +314,7 @@ class Rows:
     state: np.ndarray  # [P, W + 1, state_dim]
     obs: np.ndarray  # [P, W + 1, obs_dim]
     action: np.ndarray  # [P, W, action_dim]
+    pre_tanh: np.ndarray  # [P, W, action_dim]
     logp_mu: np.ndarray  # [P, W]
     terminal: np.ndarray  # [P, W]
 
@@ -345,6 +348,7 @@ def choose_rows(
         state=data.state[traj[:, None], steps1],
         obs=data.obs[traj[:, None], steps1],
         action=data.action[traj[:, None], sc],
+        pre_tanh=data.pre_tanh[traj[:, None], sc],
         logp_mu=data.logp[traj[:, None], sc],
         terminal=data.terminal[traj[:, None], sc],
     )
@@ -599,8 +603,12 @@ def true_values(
     task_arr = np.asarray(q.task, dtype=np.int64)
     full_arr = np.stack(q.full) if len(q) else np.zeros((0, sim.size))
     # K: a pilot on a random subset, so that the standard error is SE_TARGET of the spread
-    deterministic = pi.std == 0.0
-    info: dict[str, Any] = {"queries": len(q), "deterministic_policy": deterministic}
+    deterministic = bool(getattr(pi, "deterministic", False))
+    info: dict[str, Any] = {
+        "queries": len(q),
+        "deterministic_policy": deterministic,
+        "slots": int(sim.n),
+    }
     if deterministic:
         k = 1
         info["k_rule"] = (

@@ -75,6 +75,19 @@ class GaussianPolicy:
     action_dim: int
     std: float
 
+    uses_obs = False  # reads the family state (the checkpoint's policy reads observations)
+
+    @property
+    def deterministic(self) -> bool:
+        return self.std == 0.0
+
+    def draw(
+        self, task_ids: np.ndarray, state: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(action, pre-squash action, log-probability): the action itself twice here."""
+        a = self.sample(task_ids, state, rng)
+        return a, a, self.log_prob(task_ids, state, a)
+
     def mean(self, task_ids: np.ndarray, state: np.ndarray) -> np.ndarray:
         return self.controller(self.goals[task_ids], state, self.action_dim)
 

@@ -113,6 +113,16 @@ class SettableSim:
         """`[n, state_dim]` the family states of the slots."""
         return np.array(self.env.state, dtype=np.float64)
 
+    def obs(self) -> np.ndarray:
+        """`[n, obs_dim]` the observations of the slots."""
+        if self.kind == "analytic":
+            return np.asarray(self.family.observe(self.env.state))
+        return np.asarray(self.family.observe(self.env.state, self.env.extra))
+
+    def policy_input(self, policy: Any) -> np.ndarray:
+        """What `policy` reads: observations (`policy.uses_obs`) or family states."""
+        return self.obs() if getattr(policy, "uses_obs", False) else self.state()
+
     def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> StepOut:
         return self.env.step(actions, active)
 
@@ -205,7 +215,7 @@ def mc_values(
         active = roll >= 0
         if not active.any():
             break
-        action = policy.sample(tasks, sim.state(), rng)
+        action = policy.sample(tasks, sim.policy_input(policy), rng)
         out = sim.step(action, active)
         r = out.dense_reward if spec.dense else out.reward
         live = np.flatnonzero(active)
