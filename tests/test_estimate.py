@@ -283,3 +283,21 @@ def test_drat_estimate_writes_its_table_json_and_figure(cli, tmp_path):
     md = (out / "estimate.md").read_text()
     assert "| mismatch | η | target |" in md and "drae,kernel=one" in md
     assert (out / "estimate.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow
+def test_drat_estimate_judges_targets_with_a_checkpoint_s_policy_and_critic(cli, tmp_path):
+    run = tmp_path / "run"
+    env = "point-robot-goal-params-sparse"
+    cli("train", "--env", env, "--method", "drat", "--preset", "smoke", "--quiet", "--run-dir", run)
+    out = tmp_path / "est"
+    args = ["estimate", "--env", env, "--target", "td", "--target", "drae-mb", "--pairs", "2"]
+    args += ["--trajectories", "1", "--k-max", "8", "--out", out]
+    cli(*args, "--checkpoint", run / "checkpoints" / "latest.pt")
+    data = json.loads((out / "estimate.json").read_text())
+    assert data["etas"] == [None] and data["checkpoint"].endswith("latest.pt")
+    rows = data["levels"][0]["results"]
+    assert [r["eta"] for r in rows] == [None, None] and all(math.isfinite(r["rmse"]) for r in rows)
+    snapshot = run / "checkpoints" / "iter_000000.pt"  # weights only: no encoder buffers
+    res = cli(*args, "--checkpoint", snapshot, expect=2)
+    assert "needs the run's buffers" in " ".join(res.output.split())

@@ -707,6 +707,8 @@ def _floats(text: str, what: str) -> list[float]:
 @click.option(
     "--trajectories", type=int, default=8, show_default=True, help="μ trajectories per task"
 )
+@click.option("--k-max", type=int, default=256, show_default=True, help="most rollouts per state")
+@click.option("--threads", type=int, default=1, show_default=True, help="torch CPU threads")
 @click.option(
     "--out",
     "out_dir",
@@ -729,6 +731,8 @@ def estimate_cmd(
     pi_std,
     mu_std,
     trajectories,
+    k_max,
+    threads,
     out_dir,
     quiet,
 ):
@@ -739,7 +743,7 @@ def estimate_cmd(
     each target's signed bias, RMSE and RMSE / spread of its critic targets per dynamics
     mismatch and critic noise η (docs/estimate.md).
     """
-    from drat_cli.estimate import EstimateSettings, plan, run_estimate, write_outputs
+    from drat_cli.estimate import EstimateSettings, eta_text, plan, run_estimate, write_outputs
 
     out = Path(out_dir) if out_dir else Path("estimates") / f"{env}-s{seed}"
     settings = EstimateSettings(
@@ -756,6 +760,8 @@ def estimate_cmd(
         pi_std=pi_std,
         mu_std=mu_std,
         trajectories=trajectories,
+        k_max=k_max,
+        threads=threads,
     )
     p = plan(settings)
     result = _with_progress(lambda report: run_estimate(p, report), quiet)
@@ -768,7 +774,7 @@ def estimate_cmd(
             m = "none" if r["mismatch"] is None else f"{r['mismatch']:g}"
             table.add_row(
                 m,
-                f"{r['eta']:g}",
+                eta_text(r["eta"]),
                 escape(r["target"]),
                 f"{r['bias']:.3g} [{r['bias_ci'][0]:.3g}, {r['bias_ci'][1]:.3g}]",
                 f"{r['rmse']:.3g} [{r['rmse_ci'][0]:.3g}, {r['rmse_ci'][1]:.3g}]",

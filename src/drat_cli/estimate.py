@@ -93,6 +93,7 @@ class EstimateSettings:
     oracle_std: float = 0.1  # the oracle density's std in p_ψ's normalised units
     k_max: int = 256
     batch: int = 2048  # rollout slots stepped together
+    threads: int = 1  # torch CPU threads (the checkpoint's policy, the targets, p_ψ)
     overrides: Sequence[str] = ()
 
 
@@ -105,6 +106,7 @@ class Plan:
     levels: list[float | None]  # None: the family has no dynamics mismatch to vary
     controller_label: str
     notes: list[str] = field(default_factory=list)
+    run_cfg: Any = None  # the checkpoint's config (--checkpoint)
 
 
 # -- refusals ---------------------------------------------------------------------------
@@ -118,6 +120,11 @@ def plan(settings: EstimateSettings) -> Plan:
     s = settings
     if s.pairs < 1:
         raise ConfigError(f"--pairs must be at least 1 (got {s.pairs}).")
+    if s.k_max < 1 or s.threads < 1 or s.batch < 1:
+        raise ConfigError(
+            f"--k-max, --threads and the batch must be at least 1 (got {s.k_max}, "
+            f"{s.threads}, {s.batch})."
+        )
     if s.trajectories < 1:
         raise ConfigError(f"--trajectories must be at least 1 (got {s.trajectories}).")
     for eta in s.etas:
@@ -157,21 +164,24 @@ def plan(settings: EstimateSettings) -> Plan:
             f"--checkpoint; families with one: {', '.join(settable)} (or give --checkpoint "
             "of a run on this family)."
         )
+    run_cfg = None
     if s.checkpoint is not None:
         from drat_cli.rundir import load_checkpoint
 
-        _, ckpt_cfg = load_checkpoint(Path(s.checkpoint))
-        if str(ckpt_cfg.env.name) != s.env:
+        _, run_cfg = load_checkpoint(Path(s.checkpoint))
+        if str(run_cfg.env.name) != s.env:
             raise ConfigError(
                 f"--checkpoint {str(s.checkpoint)!r} is a run on env "
-                f"{str(ckpt_cfg.env.name)!r}, not on --env {s.env!r}: its policy, critic and "
-                f"dynamics model belong to that family. Give --env {ckpt_cfg.env.name} or a "
+                f"{str(run_cfg.env.name)!r}, not on --env {s.env!r}: its policy, critic and "
+                f"dynamics model belong to that family. Give --env {run_cfg.env.name} or a "
                 f"checkpoint of a run on {s.env}."
             )
-        raise ConfigError(
-            "--checkpoint is not supported yet: `drat estimate` judges targets with the "
-            "reference controllers and the truth-plus-noise critic (docs/estimate.md)."
-        )
+        if str(run_cfg.base.name) != "pearl":
+            raise ConfigError(
+                f"--checkpoint {str(s.checkpoint)!r} is a run of the {run_cfg.base.name!r} "
+                "base; `drat estimate` reads the policy, critic and latents of PEARL runs "
+                "(base pearl) only."
+            )
     specs = [TargetSpec.parse(t) for t in s.targets]
     problems = []
     for spec in specs:
@@ -196,12 +206,19 @@ def plan(settings: EstimateSettings) -> Plan:
     notes = []
     if not has_mismatch:
         notes.append(f"{s.env} has no dynamics parameters: one mismatch level (none).")
+    if run_cfg is not None:
+        levels = [float(run_cfg.env.log_scale_limit)] if has_mismatch else [None]
+        notes.append(
+            "--checkpoint: the run's own tasks and mismatch level, its critic (no η levels), "
+            "its policy under z_j (π) and z_i (μ)"
+        )
     # every target builds from its config (bad override values are refused here too)
     cfg0 = compose_level(s, levels[0], specs[0])
     for spec in specs:
         build_target(s, levels[0], spec)
     del cfg0
-    return Plan(s, specs, levels, REFERENCE_CONTROLLERS[s.env][0], notes)
+    label = "the checkpoint's policy" if run_cfg is not None else REFERENCE_CONTROLLERS[s.env][0]
+    return Plan(s, specs, levels, label, notes, run_cfg)
 
 
 def _fields(cls: Any) -> tuple[Any, ...]:
@@ -218,6 +235,69 @@ def compose_level(s: EstimateSettings, level: float | None, spec: TargetSpec) ->
     if level is not None:
         overrides.append(f"env.log_scale_limit={level}")
     return compose(s.env, "pearl", "none", spec.name, preset=s.preset, overrides=overrides)
+
+
+class CheckpointPolicy:
+    """A PEARL run's policy π(a | s, z_k), one latent per task (z_k ~ q(z | task k's
+    context from the run's encoder buffers), drawn once): the tanh-squashed Gaussian, its
+    log-probability of the pre-squash action as PEARL stores it."""
+
+    uses_obs = True
+    deterministic = False
+
+    def __init__(self, agent: Any, z: Any, seed: int) -> None:
+        import torch
+
+        self.agent, self.z = agent, z  # z: [n_tasks, latent], indexed by task id
+        self.gen = torch.Generator().manual_seed(int(seed))
+
+    def draw(
+        self, task_ids: np.ndarray, obs: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        import torch
+
+        with torch.no_grad():
+            o = torch.as_tensor(obs, dtype=torch.float32)
+            a, pre, lp = self.agent.act(o, self.z[torch.as_tensor(task_ids)], False, self.gen)
+        return a.double().numpy(), pre.double().numpy(), lp.double().numpy().reshape(-1)
+
+    def sample(self, task_ids: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -> Any:
+        return self.draw(task_ids, obs, rng)[0]
+
+
+@dataclass
+class LoadedRun:
+    cfg: Any
+    comps: Any
+    z: Any  # [n_tasks, latent]
+
+
+def load_run(path: Path, seed: int) -> LoadedRun:
+    """The checkpoint's agent with its buffers (the encoder buffers give z_k)."""
+    import torch
+
+    from drat_cli.checkpoint import CheckpointError
+    from drat_cli.rundir import load_checkpoint
+    from drat_cli.train import build, restore
+
+    payload, cfg = load_checkpoint(path)
+    comps = build(cfg, check=False)
+    try:
+        restore(comps, payload, weights_only=False, path=path)
+    except CheckpointError as exc:
+        raise ConfigError(
+            f"{exc} `drat estimate --checkpoint` needs the run's buffers (the encoder "
+            "buffers give each task's latent z): give the run's checkpoints/latest.pt, not "
+            "a weights-only iter_NNNNNN.pt snapshot."
+        ) from None
+    critic = comps.base.critic
+    critic.gen.manual_seed(int(seed))
+    ids = np.arange(len(comps.family.tasks))
+    with torch.no_grad():
+        z = torch.zeros(len(ids), int(comps.base.agent.latent_dim))
+        train = np.asarray(comps.family.train_ids)
+        z[torch.as_tensor(train)] = critic.infer_z(train).float()
+    return LoadedRun(cfg, comps, z)
 
 
 def build_target(s: EstimateSettings, level: float | None, spec: TargetSpec) -> Any:
@@ -774,7 +854,7 @@ def target_errors(
         v=g(critic["v"]).to(f32),
         q=g(critic["q"]).to(f32),
         v_next=g(critic["v_next"]).to(f32),
-        v_target_next=g(critic["v_next"]).to(f32),
+        v_target_next=g(critic["v_target_next"]).to(f32),
         log_pi=g(log_pi).to(f32),
         behaviour_logp=g(rows.logp_mu).to(f32),
         w_d=g(np.asarray(w_d)).to(f32),
@@ -838,8 +918,11 @@ def summarise(err: np.ndarray, spread: float, rng: np.random.Generator) -> dict[
 
 
 # -- one mismatch level -------------------------------------------------------------------
-def run_level(p: Plan, level: float | None, report: Reporter) -> dict[str, Any]:
-    """Collect, fit, roll out the truth and judge every target at one mismatch level."""
+def run_level(
+    p: Plan, level: float | None, report: Reporter, run: LoadedRun | None = None
+) -> dict[str, Any]:
+    """Collect, fit, roll out the truth and judge every target at one mismatch level
+    (`run`: a checkpoint's family, policy, critic and dynamics model)."""
     import torch
 
     from drat_cli.reference_policies import REFERENCE_CONTROLLERS, GaussianPolicy
@@ -850,16 +933,22 @@ def run_level(p: Plan, level: float | None, report: Reporter) -> dict[str, Any]:
     s = p.settings
     t0 = time.perf_counter()
     lvl = "none" if level is None else f"{level:g}"
-    cfg = compose_level(s, level, p.specs[0])
-    family = construct("envs", cfg.env.name, cfg.env)
     rng = np.random.default_rng([int(s.seed), 0 if level is None else int(round(level * 1000))])
     torch.manual_seed(int(s.seed))
-    controller = REFERENCE_CONTROLLERS[s.env][1]
-    goals = np.asarray(family.tasks.goals)
-    if goals.shape[-1] == 0:
-        goals = np.zeros((len(family.tasks), 0))
-    pi = GaussianPolicy(controller, goals, int(family.action_dim), float(s.pi_std))
-    mu = GaussianPolicy(controller, goals, int(family.action_dim), float(s.mu_std))
+    pi: Any
+    mu: Any
+    if run is not None:
+        cfg, family = run.cfg, run.comps.family
+        pi = mu = CheckpointPolicy(run.comps.base.agent, run.z, int(s.seed))
+    else:
+        cfg = compose_level(s, level, p.specs[0])
+        family = construct("envs", cfg.env.name, cfg.env)
+        controller = REFERENCE_CONTROLLERS[s.env][1]
+        goals = np.asarray(family.tasks.goals)
+        if goals.shape[-1] == 0:
+            goals = np.zeros((len(family.tasks), 0))
+        pi = GaussianPolicy(controller, goals, int(family.action_dim), float(s.pi_std))
+        mu = GaussianPolicy(controller, goals, int(family.action_dim), float(s.mu_std))
     gamma = float(cfg.base.discount)
     scale = float(cfg.base.reward_scale)
     dense = str(getattr(cfg.base, "critic_reward", "sparse")) == "dense"
@@ -881,9 +970,13 @@ def run_level(p: Plan, level: float | None, report: Reporter) -> dict[str, Any]:
     model: Any = None
     model_info: dict[str, Any] = {}
     if needs_model:
-        report(f"mismatch {lvl}: fitting the dynamics model", 0, 1)
-        ensemble, fit_out = fit_model(cfg, family, data, int(s.seed))
-        model_info = {k: float(v) for k, v in fit_out.items()}
+        ensemble = run.comps.base.transfer.dynamics if run is not None else None
+        if ensemble is not None:
+            model_info = {"fitted": "the checkpoint's own ensemble"}
+        else:
+            report(f"mismatch {lvl}: fitting the dynamics model", 0, 1)
+            ensemble, fit_out = fit_model(cfg, family, data, int(s.seed))
+            model_info = {k: float(v) for k, v in fit_out.items()}
         if s.oracle_model:
             nxt = oracle_next_obs(sim, family, rows)
             model = OracleDynamics(ensemble, obs_t, act_t, nxt, float(s.oracle_std))
@@ -929,9 +1022,10 @@ def run_level(p: Plan, level: float | None, report: Reporter) -> dict[str, Any]:
             family.reward(rows.target[:, None], rows.state[:, :-1], rows.action, mn_state, dense),
             dtype=np.float64,
         )
-    log_pi = pi.log_prob(
-        np.repeat(rows.target, W), rows.state[:, :-1].reshape(P * W, -1), act_t
-    ).reshape(P, W)
+    if run is None:
+        log_pi = pi.log_prob(
+            np.repeat(rows.target, W), rows.state[:, :-1].reshape(P * W, -1), act_t
+        ).reshape(P, W)
     src_t = torch.as_tensor(rows.source)
     tgt_t = torch.as_tensor(rows.target)
     obs_w = torch.as_tensor(rows.obs[:, :-1], dtype=torch.float32)
@@ -941,11 +1035,15 @@ def run_level(p: Plan, level: float | None, report: Reporter) -> dict[str, Any]:
     results: list[dict[str, Any]] = []
     n_q = int(truth.v_id.max() + 1) if truth.v_id.size else 0
     n_all = max(n_q, int(values.shape[0]))
-    for e_i, eta in enumerate(s.etas):
+    critics: list[tuple[float | None, dict[str, np.ndarray]]] = []
+    if run is not None:  # the run's critic under each row's z_j
+        critic, log_pi = checkpoint_critic(run, rows, model_next_obs)
+        critics.append((None, critic))
+    for e_i, eta_f in enumerate(s.etas if run is None else ()):
         noise_rng = np.random.default_rng([int(s.seed), 7, e_i])
         eps_v = noise_rng.standard_normal(n_all)
         eps_q = noise_rng.standard_normal((P, W))
-        sd = float(eta) * truth.spread
+        sd = float(eta_f) * truth.spread
 
         def noisy(ids: np.ndarray, base: np.ndarray, eps: np.ndarray = eps_v, s_: float = sd):
             return base + s_ * np.where(ids >= 0, eps[np.maximum(ids, 0)], 0.0)
@@ -955,12 +1053,15 @@ def run_level(p: Plan, level: float | None, report: Reporter) -> dict[str, Any]:
             "v_next": noisy(truth.v_id[:, 1:], truth.v_next),
             "q": truth.q + sd * eps_q,
         }
+        critic["v_target_next"] = critic["v_next"]  # the target network is the critic here
         if model_next_obs is not None:
             critic["v_model_next"] = noisy(mn_ids, v_model)
-            assert r_model is not None
+        critics.append((float(eta_f), critic))
+    for e_i, (eta, critic) in enumerate(critics):
+        if r_model is not None:
             critic["reward_model_next"] = r_model
         for spec_t, target in zip(p.specs, targets, strict=True):
-            report(f"mismatch {lvl}, eta {eta:g}: {spec_t.label}", 0, 1)
+            report(f"mismatch {lvl}, {_eta_label(eta)}: {spec_t.label}", 0, 1)
             rho_l = 0.0
             w_d, w_diag = target.dynamics_weights(
                 src_t, tgt_t, obs_w, act_w, nobs_w, model, rho_l, valid=valid_w
@@ -983,7 +1084,7 @@ def run_level(p: Plan, level: float | None, report: Reporter) -> dict[str, Any]:
             row = {
                 "target": spec_t.label,
                 "mismatch": level,
-                "eta": float(eta),
+                "eta": eta,
                 **summarise(err, truth.spread, np.random.default_rng([int(s.seed), 11, e_i])),
                 "w_d_mean": float(wv.mean()) if wv.size else math.nan,
                 "rho_l": rho_l,
@@ -1002,6 +1103,40 @@ def run_level(p: Plan, level: float | None, report: Reporter) -> dict[str, Any]:
         "seconds": time.perf_counter() - t0,
         "results": results,
     }
+
+
+def eta_text(eta: float | None) -> str:
+    """η as the table shows it ("ckpt": the checkpoint's critic)."""
+    return "ckpt" if eta is None else f"{eta:g}"
+
+
+def _eta_label(eta: float | None) -> str:
+    return "the checkpoint's critic" if eta is None else f"eta {eta:g}"
+
+
+def checkpoint_critic(
+    run: LoadedRun, rows: Rows, model_next_obs: np.ndarray | None
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The run's V, min Q, V̄ and log π on the rows, every pair's under its target's z_j
+    (the WindowCritic the transfer component evaluates windows with)."""
+    import torch
+
+    critic = run.comps.base.critic
+    f = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float32)  # noqa: E731
+    z = run.z[torch.as_tensor(rows.target)]
+    obs, nxt = f(rows.obs[:, :-1]), f(rows.obs[:, 1:])
+    act, pre = f(rows.action), f(rows.pre_tanh)
+    vals = critic.window_values(obs, act, pre, nxt, z, True)
+    out = {
+        "v": vals.v.double().numpy(),
+        "q": vals.q.double().numpy(),
+        "v_next": vals.v_next.double().numpy(),
+        "v_target_next": vals.v_target_next.double().numpy(),
+    }
+    if model_next_obs is not None:
+        mn = critic.window_values(obs, act, pre, f(model_next_obs), z, False)
+        out["v_model_next"] = mn.v_target_next.double().numpy()
+    return out, vals.log_pi.double().numpy()
 
 
 def oracle_next_obs(sim: Any, family: Any, rows: Rows) -> np.ndarray:
@@ -1029,16 +1164,24 @@ def oracle_next_obs(sim: Any, family: Any, rows: Rows) -> np.ndarray:
 
 # -- the whole command --------------------------------------------------------------------
 def run_estimate(p: Plan, report: Reporter) -> dict[str, Any]:
+    from drat_cli.perf import set_threads
+
     s = p.settings
     t0 = time.perf_counter()
-    levels = [run_level(p, level, report) for level in p.levels]
+    set_threads(int(s.threads))
+    run = None
+    if s.checkpoint is not None:
+        report("loading the checkpoint", 0, 1)
+        run = load_run(Path(s.checkpoint), int(s.seed))
+    levels = [run_level(p, level, report, run) for level in p.levels]
     result = {
         "env": s.env,
         "targets": [sp.label for sp in p.specs],
         "seed": s.seed,
         "preset": s.preset,
         "pairs": s.pairs,
-        "etas": [float(e) for e in s.etas],
+        "etas": [float(e) for e in s.etas] if run is None else [None],
+        "checkpoint": None if s.checkpoint is None else str(s.checkpoint),
         "mismatch": [lv["mismatch"] for lv in levels],
         "policy": {
             "pi": f"{p.controller_label} + N(0, {s.pi_std:g}^2) per action dim (under z_j: "
@@ -1046,7 +1189,9 @@ def run_estimate(p: Plan, report: Reporter) -> dict[str, Any]:
             "mu": f"{p.controller_label} + N(0, {s.mu_std:g}^2) per action dim (the source "
             "task's goal)",
         },
-        "critic": "truth + N(0, (eta * spread)^2), spread = std of Q_j^pi over the rows",
+        "critic": "truth + N(0, (eta * spread)^2), spread = std of Q_j^pi over the rows"
+        if run is None
+        else "the checkpoint's critic (V, min Q, target V) under z_j",
         "model": "oracle" if s.oracle_model else "ensemble",
         "notes": p.notes,
         "levels": levels,
@@ -1078,7 +1223,7 @@ def markdown(result: dict[str, Any]) -> str:
     for r in rows_table(result):
         m = "none" if r["mismatch"] is None else f"{r['mismatch']:g}"
         lines.append(
-            f"| {m} | {r['eta']:g} | {r['target']} | {_fmt_ci(r['bias'], r['bias_ci'])} | "
+            f"| {m} | {eta_text(r['eta'])} | {r['target']} | {_fmt_ci(r['bias'], r['bias_ci'])} | "
             f"{_fmt_ci(r['rmse'], r['rmse_ci'])} | {r['rel_rmse']:.3f} | {r['w_d_mean']:.3g} | "
             f"{r['rows']} |"
         )
@@ -1124,7 +1269,7 @@ def figure(result: dict[str, Any], path: Path) -> None:
                 err = [np.subtract(y, lo), np.subtract(hi, y)]
                 ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=label)
                 del scale
-        axes[0][c].set_title(f"η = {eta:g}")
+        axes[0][c].set_title(f"η = {eta:g}" if eta is not None else "the checkpoint's critic")
         axes[0][c].set_ylabel("RMSE / spread of Q_j^π")
         axes[1][c].set_ylabel("bias / spread of Q_j^π")
         axes[1][c].axhline(0.0, color="grey", lw=0.8)
