@@ -301,3 +301,14 @@ def test_drat_estimate_judges_targets_with_a_checkpoint_s_policy_and_critic(cli,
     snapshot = run / "checkpoints" / "iter_000000.pt"  # weights only: no encoder buffers
     res = cli(*args, "--checkpoint", snapshot, expect=2)
     assert "needs the run's buffers" in " ".join(res.output.split())
+
+
+def test_the_oracle_model_makes_the_model_based_target_nearly_exact(tmp_path):
+    """With the simulator as p_ψ, an exact critic and ρπ = 0 (deterministic π), drae-mb's
+    r_j + γ V_j(ŝ'_j) is off only by r_j's next state; td bootstraps at task i's s'."""
+    s = small(tmp_path, env="point-robot-params", targets=["td", "drae-mb"], mismatch=[3.0])
+    s.oracle_model = True
+    result = run_estimate(plan(s), lambda *a: None)
+    td, mb = result["levels"][0]["results"]
+    assert result["model"] == "oracle" and td["target"] == "td"
+    assert mb["rmse"] < 0.2 * td["rmse"] and td["rel_rmse"] > 0.005

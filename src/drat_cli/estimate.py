@@ -559,7 +559,9 @@ class _NeedsModel:
     needs_model_next = False
 
 
-def fit_model(cfg: Any, family: Any, data: Collected, seed: int) -> tuple[Any, dict[str, float]]:
+def fit_model(
+    cfg: Any, family: Any, data: Collected, seed: int, normaliser_only: bool = False
+) -> tuple[Any, dict[str, float]]:
     """The per-task ensemble fitted as in training: `SampleTransfer.fit_dynamics` on every
     train task's own transitions (newest 10 % held out, early stopping), the base's
     settings (`base.dynamics_*`)."""
@@ -584,6 +586,11 @@ def fit_model(cfg: Any, family: Any, data: Collected, seed: int) -> tuple[Any, d
             "action": data.action[rows][v].astype(np.float32),
             "next_obs": data.obs[rows, 1:][v].astype(np.float32),
         }
+    if normaliser_only:
+        assert st.dynamics is not None
+        keys = ("obs", "action", "next_obs")
+        st.dynamics.update_normalizer(*([v[k] for v in views.values()] for k in keys))
+        return st.dynamics, {}
     out = st.fit_dynamics(_Store(views), gen)  # type: ignore[arg-type]
     return st.dynamics, out
 
@@ -973,6 +980,8 @@ def run_level(
         ensemble = run.comps.base.transfer.dynamics if run is not None else None
         if ensemble is not None:
             model_info = {"fitted": "the checkpoint's own ensemble"}
+        elif s.oracle_model:  # the oracle needs the ensemble's normalisation only
+            ensemble = fit_model(cfg, family, data, int(s.seed), normaliser_only=True)[0]
         else:
             report(f"mismatch {lvl}: fitting the dynamics model", 0, 1)
             ensemble, fit_out = fit_model(cfg, family, data, int(s.seed))
