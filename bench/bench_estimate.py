@@ -99,15 +99,17 @@ def main() -> None:
         t0 = time.perf_counter()
         result = run_estimate(plan(s), lambda what, done, total: None)
         wall = time.perf_counter() - t0
-        truth_s = sum(lv["truth"]["seconds"] for lv in result["levels"])
-        steps = sum(lv["truth"]["env_steps"] for lv in result["levels"])
+        truths = [lv["truth"] for lv in result["levels"]]
+        pilots = [t.get("pilot", {}) for t in truths]
+        truth_s = sum(t["seconds"] for t in truths) + sum(p.get("seconds", 0) for p in pilots)
+        steps = sum(t["env_steps"] for t in truths) + sum(p.get("env_steps", 0) for p in pilots)
         row = {
             "targets": result["targets"],
             "pairs": pairs,
             "mismatch": list(mismatch),
             "etas": result["etas"],
             "wall_s": wall,
-            "truth_rollout_s": truth_s,
+            "truth_rollout_s": truth_s,  # the pilots' rollouts included
             "truth_env_steps": steps,
             "truth_env_steps_per_s": steps / truth_s if truth_s else None,
             "k": [lv["truth"]["k"] for lv in result["levels"]],

@@ -42,8 +42,8 @@ from drat_cli.config import ConfigError
 DEFAULT_ETAS = (0.0, 0.1, 0.3)
 DEFAULT_MISMATCH = (0.0, 1.0, 2.0, 3.0)
 SE_TARGET = 0.02  # the truth's standard error, as a fraction of its spread
-PILOT_QUERIES = 256  # states the pilot rolls out from to choose K
-PILOT_K = 16
+PILOT_QUERIES = 64  # states the pilot rolls out from to choose K
+PILOT_K = 8
 BOOTSTRAP = 1000
 
 Reporter = Callable[[str, int, int], None]  # (what, done, total)
@@ -710,7 +710,13 @@ def true_values(
             f"K from a pilot of {PILOT_K} rollouts at {len(pick)} states: K = ceil((RMS "
             f"std / ({SE_TARGET:g} x spread))^2), at most {k_max}"
         )
-        info["pilot"] = {"spread": spread_pilot, "rms_std": float(np.sqrt(np.mean(pilot.std**2)))}
+        info["pilot"] = {
+            "spread": spread_pilot,
+            "rms_std": float(np.sqrt(np.mean(pilot.std**2))),
+            "rollouts": pilot.rollouts,
+            "env_steps": pilot.steps,
+            "seconds": pilot.seconds,
+        }
     progress = (lambda d, n: report("truth rollouts", d, n)) if report is not None else None
     res = mc_values(sim, pi, task_arr, full_arr, k, spec, rng, progress)
     gamma, scale = float(spec.gamma), float(spec.reward_scale)
