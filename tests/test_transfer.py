@@ -175,6 +175,9 @@ def test_rows_land_on_the_target_tasks_slots_under_that_slots_z():
         assert float(rows.action[k, 0]) == pytest.approx(code(traj, step, "action"))
     diag = transfer.end_iteration(critic, rng)
     assert "target/target_mean" in diag and "diag/value_error_v" in diag
+    # the signed value error and its magnitude (docs/design.md, "Diagnostics")
+    assert diag["diag/value_error_v"] == abs(diag["diag/value_bias_v"])
+    assert diag["diag/value_bias_v"] != 0.0
 
 
 def test_windows_are_aligned_step_by_step():

@@ -402,8 +402,9 @@ def plot_sweep(sweep_dir: str | Path) -> list[Path]:
                             c = colour.get(method)
                             ax.plot(x, m, color=c, label=method)
                             ax.fill_between(x, m - s, m + s, color=c, alpha=0.2)
-                if key.startswith("diag/value_error"):  # dr's errors dwarf the rest
+                if key.startswith("diag/value_"):  # dr's errors dwarf the rest
                     ax.set_yscale("symlog", linthresh=1.0)
+                if key.startswith("diag/value_error"):
                     ax.set_ylim(bottom=0.0)  # errors are magnitudes; mean − std can dip below
                 ax.set_title(title, fontsize=9)
                 ax.set_xlabel("env steps")

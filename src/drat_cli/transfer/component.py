@@ -99,6 +99,8 @@ NLL_TRAIN_ROWS = 2048
 PLOTS = {
     "diag/value_error_dr": "|mean V_DR − MC return|",
     "diag/value_error_v": "|mean V − MC return|",
+    "diag/value_bias_dr": "mean V_DR − MC return (signed)",
+    "diag/value_bias_v": "mean V − MC return (signed)",
 }
 
 
@@ -155,6 +157,7 @@ class SampleTransfer:
         keys += [f"target/{k}" for k in self.target.metrics]
         if self.mode is TransferMode.TRANSFER:
             keys += ["diag/value_error_v", "diag/value_error_dr"]
+            keys += ["diag/value_bias_v", "diag/value_bias_dr"]
         return tuple(keys)
 
     def initial_collection_done(self, store: TaskBuffers) -> None:
@@ -363,10 +366,16 @@ class SampleTransfer:
         return out
 
     def value_errors(self, critic: WindowCritic, rng: np.random.Generator) -> dict[str, float]:
-        """|mean V̂ − mean Monte-Carlo return| at trajectory starts of transferred data.
+        """mean V̂ − mean Monte-Carlo return at trajectory starts of transferred data:
+        signed (`diag/value_bias_*`, positive: V̂ overestimates) and its magnitude
+        (`diag/value_error_*`, as logged before the signed keys existed).
 
         The paper's Figs. 4–5: for V_DR (the target's recursion over whole trajectories)
-        and for the plain critic V, both under the target task's latent and reward.
+        and for the plain critic V, both under the target task's latent and reward. The
+        Monte-Carlo return is the discounted sum of the relabelled rewards r_j along the
+        stored trajectory: the behaviour policy's return under the *source* task's
+        dynamics, cut at the trajectory's end, not V_j^π (`drat estimate` measures the
+        targets against V_j^π, docs/estimate.md).
         """
         ts = self.transfer_set
         assert ts is not None
@@ -384,11 +393,14 @@ class SampleTransfer:
         gamma = float(critic.discount)
         disc = gamma ** torch.arange(T, dtype=torch.float32, device=dev)
         mc = (w.reward * w.valid * disc).sum(-1)
-        out = {"diag/value_error_v": float((w.v[:, 0].mean() - mc.mean()).abs())}
+        bias_v = float(w.v[:, 0].mean() - mc.mean())
+        out = {"diag/value_error_v": abs(bias_v), "diag/value_bias_v": bias_v}
         values = self.target.values(w, gamma)
         if values is not None:
             v_dr = values[:, 0]
-            out["diag/value_error_dr"] = float((v_dr.mean() - mc.mean()).abs())
+            bias_dr = float(v_dr.mean() - mc.mean())
+            out["diag/value_error_dr"] = abs(bias_dr)
+            out["diag/value_bias_dr"] = bias_dr
         return out
 
     # -- checkpoints ---------------------------------------------------------------------
