@@ -14,7 +14,9 @@ truth's rollouts use, set to saved states of μ's trajectories, tasks spread ove
 train tasks): `d.ctrl[:] = ctrl; mj_step(m, d, frame_skip)` per slot and step, nothing
 else, timed in the same process after the estimate. The ratio is the truth's steps per
 second over the bare loop's (target ≥ 0.7). Analytic families have no `mj_step`; their
-ratio is not measured. Results: bench/results/estimate.json.
+ratio is not measured. The process's CPU time is stored beside the wall time (on a shared
+machine the wall time also counts other processes' load). Results:
+bench/results/estimate.json.
 """
 
 from __future__ import annotations
@@ -96,9 +98,9 @@ def main() -> None:
             pairs=pairs,
             mismatch=mismatch,
         )
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result = run_estimate(plan(s), lambda what, done, total: None)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         truths = [lv["truth"] for lv in result["levels"]]
         pilots = [t.get("pilot", {}) for t in truths]
         truth_s = sum(t["seconds"] for t in truths) + sum(p.get("seconds", 0) for p in pilots)
@@ -109,6 +111,7 @@ def main() -> None:
             "mismatch": list(mismatch),
             "etas": result["etas"],
             "wall_s": wall,
+            "cpu_s": cpu,  # this process's CPU time: what the machine's other load leaves out
             "truth_rollout_s": truth_s,  # the pilots' rollouts included
             "truth_env_steps": steps,
             "truth_env_steps_per_s": steps / truth_s if truth_s else None,
