@@ -312,3 +312,21 @@ def test_the_oracle_model_makes_the_model_based_target_nearly_exact(tmp_path):
     td, mb = result["levels"][0]["results"]
     assert result["model"] == "oracle" and td["target"] == "td"
     assert mb["rmse"] < 0.2 * td["rmse"] and td["rel_rmse"] > 0.005
+
+
+def test_a_run_with_diagnose_every_logs_the_true_value_check(cli, tmp_path):
+    """`run.diagnose_every=1`: every iteration logs V̂ and the target against Monte-Carlo
+    rollouts from transferred starts; without it (the default 0) nothing is logged."""
+    import csv
+
+    env = ("--env", "point-robot-goal-params-sparse", "--method", "drat", "--preset", "smoke")
+    keys = ("diag/true_value", "diag/true_value_se", "diag/true_bias_v", "diag/true_bias_target")
+    cli("train", *env, "--quiet", "--run-dir", tmp_path / "on", "run.diagnose_every=1")
+    rows = list(csv.DictReader((tmp_path / "on" / "progress.csv").open()))
+    assert len(rows) == 2
+    for row in rows:
+        assert all(math.isfinite(float(row[k])) for k in keys)
+        assert float(row["diag/true_value_se"]) >= 0.0
+    cli("train", *env, "--quiet", "--run-dir", tmp_path / "off")
+    header = (tmp_path / "off" / "progress.csv").read_text().splitlines()[0].split(",")
+    assert not any(k in header for k in keys)

@@ -77,9 +77,14 @@ class RunConfig:
     # CPU only
     device: str = "cpu"
     tensorboard: bool = False
+    # every K iterations, a cheap check of the values against the simulator's truth where
+    # the family's state can be set: Monte-Carlo rollouts of π under task j from a few
+    # transferred start states (diag/true_*, drat_cli.truth_check); 0: never
+    diagnose_every: int = 0
 
     RANGES: ClassVar[dict[str, str]] = {
         "seed": ">= 0",
+        "diagnose_every": ">= 0",
         "iterations": ">= 1",
         "eval_every": ">= 1",
         "checkpoint_every": ">= 0",  # 0: no iter_NNNNNN.pt snapshots

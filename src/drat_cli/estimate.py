@@ -257,8 +257,10 @@ class CheckpointPolicy:
         import torch
 
         with torch.no_grad():
-            o = torch.as_tensor(obs, dtype=torch.float32)
-            a, pre, lp = self.agent.act(o, self.z[torch.as_tensor(task_ids)], False, self.gen)
+            dev = self.agent.vf.last.weight.device
+            o = torch.as_tensor(obs, dtype=torch.float32).to(dev)
+            z = self.z[torch.as_tensor(task_ids)].to(dev)
+            a, pre, lp = (x.cpu() for x in self.agent.act(o, z, False, self.gen))
         return a.double().numpy(), pre.double().numpy(), lp.double().numpy().reshape(-1)
 
     def sample(self, task_ids: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -> Any:

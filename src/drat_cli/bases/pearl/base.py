@@ -27,6 +27,7 @@ from drat_cli.bases.pearl.rollout import ONLINE, POSTERIOR, PRIOR, Phase, run_ph
 from drat_cli.buffers import EpisodeSubset, TaskBuffers, transition_fields
 from drat_cli.device import resolve_device, to_device
 from drat_cli.transfer import SampleTransfer, TransferSettings
+from drat_cli.truth_check import true_value_check
 
 
 @dataclass
@@ -291,6 +292,8 @@ class Pearl:
         out.update({key: float(v) / max(n_steps, 1) for key, v in sums.items()})
         # Alg. 1 line 13: ρ_l, and the transfer's diagnostics
         out.update(self.transfer.end_iteration(self.critic, self.rng))
+        # every run.diagnose_every iterations: V̂ and the target against the simulator
+        out.update(true_value_check(self, iteration))
         return out
 
     def draw_batch(self, indices: np.ndarray) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
