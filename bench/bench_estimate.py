@@ -6,7 +6,8 @@ For each family (default: point-robot-goal-params-sparse, point-robot-params,
 hopper-params), `drat estimate` with the experiment's configuration (docs/estimate.md):
 every built-in target (td, is, dr, drae with each kernel, drae-mb, and dr2 with both
 traces where it is registered), the learned ensemble model, η ∈ {0, 0.1, 0.3}, mismatch
-0–3, `--pairs` pairs, seed 0. Reported per family: the wall time of the whole command, the
+0–3, `--pairs` pairs, seed 0, the truth's rollouts in `--workers` (2) processes. Reported
+per family: the wall time of the whole command, the
 part spent in the truth's rollouts, and the rollouts' environment steps per second.
 
 The reference is a bare batched loop over the same simulator slots (as many as the
@@ -86,6 +87,7 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=20)
     parser.add_argument("--quick", action="store_true", help="4 pairs, mismatch 0 and 3")
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--workers", type=int, default=2, help="drat estimate --workers")
     args = parser.parse_args()
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
     for env in args.envs.split(","):
@@ -97,6 +99,7 @@ def main() -> None:
             out=Path("/tmp") / f"bench-estimate-{env}",
             pairs=pairs,
             mismatch=mismatch,
+            workers=args.workers,
         )
         t0, c0 = time.perf_counter(), time.process_time()
         result = run_estimate(plan(s), lambda what, done, total: None)
@@ -108,6 +111,7 @@ def main() -> None:
         row = {
             "targets": result["targets"],
             "pairs": pairs,
+            "workers": args.workers,
             "mismatch": list(mismatch),
             "etas": result["etas"],
             "wall_s": wall,

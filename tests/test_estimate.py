@@ -20,7 +20,7 @@ from drat_cli.reference_policies import (
     straight_line_controller,
 )
 from drat_cli.train import construct
-from drat_cli.truth import RolloutSpec, SettableSim, mc_values
+from drat_cli.truth import RolloutSpec, SettableSim, mc_values, mc_values_parallel
 
 
 def family_of(env: str, *overrides: str):
@@ -82,6 +82,10 @@ def test_the_straight_line_controller_s_values_match_their_closed_form():
     closed = -scale * 0.7 * D * (1.0 - c**L) / (1.0 - c)
     np.testing.assert_allclose(res.mean, closed, rtol=1e-12)
     assert res.k == 1 and np.all(res.std == 0.0)
+    # the same values from two forked workers, each on its share of the states
+    par = mc_values_parallel(SettableSim(family, 4), pi, ids, states, 1, spec, rng, workers=2)
+    np.testing.assert_allclose(par.mean, closed, rtol=1e-12)
+    assert par.rollouts == 6
 
 
 def test_the_reference_controllers_cover_the_families_the_estimate_runs_on():

@@ -710,6 +710,13 @@ def _floats(text: str, what: str) -> list[float]:
 @click.option("--k-max", type=int, default=256, show_default=True, help="most rollouts per state")
 @click.option("--threads", type=int, default=1, show_default=True, help="torch CPU threads")
 @click.option(
+    "--workers",
+    type=int,
+    default=1,
+    show_default=True,
+    help="processes for the truth's rollouts (reference policies)",
+)
+@click.option(
     "--out",
     "out_dir",
     type=click.Path(file_okay=False),
@@ -733,6 +740,7 @@ def estimate_cmd(
     trajectories,
     k_max,
     threads,
+    workers,
     out_dir,
     quiet,
 ):
@@ -762,6 +770,7 @@ def estimate_cmd(
         trajectories=trajectories,
         k_max=k_max,
         threads=threads,
+        workers=workers,
     )
     p = plan(settings)
     result = _with_progress(lambda report: run_estimate(p, report), quiet)

@@ -94,6 +94,7 @@ class EstimateSettings:
     k_max: int = 256
     batch: int = 2048  # rollout slots stepped together
     threads: int = 1  # torch CPU threads (the checkpoint's policy, the targets, p_ψ)
+    workers: int = 1  # processes the truth's rollouts run in (reference policies only)
     overrides: Sequence[str] = ()
 
 
@@ -120,10 +121,10 @@ def plan(settings: EstimateSettings) -> Plan:
     s = settings
     if s.pairs < 1:
         raise ConfigError(f"--pairs must be at least 1 (got {s.pairs}).")
-    if s.k_max < 1 or s.threads < 1 or s.batch < 1:
+    if s.k_max < 1 or s.threads < 1 or s.batch < 1 or s.workers < 1:
         raise ConfigError(
-            f"--k-max, --threads and the batch must be at least 1 (got {s.k_max}, "
-            f"{s.threads}, {s.batch})."
+            f"--k-max, --threads, --workers and the batch must be at least 1 (got "
+            f"{s.k_max}, {s.threads}, {s.workers}, {s.batch})."
         )
     if s.trajectories < 1:
         raise ConfigError(f"--trajectories must be at least 1 (got {s.trajectories}).")
@@ -645,10 +646,11 @@ def true_values(
     k_max: int,
     extra_states: Callable[[Queries], Any] | None = None,
     report: Reporter | None = None,
+    workers: int = 1,
 ) -> tuple[Truth, Queries, np.ndarray, np.ndarray]:
     """Q_j^π and V_j^π on the rows; returns the truth, the queries and their values / SEs
     (`extra_states` may add queries, such as the model's next states, before the rollouts)."""
-    from drat_cli.truth import choose_k, mc_values
+    from drat_cli.truth import choose_k, mc_values_parallel
 
     P, W = rows.valid.shape
     dense = bool(spec.dense)
@@ -705,7 +707,9 @@ def true_values(
         )
     else:
         pick = rng.choice(len(q), size=min(PILOT_QUERIES, len(q)), replace=False)
-        pilot = mc_values(sim, pi, task_arr[pick], full_arr[pick], PILOT_K, spec, rng)
+        pilot = mc_values_parallel(
+            sim, pi, task_arr[pick], full_arr[pick], PILOT_K, spec, rng, None, workers
+        )
         spread_pilot = float(np.std(pilot.mean))
         k = choose_k(pilot.std, spread_pilot, SE_TARGET, k_max)
         info["k_rule"] = (
@@ -720,7 +724,7 @@ def true_values(
             "seconds": pilot.seconds,
         }
     progress = (lambda d, n: report("truth rollouts", d, n)) if report is not None else None
-    res = mc_values(sim, pi, task_arr, full_arr, k, spec, rng, progress)
+    res = mc_values_parallel(sim, pi, task_arr, full_arr, k, spec, rng, progress, workers)
     gamma, scale = float(spec.gamma), float(spec.reward_scale)
     # the pilot's K is a guess: where the standard error of Q is still above SE_TARGET of
     # Q's spread, roll out more (once, up to k_max in all) and pool the two runs
@@ -728,7 +732,9 @@ def true_values(
     se_now = _q_se_rms(rows, q_next_id, res.std / math.sqrt(k), gamma)
     if not deterministic and spread_now > 0 and se_now > SE_TARGET * spread_now and k < k_max:
         k_all = min(k_max, math.ceil(k * (se_now / (SE_TARGET * spread_now)) ** 2 * 1.1))
-        more = mc_values(sim, pi, task_arr, full_arr, k_all - k, spec, rng, progress)
+        more = mc_values_parallel(
+            sim, pi, task_arr, full_arr, k_all - k, spec, rng, progress, workers
+        )
         res = pool(res, more)
         info["k_topped_up_from"] = k
         k = k_all
@@ -1030,7 +1036,7 @@ def run_level(
 
     report(f"mismatch {lvl}: rolling out the truth", 0, 1)
     truth, _, values, _ = true_values(
-        family, sim, pi, rows, spec, rng, int(s.k_max), add_model_next, report
+        family, sim, pi, rows, spec, rng, int(s.k_max), add_model_next, report, int(s.workers)
     )
     v_model = np.where(mn_ids >= 0, values[np.maximum(mn_ids, 0)], 0.0)
     r_model = None

@@ -241,6 +241,72 @@ def mc_values(
     return MCResult(mean, np.sqrt(var), k, total, steps, time.perf_counter() - t0)
 
 
+_FORKED: dict[str, Any] = {}  # what `mc_values_parallel` hands its forked workers
+
+
+def _forked_chunk(job: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray, int, int]:
+    lo, hi, seed = job
+    st = _FORKED
+    res = mc_values(
+        st["sim"],
+        st["policy"],
+        st["tasks"][lo:hi],
+        st["full"][lo:hi],
+        st["k"],
+        st["spec"],
+        np.random.default_rng(seed),
+    )
+    return res.mean, res.std, res.rollouts, res.steps
+
+
+def mc_values_parallel(
+    sim: SettableSim,
+    policy: Any,
+    task_ids: np.ndarray,
+    full_states: np.ndarray,
+    k: int,
+    spec: RolloutSpec,
+    rng: np.random.Generator,
+    progress: Any = None,
+    workers: int = 1,
+) -> MCResult:
+    """`mc_values` over `workers` forked processes, each on its own copy of the simulator
+    and a contiguous share of the queries (sorted by task), each with its own generator
+    drawn from `rng` (so the values depend on `workers`). Only for numpy policies: torch
+    is never called in a forked child. `workers` 1 is `mc_values` itself."""
+    import multiprocessing
+    import time
+
+    n = len(task_ids)
+    if workers <= 1 or n < 2 * workers or getattr(policy, "uses_obs", False):
+        return mc_values(sim, policy, task_ids, full_states, k, spec, rng, progress)
+    t0 = time.perf_counter()
+    order = np.argsort(np.asarray(task_ids), kind="stable")
+    tasks, full = np.asarray(task_ids)[order], np.asarray(full_states)[order]
+    cuts = np.linspace(0, n, workers + 1).round().astype(int)
+    seeds = rng.integers(0, 2**63 - 1, size=workers)
+    jobs = [(int(cuts[w]), int(cuts[w + 1]), int(seeds[w])) for w in range(workers)]
+    _FORKED.update(sim=sim, policy=policy, tasks=tasks, full=full, k=k, spec=spec)
+    try:
+        with multiprocessing.get_context("fork").Pool(workers) as pool:
+            outs = pool.map(_forked_chunk, jobs)
+    finally:
+        _FORKED.clear()
+    mean, std = np.empty(n), np.empty(n)
+    mean[order] = np.concatenate([o[0] for o in outs])
+    std[order] = np.concatenate([o[1] for o in outs])
+    if progress is not None:
+        progress(n * k, n * k)
+    return MCResult(
+        mean,
+        std,
+        k,
+        sum(o[2] for o in outs),
+        sum(o[3] for o in outs),
+        time.perf_counter() - t0,
+    )
+
+
 def choose_k(pilot_std: np.ndarray, spread: float, target: float = 0.02, k_max: int = 256) -> int:
     """The K whose standard error (RMS over queries of std/√K) is `target` of `spread`."""
     if spread <= 0.0 or not np.isfinite(spread):
