@@ -14,7 +14,7 @@ The reference is a bare batched loop over the same simulator slots (as many as t
 truth's rollouts use, set to saved states of μ's trajectories, tasks spread over the
 train tasks): `d.ctrl[:] = ctrl; mj_step(m, d, frame_skip)` per slot and step, nothing
 else, timed in the same process after the estimate. The ratio is the truth's steps per
-second over the bare loop's (target ≥ 0.7). Analytic families have no `mj_step`; their
+second per worker process over the bare loop's (target ≥ 0.7). Analytic families have no `mj_step`; their
 ratio is not measured. The process's CPU time is stored beside the wall time (on a shared
 machine the wall time also counts other processes' load). Results:
 bench/results/estimate.json.
@@ -127,7 +127,8 @@ def main() -> None:
         ):
             bare = bare_rate(env, slots=int(result["levels"][-1]["truth"]["slots"]), steps=20)
             row["bare_mj_step_env_steps_per_s"] = bare
-            row["ratio_to_bare"] = row["truth_env_steps_per_s"] / bare
+            # per process: the bare loop runs in one, the truth's rollouts in `workers`
+            row["ratio_to_bare"] = row["truth_env_steps_per_s"] / args.workers / bare
         results[env] = row
         print(env, {k: v for k, v in row.items() if k != "targets"}, flush=True)
         args.out.parent.mkdir(parents=True, exist_ok=True)
