@@ -15,9 +15,9 @@ truth's rollouts use, set to saved states of μ's trajectories, tasks spread ove
 train tasks): `d.ctrl[:] = ctrl; mj_step(m, d, frame_skip)` per slot and step, nothing
 else, timed in the same process after the estimate. The ratio is the truth's steps per
 second per worker process over the bare loop's (target ≥ 0.7). Analytic families have
-no `mj_step`; their ratio is not measured. The process's CPU time is stored beside the wall time (on a shared
-machine the wall time also counts other processes' load). Results:
-bench/results/estimate.json.
+no `mj_step`; their ratio is not measured. The process's CPU time is stored beside the
+wall time (on a shared machine the wall time also counts other processes' load; the
+forked workers' CPU time is not in it). Results: bench/results/estimate.json.
 """
 
 from __future__ import annotations
