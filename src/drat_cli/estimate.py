@@ -214,10 +214,8 @@ def plan(settings: EstimateSettings) -> Plan:
             "its policy under z_j (π) and z_i (μ)"
         )
     # every target builds from its config (bad override values are refused here too)
-    cfg0 = compose_level(s, levels[0], specs[0])
     for spec in specs:
         build_target(s, levels[0], spec)
-    del cfg0
     label = "the checkpoint's policy" if run_cfg is not None else REFERENCE_CONTROLLERS[s.env][0]
     return Plan(s, specs, levels, label, notes, run_cfg)
 
@@ -690,7 +688,8 @@ def true_values(
         for k_ in range(m):
             if not term[k_]:
                 q_next_id[p_[k_], t_[k_]] = q.add(int(tasks[k_]), nxt[k_])
-    extra = extra_states(q) if extra_states is not None else None
+    if extra_states is not None:
+        extra_states(q)
     task_arr = np.asarray(q.task, dtype=np.int64)
     full_arr = np.stack(q.full) if len(q) else np.zeros((0, sim.size))
     # K: a pilot on a random subset, so that the standard error is SE_TARGET of the spread
@@ -744,7 +743,7 @@ def true_values(
     vq = np.where(q_next_id >= 0, values[np.maximum(q_next_id, 0)], 0.0)
     se_q = np.where(q_next_id >= 0, gamma * se[np.maximum(q_next_id, 0)], 0.0)
     q_true = scale * r_step + gamma * vq
-    s_state = family_state_rows(sim, rows)
+    s_state = rows.state
     reward_j = np.asarray(
         family.reward(
             rows.target[:, None],
@@ -785,7 +784,6 @@ def true_values(
         k=k,
         info=info,
     )
-    del extra
     return truth, q, values, se
 
 
@@ -818,10 +816,6 @@ def pool(a: Any, b: Any) -> Any:
     ss += ka * (a.mean - mean) ** 2 + kb * (b.mean - mean) ** 2
     std = np.sqrt(np.maximum(ss, 0.0) / max(1, k - 1))
     return MCResult(mean, std, k, a.rollouts + b.rollouts, a.steps + b.steps, a.seconds + b.seconds)
-
-
-def family_state_rows(sim: Any, rows: Rows) -> np.ndarray:
-    return np.asarray(rows.state)
 
 
 # -- the targets against the truth --------------------------------------------------------
@@ -1020,9 +1014,6 @@ def run_level(
     mn_state = None
     mn_ids = np.full((P, W), -1, dtype=np.int64)
     if model_next_obs is not None:
-        from drat_cli.truth import SettableSim as _S
-
-        del _S
         mn_state = state_from_obs(family, model_next_obs, rows.state[:, :-1])
 
     def add_model_next(q: Queries) -> None:
@@ -1276,10 +1267,7 @@ def figure(result: dict[str, Any], path: Path) -> None:
         for label in result["targets"]:
             rs = [r for r in rows if r["target"] == label and r["eta"] == eta]
             x = [0.0 if r["mismatch"] is None else r["mismatch"] for r in rs]
-            for ax, key, scale in (
-                (axes[0][c], "rmse", "spread"),
-                (axes[1][c], "bias", "spread"),
-            ):
+            for ax, key in ((axes[0][c], "rmse"), (axes[1][c], "bias")):
                 spread = [
                     lv["truth"]["spread_q"] or 1.0
                     for lv in result["levels"]
@@ -1291,7 +1279,6 @@ def figure(result: dict[str, Any], path: Path) -> None:
                 hi = [r[f"{key}_ci"][1] / sp for r, sp in zip(rs, spread, strict=True)]
                 err = [np.subtract(y, lo), np.subtract(hi, y)]
                 ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=label)
-                del scale
         axes[0][c].set_title(f"η = {eta:g}" if eta is not None else "the checkpoint's critic")
         axes[0][c].set_ylabel("RMSE / spread of Q_j^π")
         axes[1][c].set_ylabel("bias / spread of Q_j^π")
