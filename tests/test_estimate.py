@@ -20,7 +20,13 @@ from drat_cli.reference_policies import (
     straight_line_controller,
 )
 from drat_cli.train import construct
-from drat_cli.truth import RolloutSpec, SettableSim, mc_values, mc_values_parallel
+from drat_cli.truth import (
+    RolloutSpec,
+    SettableSim,
+    mc_values,
+    mc_values_parallel,
+    rollout_pool,
+)
 
 
 def family_of(env: str, *overrides: str):
@@ -83,7 +89,11 @@ def test_the_straight_line_controller_s_values_match_their_closed_form():
     np.testing.assert_allclose(res.mean, closed, rtol=1e-12)
     assert res.k == 1 and np.all(res.std == 0.0)
     # the same values from two forked workers, each on its share of the states
-    par = mc_values_parallel(SettableSim(family, 4), pi, ids, states, 1, spec, rng, workers=2)
+    pool = rollout_pool(family, 2, 4)
+    try:
+        par = mc_values_parallel(SettableSim(family, 4), pi, ids, states, 1, spec, rng, None, pool)
+    finally:
+        pool.terminate()
     np.testing.assert_allclose(par.mean, closed, rtol=1e-12)
     assert par.rollouts == 6
 

@@ -644,7 +644,7 @@ def true_values(
     k_max: int,
     extra_states: Callable[[Queries], Any] | None = None,
     report: Reporter | None = None,
-    workers: int = 1,
+    pool: Any = None,
 ) -> tuple[Truth, Queries, np.ndarray, np.ndarray]:
     """Q_j^π and V_j^π on the rows; returns the truth, the queries and their values / SEs
     (`extra_states` may add queries, such as the model's next states, before the rollouts)."""
@@ -707,7 +707,7 @@ def true_values(
     else:
         pick = rng.choice(len(q), size=min(PILOT_QUERIES, len(q)), replace=False)
         pilot = mc_values_parallel(
-            sim, pi, task_arr[pick], full_arr[pick], PILOT_K, spec, rng, None, workers
+            sim, pi, task_arr[pick], full_arr[pick], PILOT_K, spec, rng, None, pool
         )
         spread_pilot = float(np.std(pilot.mean))
         k = choose_k(pilot.std, spread_pilot, SE_TARGET, k_max)
@@ -723,7 +723,7 @@ def true_values(
             "seconds": pilot.seconds,
         }
     progress = (lambda d, n: report("truth rollouts", d, n)) if report is not None else None
-    res = mc_values_parallel(sim, pi, task_arr, full_arr, k, spec, rng, progress, workers)
+    res = mc_values_parallel(sim, pi, task_arr, full_arr, k, spec, rng, progress, pool)
     gamma, scale = float(spec.gamma), float(spec.reward_scale)
     # the pilot's K is a guess: where the standard error of Q is still above SE_TARGET of
     # Q's spread, roll out more (once, up to k_max in all) and pool the two runs
@@ -731,10 +731,8 @@ def true_values(
     se_now = _q_se_rms(rows, q_next_id, res.std / math.sqrt(k), gamma)
     if not deterministic and spread_now > 0 and se_now > SE_TARGET * spread_now and k < k_max:
         k_all = min(k_max, math.ceil(k * (se_now / (SE_TARGET * spread_now)) ** 2 * 1.1))
-        more = mc_values_parallel(
-            sim, pi, task_arr, full_arr, k_all - k, spec, rng, progress, workers
-        )
-        res = pool(res, more)
+        more = mc_values_parallel(sim, pi, task_arr, full_arr, k_all - k, spec, rng, progress, pool)
+        res = pool_results(res, more)
         info["k_topped_up_from"] = k
         k = k_all
     values, se = res.mean, res.std / math.sqrt(k)
@@ -805,7 +803,7 @@ def _q_se_rms(rows: Rows, q_next_id: np.ndarray, se: np.ndarray, gamma: float) -
     return float(np.sqrt(np.mean(sq[rows.valid] ** 2))) if rows.valid.any() else 0.0
 
 
-def pool(a: Any, b: Any) -> Any:
+def pool_results(a: Any, b: Any) -> Any:
     """Two MCResults of the same queries as one (K = K_a + K_b)."""
     from drat_cli.truth import MCResult
 
@@ -943,7 +941,7 @@ def run_level(
     from drat_cli.reference_policies import REFERENCE_CONTROLLERS, GaussianPolicy
     from drat_cli.targets.estimators import rho_l_update
     from drat_cli.train import construct
-    from drat_cli.truth import RolloutSpec, SettableSim
+    from drat_cli.truth import RolloutSpec, SettableSim, rollout_pool
 
     s = p.settings
     t0 = time.perf_counter()
@@ -972,11 +970,14 @@ def run_level(
     T = int(family.max_path_length)
     width = max(1, min(T, max(int(t.horizon) for t in targets)))
 
+    # the rollout workers fork now, while this process is small (no simulator built yet)
+    n_slots = min(int(s.batch), max(1, int(s.pairs) * width * 4))
+    pool = rollout_pool(family, int(s.workers), n_slots) if run is None else None
     report(f"mismatch {lvl}: collecting μ's trajectories", 0, 1)
     n_col = len(family.train_ids) * int(s.trajectories)
     data = collect(SettableSim(family, n_col), family, mu, int(s.trajectories), rng)
     rows = choose_rows(data, family, int(s.pairs), width, rng)
-    sim = SettableSim(family, min(int(s.batch), max(1, rows.valid.size * 4)))
+    sim = SettableSim(family, n_slots)
     needs_model = any(bool(t.needs_dynamics) or bool(t.needs_model_next) for t in targets)
     needs_next = any(bool(t.needs_model_next) for t in targets)
     P, W = rows.valid.shape
@@ -1026,9 +1027,13 @@ def run_level(
                     mn_ids[pp, tt] = q.add(int(rows.target[pp]), full[pp, tt])
 
     report(f"mismatch {lvl}: rolling out the truth", 0, 1)
-    truth, _, values, _ = true_values(
-        family, sim, pi, rows, spec, rng, int(s.k_max), add_model_next, report, int(s.workers)
-    )
+    try:
+        truth, _, values, _ = true_values(
+            family, sim, pi, rows, spec, rng, int(s.k_max), add_model_next, report, pool
+        )
+    finally:
+        if pool is not None:
+            pool.terminate()
     v_model = np.where(mn_ids >= 0, values[np.maximum(mn_ids, 0)], 0.0)
     r_model = None
     if mn_state is not None:

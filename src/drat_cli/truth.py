@@ -241,22 +241,31 @@ def mc_values(
     return MCResult(mean, np.sqrt(var), k, total, steps, time.perf_counter() - t0)
 
 
-_FORKED: dict[str, Any] = {}  # what `mc_values_parallel` hands its forked workers
+_CHILD: dict[str, Any] = {}  # a rollout worker's family and simulator
 
 
-def _forked_chunk(job: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray, int, int]:
-    lo, hi, seed = job
-    st = _FORKED
-    res = mc_values(
-        st["sim"],
-        st["policy"],
-        st["tasks"][lo:hi],
-        st["full"][lo:hi],
-        st["k"],
-        st["spec"],
-        np.random.default_rng(seed),
-    )
+def _child_init(family: Any, n_slots: int) -> None:
+    _CHILD.update(family=family, n=int(n_slots), sim=None)
+
+
+def _child_chunk(job: tuple[Any, ...]) -> tuple[np.ndarray, np.ndarray, int, int]:
+    policy, tasks, full, k, spec, seed = job
+    if _CHILD["sim"] is None:
+        _CHILD["sim"] = SettableSim(_CHILD["family"], _CHILD["n"])
+    res = mc_values(_CHILD["sim"], policy, tasks, full, k, spec, np.random.default_rng(seed))
     return res.mean, res.std, res.rollouts, res.steps
+
+
+def rollout_pool(family: Any, workers: int, n_slots: int) -> Any:
+    """`workers` forked processes that each build their own `n_slots`-slot simulator of
+    `family` (fork them before the parent builds its large simulators: a fork copies the
+    parent's address space). None for fewer than 2 workers."""
+    if workers < 2:
+        return None
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    return ctx.Pool(int(workers), initializer=_child_init, initargs=(family, int(n_slots)))
 
 
 def mc_values_parallel(
@@ -268,30 +277,28 @@ def mc_values_parallel(
     spec: RolloutSpec,
     rng: np.random.Generator,
     progress: Any = None,
-    workers: int = 1,
+    pool: Any = None,
 ) -> MCResult:
-    """`mc_values` over `workers` forked processes, each on its own copy of the simulator
-    and a contiguous share of the queries (sorted by task), each with its own generator
-    drawn from `rng` (so the values depend on `workers`). Only for numpy policies: torch
-    is never called in a forked child. `workers` 1 is `mc_values` itself."""
-    import multiprocessing
+    """`mc_values` over a `rollout_pool`: each worker takes a contiguous share of the
+    queries (sorted by task) with its own generator drawn from `rng` (so the values depend
+    on the number of workers). Only for numpy policies (torch is never called in a forked
+    child); without a pool it is `mc_values` itself."""
     import time
 
     n = len(task_ids)
-    if workers <= 1 or n < 2 * workers or getattr(policy, "uses_obs", False):
+    workers = int(getattr(pool, "_processes", 0) or 0)
+    if pool is None or n < 2 * workers or getattr(policy, "uses_obs", False):
         return mc_values(sim, policy, task_ids, full_states, k, spec, rng, progress)
     t0 = time.perf_counter()
     order = np.argsort(np.asarray(task_ids), kind="stable")
     tasks, full = np.asarray(task_ids)[order], np.asarray(full_states)[order]
     cuts = np.linspace(0, n, workers + 1).round().astype(int)
     seeds = rng.integers(0, 2**63 - 1, size=workers)
-    jobs = [(int(cuts[w]), int(cuts[w + 1]), int(seeds[w])) for w in range(workers)]
-    _FORKED.update(sim=sim, policy=policy, tasks=tasks, full=full, k=k, spec=spec)
-    try:
-        with multiprocessing.get_context("fork").Pool(workers) as pool:
-            outs = pool.map(_forked_chunk, jobs)
-    finally:
-        _FORKED.clear()
+    jobs = [
+        (policy, tasks[cuts[w] : cuts[w + 1]], full[cuts[w] : cuts[w + 1]], k, spec, int(seeds[w]))
+        for w in range(workers)
+    ]
+    outs = pool.map(_child_chunk, jobs)
     mean, std = np.empty(n), np.empty(n)
     mean[order] = np.concatenate([o[0] for o in outs])
     std[order] = np.concatenate([o[1] for o in outs])
