@@ -344,3 +344,23 @@ def test_a_run_with_diagnose_every_logs_the_true_value_check(cli, tmp_path):
     cli("train", *env, "--quiet", "--run-dir", tmp_path / "off")
     header = (tmp_path / "off" / "progress.csv").read_text().splitlines()[0].split(",")
     assert not any(k in header for k in keys)
+
+
+def test_forked_rollout_workers_run_mujoco_with_idle_slots():
+    """Each worker builds its own simulator; fewer rollouts than slots leaves slots idle."""
+    family = family_of("point-robot-params", "env.log_scale_limit=1")
+    sim = SettableSim(family, 64)
+    ids = np.asarray(family.train_ids)[np.arange(64) % len(family.train_ids)]
+    sim.set_tasks(ids)
+    sim.reset(np.random.default_rng(0))
+    full = sim.get_state()
+    pi = GaussianPolicy(REFERENCE_CONTROLLERS["point-robot-params"][1], family.tasks.goals, 2, 0.1)
+    spec = RolloutSpec(0.9, 10.0, False, 20, 64)
+    pool = rollout_pool(family, 2, 64)
+    try:
+        r = mc_values_parallel(
+            sim, pi, ids[:10], full[:10], 3, spec, np.random.default_rng(1), None, pool
+        )
+    finally:
+        pool.terminate()
+    assert r.rollouts == 30 and np.all(np.isfinite(r.mean)) and np.all(r.std > 0)

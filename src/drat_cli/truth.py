@@ -63,6 +63,9 @@ class SettableSim:
             self.size = int(mujoco.mj_stateSize(self.env.models[0], self._spec))
             self._nq, self._nv = int(family.nq), int(family.nv)
         self.task_ids = np.zeros(self.n, dtype=np.int64)
+        # every slot starts from a valid state: a batched step may leave slots idle (their
+        # rollouts not started), which must still hold a state the simulator accepts
+        self.env.reset(np.random.default_rng(0))
 
     # -- the family state (what rewards read) inside a full state -------------------------
     def family_state(self, full: np.ndarray) -> np.ndarray:
