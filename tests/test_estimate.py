@@ -3,6 +3,7 @@ what the command refuses before any rollout."""
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import sys
@@ -89,11 +90,13 @@ def test_the_straight_line_controller_s_values_match_their_closed_form():
     np.testing.assert_allclose(res.mean, closed, rtol=1e-12)
     assert res.k == 1 and np.all(res.std == 0.0)
     # the same values from two forked workers, each on its share of the states
-    pool = rollout_pool(family, 2, 4)
+    pool = rollout_pool(2)
+    assert pool is not None
+    pool.key, pool.build_family, pool.n_slots = "pr", functools.partial(family_of, "point-robot"), 4
     try:
         par = mc_values_parallel(SettableSim(family, 4), pi, ids, states, 1, spec, rng, None, pool)
     finally:
-        pool.terminate()
+        pool.close()
     np.testing.assert_allclose(par.mean, closed, rtol=1e-12)
     assert par.rollouts == 6
 
@@ -356,11 +359,14 @@ def test_forked_rollout_workers_run_mujoco_with_idle_slots():
     full = sim.get_state()
     pi = GaussianPolicy(REFERENCE_CONTROLLERS["point-robot-params"][1], family.tasks.goals, 2, 0.1)
     spec = RolloutSpec(0.9, 10.0, False, 20, 64)
-    pool = rollout_pool(family, 2, 64)
+    pool = rollout_pool(2)
+    assert pool is not None
+    build = functools.partial(family_of, "point-robot-params", "env.log_scale_limit=1")
+    pool.key, pool.build_family, pool.n_slots = "prp", build, 64
     try:
         r = mc_values_parallel(
             sim, pi, ids[:10], full[:10], 3, spec, np.random.default_rng(1), None, pool
         )
     finally:
-        pool.terminate()
+        pool.close()
     assert r.rollouts == 30 and np.all(np.isfinite(r.mean)) and np.all(r.std > 0)

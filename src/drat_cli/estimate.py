@@ -27,6 +27,7 @@ option values) is refused by `plan` before any rollout.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -931,8 +932,20 @@ def summarise(err: np.ndarray, spread: float, rng: np.random.Generator) -> dict[
 
 
 # -- one mismatch level -------------------------------------------------------------------
+def family_of_level(s: EstimateSettings, level: float | None, spec: TargetSpec) -> Any:
+    """The family at mismatch `level` (what a rollout worker builds for itself)."""
+    from drat_cli.train import construct
+
+    cfg = compose_level(s, level, spec)
+    return construct("envs", cfg.env.name, cfg.env)
+
+
 def run_level(
-    p: Plan, level: float | None, report: Reporter, run: LoadedRun | None = None
+    p: Plan,
+    level: float | None,
+    report: Reporter,
+    run: LoadedRun | None = None,
+    pool: Any = None,
 ) -> dict[str, Any]:
     """Collect, fit, roll out the truth and judge every target at one mismatch level
     (`run`: a checkpoint's family, policy, critic and dynamics model)."""
@@ -941,7 +954,7 @@ def run_level(
     from drat_cli.reference_policies import REFERENCE_CONTROLLERS, GaussianPolicy
     from drat_cli.targets.estimators import rho_l_update
     from drat_cli.train import construct
-    from drat_cli.truth import RolloutSpec, SettableSim, rollout_pool
+    from drat_cli.truth import RolloutSpec, SettableSim
 
     s = p.settings
     t0 = time.perf_counter()
@@ -970,9 +983,10 @@ def run_level(
     T = int(family.max_path_length)
     width = max(1, min(T, max(int(t.horizon) for t in targets)))
 
-    # the rollout workers fork now, while this process is small (no simulator built yet)
     n_slots = min(int(s.batch), max(1, int(s.pairs) * width * 4))
-    pool = rollout_pool(family, int(s.workers), n_slots) if run is None else None
+    if pool is not None:  # the workers build this level's family themselves
+        pool.key, pool.n_slots = ("level", level), n_slots
+        pool.build_family = functools.partial(family_of_level, s, level, p.specs[0])
     report(f"mismatch {lvl}: collecting μ's trajectories", 0, 1)
     n_col = len(family.train_ids) * int(s.trajectories)
     data = collect(SettableSim(family, n_col), family, mu, int(s.trajectories), rng)
@@ -1027,13 +1041,9 @@ def run_level(
                     mn_ids[pp, tt] = q.add(int(rows.target[pp]), full[pp, tt])
 
     report(f"mismatch {lvl}: rolling out the truth", 0, 1)
-    try:
-        truth, _, values, _ = true_values(
-            family, sim, pi, rows, spec, rng, int(s.k_max), add_model_next, report, pool
-        )
-    finally:
-        if pool is not None:
-            pool.terminate()
+    truth, _, values, _ = true_values(
+        family, sim, pi, rows, spec, rng, int(s.k_max), add_model_next, report, pool
+    )
     v_model = np.where(mn_ids >= 0, values[np.maximum(mn_ids, 0)], 0.0)
     r_model = None
     if mn_state is not None:
@@ -1192,7 +1202,15 @@ def run_estimate(p: Plan, report: Reporter) -> dict[str, Any]:
     if s.checkpoint is not None:
         report("loading the checkpoint", 0, 1)
         run = load_run(Path(s.checkpoint), int(s.seed))
-    levels = [run_level(p, level, report, run) for level in p.levels]
+    from drat_cli.truth import rollout_pool
+
+    # the rollout workers fork now, while this process is small (no simulator built yet)
+    pool = rollout_pool(int(s.workers)) if run is None else None
+    try:
+        levels = [run_level(p, level, report, run, pool) for level in p.levels]
+    finally:
+        if pool is not None:
+            pool.close()
     result = {
         "env": s.env,
         "targets": [sp.label for sp in p.specs],

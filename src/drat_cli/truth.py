@@ -244,31 +244,43 @@ def mc_values(
     return MCResult(mean, np.sqrt(var), k, total, steps, time.perf_counter() - t0)
 
 
-_CHILD: dict[str, Any] = {}  # a rollout worker's family and simulator
-
-
-def _child_init(family: Any, n_slots: int) -> None:
-    _CHILD.update(family=family, n=int(n_slots), sim=None)
+_CHILD: dict[str, Any] = {}  # a rollout worker's family and simulator, by family key
 
 
 def _child_chunk(job: tuple[Any, ...]) -> tuple[np.ndarray, np.ndarray, int, int]:
-    policy, tasks, full, k, spec, seed = job
-    if _CHILD["sim"] is None:
-        _CHILD["sim"] = SettableSim(_CHILD["family"], _CHILD["n"])
+    key, build_family, n_slots, policy, tasks, full, k, spec, seed = job
+    if _CHILD.get("key") != key:
+        _CHILD.clear()
+        _CHILD.update(key=key, sim=SettableSim(build_family(), int(n_slots)))
     res = mc_values(_CHILD["sim"], policy, tasks, full, k, spec, np.random.default_rng(seed))
     return res.mean, res.std, res.rollouts, res.steps
 
 
-def rollout_pool(family: Any, workers: int, n_slots: int) -> Any:
-    """`workers` forked processes that each build their own `n_slots`-slot simulator of
-    `family` (fork them before the parent builds its large simulators: a fork copies the
-    parent's address space). None for fewer than 2 workers."""
+@dataclass
+class RolloutPool:
+    """Forked rollout workers and how they build the family (`build_family()`, picklable,
+    such as a `functools.partial` of a module-level function; `key` names the family:
+    a worker rebuilds its simulator when the key changes). Fork the pool before the
+    parent builds large simulators: a fork copies the parent's address space, and the
+    kernel refuses one that looks too large."""
+
+    pool: Any
+    workers: int
+    key: Any = None
+    build_family: Any = None
+    n_slots: int = 1
+
+    def close(self) -> None:
+        self.pool.terminate()
+
+
+def rollout_pool(workers: int) -> RolloutPool | None:
+    """`workers` forked processes (None for fewer than 2)."""
     if workers < 2:
         return None
     import multiprocessing
 
-    ctx = multiprocessing.get_context("fork")
-    return ctx.Pool(int(workers), initializer=_child_init, initargs=(family, int(n_slots)))
+    return RolloutPool(multiprocessing.get_context("fork").Pool(int(workers)), int(workers))
 
 
 def mc_values_parallel(
@@ -289,7 +301,7 @@ def mc_values_parallel(
     import time
 
     n = len(task_ids)
-    workers = int(getattr(pool, "_processes", 0) or 0)
+    workers = pool.workers if pool is not None else 0
     if pool is None or n < 2 * workers or getattr(policy, "uses_obs", False):
         return mc_values(sim, policy, task_ids, full_states, k, spec, rng, progress)
     t0 = time.perf_counter()
@@ -297,11 +309,12 @@ def mc_values_parallel(
     tasks, full = np.asarray(task_ids)[order], np.asarray(full_states)[order]
     cuts = np.linspace(0, n, workers + 1).round().astype(int)
     seeds = rng.integers(0, 2**63 - 1, size=workers)
+    head = (pool.key, pool.build_family, pool.n_slots, policy)
     jobs = [
-        (policy, tasks[cuts[w] : cuts[w + 1]], full[cuts[w] : cuts[w + 1]], k, spec, int(seeds[w]))
+        (*head, tasks[cuts[w] : cuts[w + 1]], full[cuts[w] : cuts[w + 1]], k, spec, int(seeds[w]))
         for w in range(workers)
     ]
-    outs = pool.map(_child_chunk, jobs)
+    outs = pool.pool.map(_child_chunk, jobs)
     mean, std = np.empty(n), np.empty(n)
     mean[order] = np.concatenate([o[0] for o in outs])
     std[order] = np.concatenate([o[1] for o in outs])
