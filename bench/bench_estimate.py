@@ -30,7 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from drat_cli import registry
-from drat_cli.estimate import EstimateSettings, compose_level, plan, run_estimate
+from drat_cli.estimate import (
+    EstimateSettings,
+    compose_level,
+    plan,
+    run_estimate,
+    write_outputs,
+)
 from drat_cli.train import construct
 from drat_cli.truth import SettableSim
 
@@ -104,6 +110,7 @@ def main() -> None:
         t0, c0 = time.perf_counter(), time.process_time()
         result = run_estimate(plan(s), lambda what, done, total: None)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        write_outputs(result, s.out)  # the estimate itself: its table, JSON and figure
         truths = [lv["truth"] for lv in result["levels"]]
         pilots = [t.get("pilot", {}) for t in truths]
         truth_s = sum(t["seconds"] for t in truths) + sum(p.get("seconds", 0) for p in pilots)
