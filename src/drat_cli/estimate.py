@@ -1,6 +1,6 @@
 """`drat estimate`: value targets judged against the simulator's truth, without training.
 
-docs/estimate.md describes the experiment; shared/SPEC.md §8 states it. For one family and
+docs/estimate.md describes the experiment. For one family and
 each dynamics-mismatch level (`env.log_scale_limit`):
 
 1. behaviour data: trajectories of μ in every train task (μ = the family's reference
