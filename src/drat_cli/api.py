@@ -510,6 +510,7 @@ class TransferWindows:
     target_task: torch.Tensor  # [B] long
     # V̄(ŝ'_j, z_j) at p_ψ^j's mean next state; only for targets with `needs_model_next`
     v_target_model_next: torch.Tensor | None = None
+    reward_model_next: torch.Tensor | None = None
 
 
 class TargetOutput(NamedTuple):
