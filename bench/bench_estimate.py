@@ -17,7 +17,7 @@ else, timed in the same process after the estimate. The ratio is the truth's ste
 second per worker process over the bare loop's (target ≥ 0.7). Analytic families have
 no `mj_step`; their ratio is not measured. The process's CPU time is stored beside the
 wall time (on a shared machine the wall time also counts other processes' load; the
-forked workers' CPU time is not in it). Results: bench/results/estimate.json.
+workers' CPU time is not in it). Results: bench/results/estimate.json.
 """
 
 from __future__ import annotations

@@ -89,7 +89,7 @@ def test_the_straight_line_controller_s_values_match_their_closed_form():
     closed = -scale * 0.7 * D * (1.0 - c**L) / (1.0 - c)
     np.testing.assert_allclose(res.mean, closed, rtol=1e-12)
     assert res.k == 1 and np.all(res.std == 0.0)
-    # the same values from two forked workers, each on its share of the states
+    # the same values from two worker processes, each on its share of the states
     pool = rollout_pool(2)
     assert pool is not None
     pool.key, pool.build_family, pool.n_slots = "pr", functools.partial(family_of, "point-robot"), 4
@@ -349,7 +349,7 @@ def test_a_run_with_diagnose_every_logs_the_true_value_check(cli, tmp_path):
     assert not any(k in header for k in keys)
 
 
-def test_forked_rollout_workers_run_mujoco_with_idle_slots():
+def test_rollout_workers_run_mujoco_with_idle_slots():
     """Each worker builds its own simulator; fewer rollouts than slots leaves slots idle."""
     family = family_of("point-robot-params", "env.log_scale_limit=1")
     sim = SettableSim(family, 64)

@@ -1204,7 +1204,7 @@ def run_estimate(p: Plan, report: Reporter) -> dict[str, Any]:
         run = load_run(Path(s.checkpoint), int(s.seed))
     from drat_cli.truth import rollout_pool
 
-    # the rollout workers fork now, while this process is small (no simulator built yet)
+    # the rollout workers (each builds its own simulator of each level's family)
     pool = rollout_pool(int(s.workers)) if run is None else None
     try:
         levels = [run_level(p, level, report, run, pool) for level in p.levels]

@@ -258,11 +258,9 @@ def _child_chunk(job: tuple[Any, ...]) -> tuple[np.ndarray, np.ndarray, int, int
 
 @dataclass
 class RolloutPool:
-    """Forked rollout workers and how they build the family (`build_family()`, picklable,
-    such as a `functools.partial` of a module-level function; `key` names the family:
-    a worker rebuilds its simulator when the key changes). Fork the pool before the
-    parent builds large simulators: a fork copies the parent's address space, and the
-    kernel refuses one that looks too large."""
+    """Rollout worker processes and how they build the family (`build_family()`,
+    picklable, such as a `functools.partial` of a module-level function; `key` names the
+    family: a worker rebuilds its simulator when the key changes)."""
 
     pool: Any
     workers: int
@@ -275,12 +273,14 @@ class RolloutPool:
 
 
 def rollout_pool(workers: int) -> RolloutPool | None:
-    """`workers` forked processes (None for fewer than 2)."""
+    """`workers` spawned processes (None for fewer than 2)."""
     if workers < 2:
         return None
     import multiprocessing
 
-    return RolloutPool(multiprocessing.get_context("fork").Pool(int(workers)), int(workers))
+    # spawned, not forked: a fork of a process whose threads (torch's, JAX's) hold locks
+    # can deadlock; what a job carries is pickled (the policy, `build_family`, the states)
+    return RolloutPool(multiprocessing.get_context("spawn").Pool(int(workers)), int(workers))
 
 
 def mc_values_parallel(
@@ -296,8 +296,8 @@ def mc_values_parallel(
 ) -> MCResult:
     """`mc_values` over a `rollout_pool`: each worker takes a contiguous share of the
     queries (sorted by task) with its own generator drawn from `rng` (so the values depend
-    on the number of workers). Only for numpy policies (torch is never called in a forked
-    child); without a pool it is `mc_values` itself."""
+    on the number of workers). Only for numpy policies (a checkpoint's torch policy runs
+    in this process); without a pool it is `mc_values` itself."""
     import time
 
     n = len(task_ids)
