@@ -556,9 +556,13 @@ class _Transfer:
 
 
 class _NeedsModel:
+    """The value target a transfer component needs to fit p_ψ (it computes no target)."""
+
+    name = "estimate"
     horizon = 1
     needs_dynamics = True
     needs_model_next = False
+    metrics: tuple[str, ...] = ()
 
 
 def fit_model(
