@@ -191,3 +191,24 @@ def test_an_episode_subset_samples_as_a_buffer_holding_copies_would():
 
     with pytest.raises(RuntimeError, match=r"empty buffers of tasks \[1\]"):
         subset.sample(np.array([1]), 2, torch.Generator())
+
+
+def test_storage_grown_during_a_rollout_can_still_move_episodes():
+    """A rollout runs under inference_mode; storage it grows must stay a normal tensor, or
+    HFR's move (an in-place update outside inference mode) fails (ant-goal's long paths)."""
+    from drat_cli.buffers import INITIAL_CAPACITY
+
+    fields = transition_fields(2, 2, 2)
+    store = TaskBuffers(3, fields, 100_000)
+
+    def path(length):
+        return {
+            k: np.full((length, *shape), 0.5, dtype=bool if d == torch.bool else np.float32)
+            for k, (shape, d) in fields.items()
+        }
+
+    with torch.inference_mode():
+        ids = [store.add_path(0, path(INITIAL_CAPACITY // 2 + 7)) for _ in range(4)]
+    assert store.capacity > INITIAL_CAPACITY and not store.data["obs"].is_inference()
+    assert store.move_episodes(np.array([ids[0]]), np.array([1])) == 1
+    assert int(store.size[1]) == INITIAL_CAPACITY // 2 + 7

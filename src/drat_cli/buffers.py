@@ -128,12 +128,15 @@ class TaskBuffers:
         if new_cap == self.capacity:
             return
         self._np = {}  # the views would keep every old tensor alive until the last copy
-        for name in list(self.data):  # one field at a time: old and new of one field coexist
-            shape, dtype = self.fields[name]
-            new = torch.zeros((self.n_rows, new_cap, *shape), dtype=dtype)
-            new[:, : self.capacity] = self.data[name]
-            self.data[name] = new
-            del new
+        # storage grown during a rollout (under inference_mode) must stay normal tensors:
+        # moving episodes (HFR) later updates it in place, which inference tensors refuse
+        with torch.inference_mode(False):
+            for name in list(self.data):  # one field at a time: old and new coexist briefly
+                shape, dtype = self.fields[name]
+                new = torch.zeros((self.n_rows, new_cap, *shape), dtype=dtype)
+                new[:, : self.capacity] = self.data[name]
+                self.data[name] = new
+                del new
         self.capacity = new_cap
         self._views()
 
