@@ -370,3 +370,33 @@ def test_rollout_workers_run_mujoco_with_idle_slots():
     finally:
         pool.close()
     assert r.rollouts == 30 and np.all(np.isfinite(r.mean)) and np.all(r.std > 0)
+
+
+def test_a_target_that_raises_while_judged_is_one_paragraph_naming_it(cli, tmp_path, monkeypatch):
+    from drat_cli.targets.drae import DRAETarget
+
+    def broken(self, *args, **kwargs):
+        raise ValueError("needs something this run does not have")
+
+    monkeypatch.setattr(DRAETarget, "dynamics_weights", broken)
+    args = ["estimate", "--env", "sparse-point-robot", "--target", "td", "--target", "drae"]
+    small = ["--pairs", "2", "--trajectories", "2", "--eta", "0", "--pi-std", "0"]
+    res = cli(*args, *small, "--out", tmp_path, expect=2)
+    text = " ".join(res.output.split())
+    assert "Traceback" not in res.output
+    assert "target 'drae' (drat-cli 0.1.0) failed while drat estimate judged 'drae'" in text
+    assert "ValueError: needs something this run does not have" in text
+
+
+def test_the_fitted_model_carries_what_every_kernel_reads(cli, tmp_path):
+    """bandwidth model_rmse reads p_ψ's held-out RMSE, kernel classifier the classifiers:
+    drat estimate fits both, as the transfer component does in training."""
+    res = cli(
+        "estimate", "--env", "point-robot-goal-params-sparse", "--mismatch", "1", "--eta", "0",
+        "--target", "drae,kernel=between-task,bandwidth=model_rmse",
+        "--target", "drae,kernel=classifier", "--pairs", "2", "--trajectories", "2",
+        "--pi-std", "0", "--out", tmp_path,
+    )  # fmt: skip
+    data = json.loads((tmp_path / "estimate.json").read_text())
+    rows = [r for lv in data["levels"] for r in lv["results"]]
+    assert len(rows) == 2 and all(math.isfinite(r["rmse"]) for r in rows), res.output

@@ -31,13 +31,15 @@ import functools
 import json
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from drat_cli import registry
 from drat_cli.config import ConfigError
 
 DEFAULT_ETAS = (0.0, 0.1, 0.3)
@@ -556,13 +558,23 @@ class _Transfer:
 
 
 class _NeedsModel:
-    """The value target a transfer component needs to fit p_ψ (it computes no target)."""
+    """The value target a transfer component needs to fit p_ψ (it computes no target). It
+    asks for what any kernel may read off the fitted model: p_ψ's held-out RMSE
+    (`bandwidth: model_rmse`) and the task classifiers (`kernel: classifier`, with drae's
+    default classifier settings)."""
 
     name = "estimate"
     horizon = 1
     needs_dynamics = True
     needs_model_next = False
+    needs_classifier = True
+    bandwidth = "model_rmse"
     metrics: tuple[str, ...] = ()
+
+    def __init__(self) -> None:
+        from drat_cli.targets.drae import DRAEConfig
+
+        self.cfg = DRAEConfig()
 
 
 def fit_model(
@@ -598,6 +610,7 @@ def fit_model(
         st.dynamics.update_normalizer(*([v[k] for v in views.values()] for k in keys))
         return st.dynamics, {}
     out = st.fit_dynamics(_Store(views), gen)  # type: ignore[arg-type]
+    out.update(st.fit_classifier(_Store(views), gen))  # type: ignore[arg-type]
     return st.dynamics, out
 
 
@@ -1095,34 +1108,35 @@ def run_level(
             critic["reward_model_next"] = r_model
         for spec_t, target in zip(p.specs, targets, strict=True):
             report(f"mismatch {lvl}, {_eta_label(eta)}: {spec_t.label}", 0, 1)
-            rho_l = 0.0
-            w_d, w_diag = target.dynamics_weights(
-                src_t, tgt_t, obs_w, act_w, nobs_w, model, rho_l, valid=valid_w
-            )
-            err, diag, rv = target_errors(
-                target, rows, truth, gamma, scale, w_d, log_pi, critic, rho_l
-            )
-            if bool(getattr(target, "updates_rho_l", False)) and rv is not None:
-                mode = str(getattr(target, "rho_l_mode", "clipped_mean"))
-                new = rho_l_update([rv[0]], [rv[1]], clip=mode != "mean")
-                if new is not None:  # Alg. 1 line 13, then line 10 with the new ρ_l
-                    rho_l = float(new)
-                    w_d, w_diag = target.dynamics_weights(
-                        src_t, tgt_t, obs_w, act_w, nobs_w, model, rho_l, valid=valid_w
-                    )
-                    err, diag, rv = target_errors(
-                        target, rows, truth, gamma, scale, w_d, log_pi, critic, rho_l
-                    )
-            wv = torch.as_tensor(w_d).double().numpy()[rows.valid]
-            row = {
-                "target": spec_t.label,
-                "mismatch": level,
-                "eta": eta,
-                **summarise(err, truth.spread, np.random.default_rng([int(s.seed), 11, e_i])),
-                "w_d_mean": float(wv.mean()) if wv.size else math.nan,
-                "rho_l": rho_l,
-                "diagnostics": {k: float(v) for k, v in {**w_diag, **diag}.items()},
-            }
+            with target_failures(spec_t.label):  # a target's own error: one paragraph
+                rho_l = 0.0
+                w_d, w_diag = target.dynamics_weights(
+                    src_t, tgt_t, obs_w, act_w, nobs_w, model, rho_l, valid=valid_w
+                )
+                err, diag, rv = target_errors(
+                    target, rows, truth, gamma, scale, w_d, log_pi, critic, rho_l
+                )
+                if bool(getattr(target, "updates_rho_l", False)) and rv is not None:
+                    mode = str(getattr(target, "rho_l_mode", "clipped_mean"))
+                    new = rho_l_update([rv[0]], [rv[1]], clip=mode != "mean")
+                    if new is not None:  # Alg. 1 line 13, then line 10 with the new ρ_l
+                        rho_l = float(new)
+                        w_d, w_diag = target.dynamics_weights(
+                            src_t, tgt_t, obs_w, act_w, nobs_w, model, rho_l, valid=valid_w
+                        )
+                        err, diag, rv = target_errors(
+                            target, rows, truth, gamma, scale, w_d, log_pi, critic, rho_l
+                        )
+                wv = torch.as_tensor(w_d).double().numpy()[rows.valid]
+                row = {
+                    "target": spec_t.label,
+                    "mismatch": level,
+                    "eta": eta,
+                    **summarise(err, truth.spread, np.random.default_rng([int(s.seed), 11, e_i])),
+                    "w_d_mean": float(wv.mean()) if wv.size else math.nan,
+                    "rho_l": rho_l,
+                    "diagnostics": {k: float(v) for k, v in {**w_diag, **diag}.items()},
+                }
             results.append(row)
     return {
         "mismatch": level,
@@ -1136,6 +1150,23 @@ def run_level(
         "seconds": time.perf_counter() - t0,
         "results": results,
     }
+
+
+@contextmanager
+def target_failures(label: str) -> Iterator[None]:
+    """A target that raises while it is judged (a ValueError of its own checks, a bug in a
+    plugin) stops `drat estimate` with one paragraph naming it, not a traceback."""
+    try:
+        yield
+    except (ConfigError, registry.PluginError):
+        raise
+    except Exception as exc:
+        name = label.split(",", 1)[0]
+        first = str(exc).strip().splitlines()
+        raise registry.PluginError(
+            f"{registry.label('targets', name)} failed while drat estimate judged {label!r}: "
+            f"{type(exc).__name__}: {first[0] if first else ''}"
+        ) from None
 
 
 def eta_text(eta: float | None) -> str:
