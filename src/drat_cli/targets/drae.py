@@ -202,30 +202,10 @@ class RecursiveTarget:
         if self.weight_kind not in WEIGHT_KINDS:
             raise ValueError(f"target {self.name}: dynamics weight must be one of {WEIGHT_KINDS}")
         self.horizon: int = int(self.cfg.horizon)
-        self.kernel: str = str(getattr(self.cfg, "kernel", "paper"))
-        if self.kernel not in KERNELS:
-            raise ValueError(
-                f"target {self.name}: kernel={self.kernel!r} is not valid; valid values: "
-                f"{', '.join(KERNELS)}"
-            )
-        self.rho_l_mode: str = str(getattr(self.cfg, "rho_l", "clipped_mean"))
-        if self.rho_l_mode not in RHO_L_MODES:
-            raise ValueError(
-                f"target {self.name}: rho_l={self.rho_l_mode!r} is not valid; valid values: "
-                f"{', '.join(RHO_L_MODES)}"
-            )
-        self.weighting: str = str(getattr(self.cfg, "weighting", "target"))
-        if self.weighting not in WEIGHTINGS:
-            raise ValueError(
-                f"target {self.name}: weighting={self.weighting!r} is not valid; valid "
-                f"values: {', '.join(WEIGHTINGS)}"
-            )
-        self.bandwidth: str = str(getattr(self.cfg, "bandwidth", "spread"))
-        if self.bandwidth not in BANDWIDTHS:
-            raise ValueError(
-                f"target {self.name}: bandwidth={self.bandwidth!r} is not valid; valid "
-                f"values: {', '.join(BANDWIDTHS)}"
-            )
+        self.kernel: str = self._choice("kernel", "paper", KERNELS)
+        self.rho_l_mode: str = self._choice("rho_l", "clipped_mean", RHO_L_MODES)
+        self.weighting: str = self._choice("weighting", "target", WEIGHTINGS)
+        self.bandwidth: str = self._choice("bandwidth", "spread", BANDWIDTHS)
         if self.bandwidth == "model_rmse" and self.kernel != "between-task":
             raise ValueError(
                 f"target {self.name}: bandwidth=model_rmse is the between-task kernel's width; "
@@ -237,6 +217,16 @@ class RecursiveTarget:
         )
         self.needs_classifier: bool = drae and self.kernel == "classifier"
         self.updates_rho_l: bool = drae and self.rho_l_mode != "zero"
+
+    def _choice(self, key: str, default: str, valid: tuple[str, ...]) -> str:
+        """The config's `key` (`default` where the config has none), one of `valid`."""
+        value = str(getattr(self.cfg, key, default))
+        if value not in valid:
+            raise ValueError(
+                f"target {self.name}: {key}={value!r} is not valid; valid values: "
+                f"{', '.join(valid)}"
+            )
+        return value
 
     # ------------------------------------------------------------ weights
     @torch.no_grad()
