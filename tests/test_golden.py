@@ -17,6 +17,8 @@ deterministic action, `min_return: 0` on sparse families) and windows began to c
 step index equally (`base.transfer_window_starts: steps`), the fixtures of the methods that
 use them were refreshed: sparse `air`, `dr`, `drat`, `ist` and hopper `air`, `drat`;
 `drat-paper` keeps the old settings (its registry YAML's `settings`), so its fixtures stand.
+When `drat` took the `dr2` target with `trace: retrace` (the target `drat estimate` judged
+closest to the truth, docs/results.md), its two fixtures (sparse, hopper) were refreshed.
 A fixture `ENV-M.VARIANT.csv` is the same run with the overrides `VARIANTS[VARIANT]`: `hfr.copy`
 holds the numbers `hfr` recorded before moves existed, and `M.before11` the numbers before
 issue 11's baselines, which the keys in `VARIANTS` (and `AIR_BEFORE11`) keep: these also

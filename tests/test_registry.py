@@ -231,7 +231,7 @@ def test_list_methods_shows_what_each_method_chooses(cli):
         if len(cells) == 5 and cells[0] not in ("", "method"):
             rows[cells[0]] = tuple(cells[1:])
     assert sorted(rows) == config.registry_names("methods")
-    assert rows["drat"] == ("pearl", "air", "return", "drae-mb")
+    assert rows["drat"] == ("pearl", "air", "return", "dr2")
     assert rows["maml-drat"] == ("maml", "air", "return", "drae")
     assert rows["mql"] == ("mql", "none", "none", "td")
     out = " ".join(cli("list", "method", expect=2).output.split())

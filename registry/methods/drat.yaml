@@ -1,10 +1,16 @@
 # `--method drat`: AIR relabelling (top-return selection where the reward is shared) with
-# this project's default DRaE target, `drae-mb` (ours, beyond the paper: a model-based
-# correction, r_j + γ[V̄(ŝ'_j) + w_d (V_DR(s') − V̄(s'))], with the between-task kernel).
-# It was chosen over the paper's literal weight and the other kernels on seeds 0–2 of the
-# sparse family (docs/results.md, experiment 1a). The paper's Algorithm 1 as stated is
+# the value target that `drat estimate` judged closest to the simulator's truth: `dr2`
+# with `trace: retrace` (ours, beyond the paper: doubly robust in the policy and the
+# dynamics, c_t = min(1, ρπ)). It was chosen on seeds 0–2 of the sparse family at the
+# learned model, critic noise η = 0.1 and mismatch 3, and reported on seeds 3–5
+# (docs/results.md, "Value targets against the truth"). The previous default, `drae-mb`,
+# was chosen by training curves (experiment 1a); the paper's Algorithm 1 as stated is
 # `--method drat-paper`.
 method:
   relabel: air                 # for families whose tasks differ in reward
   relabel_shared_reward: return  # for families that share one reward (differ in dynamics only)
-  target: drae-mb
+  target: dr2
+settings:
+  targets:
+    dr2:
+      trace: retrace

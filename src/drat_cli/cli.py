@@ -21,7 +21,7 @@ err_console = Console(stderr=True)
 DEFAULTS = {
     "base": "pearl",
     "relabel": "air (return for shared-reward envs)",
-    "target": "drae-mb",
+    "target": "dr2 (trace retrace)",
 }
 
 
