@@ -70,7 +70,8 @@ class PearlConfig:
     critic_reward: str = "family"
     # which SAC losses transferred rows join: "all" (Q with the target's targets, V and the
     # policy on their states, as Generalized Hindsight trains its relabelled copies) or
-    # "critic" (the Q loss only, this project's behaviour before issue 11)
+    # "critic" (the Q loss only, this project's behaviour before the fair baselines of
+    # docs/results.md)
     transfer_losses: str = "all"
     # DRaT's sample transfer (transfer/, transfer.TransferSettings): transferred transitions
     # mixed into each task's critic batch, and the per-task dynamics ensemble p_ψ (used by
