@@ -421,7 +421,7 @@ def test_fit_dynamics_reports_both_nlls_and_honours_patience(patience):
         assert out["dynamics/steps"] <= 200 and out["dynamics/steps"] % 5 == 0
 
 
-# -- equal step coverage (docs/design.md): every step index equally likely to be a transferred row --
+# -- equal step coverage (docs/design.md): every step index equally likely a transferred row
 def long_store(n_traj: int = 12, length: int = 50, n_tasks: int = 3) -> TransferSet:
     """`n_traj` trajectories of `length` steps spread over targets 0..n_tasks-1."""
     zeros = np.zeros((n_traj, length), np.float32)
