@@ -746,14 +746,24 @@ def true_values(
     # the pilot's K is a guess: where the standard error of Q is still above SE_TARGET of
     # Q's spread, roll out more (once, up to k_max in all) and pool the two runs
     spread_now = _q_spread(rows, q_next_id, res.mean, scale, gamma, r_step)
-    se_now = _q_se_rms(rows, q_next_id, res.std / math.sqrt(k), gamma)
+    pilot_std = info.get("pilot", {}).get("rms_std")
+
+    def state_std(r: Any, k: int) -> np.ndarray:
+        """Each state's rollout std: its own with K ≥ 2, the pilot's RMS std with K = 1
+        (one rollout has no spread of its own, which would report a standard error of 0)."""
+        if k >= 2 or pilot_std is None:
+            return r.std
+        return np.full_like(r.std, float(pilot_std))
+
+    se_now = _q_se_rms(rows, q_next_id, state_std(res, k) / math.sqrt(k), gamma)
     if not deterministic and spread_now > 0 and se_now > SE_TARGET * spread_now and k < k_max:
         k_all = min(k_max, math.ceil(k * (se_now / (SE_TARGET * spread_now)) ** 2 * 1.1))
         more = mc_values_parallel(sim, pi, task_arr, full_arr, k_all - k, spec, rng, progress, pool)
         res = pool_results(res, more)
         info["k_topped_up_from"] = k
         k = k_all
-    values, se = res.mean, res.std / math.sqrt(k)
+    values, se = res.mean, state_std(res, k) / math.sqrt(k)
+    info["se_from"] = "rollouts" if k >= 2 or pilot_std is None else "pilot (K = 1)"
     take = np.where(v_id >= 0, v_id, 0)
     v_all = np.where(v_id >= 0, values[take], 0.0)
     vq = np.where(q_next_id >= 0, values[np.maximum(q_next_id, 0)], 0.0)
