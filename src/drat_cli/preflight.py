@@ -132,15 +132,14 @@ def _size(n: float) -> str:
 
 
 def _defaults(config_cls: type | None) -> dict[str, Any]:
+    """The base Config's default values (none when it cannot be built without arguments)."""
     if config_cls is None or not is_dataclass(config_cls):
         return {}
-    out = {}
-    for f in fields(config_cls):
-        try:
-            out[f.name] = getattr(config_cls(), f.name)
-        except TypeError:
-            return {}
-    return out
+    try:
+        default = config_cls()
+    except TypeError:
+        return {}
+    return {f.name: getattr(default, f.name) for f in fields(default)}
 
 
 def check_memory(
