@@ -133,3 +133,23 @@ def pip_install_into(source: Path, site: Path) -> None:
         capture_output=True,
         timeout=300,
     )
+
+
+def add_env_plugin(monkeypatch, folder: Path, name: str, module: str, source: str) -> None:
+    """Register `module.py` (written from `source` into `folder`) as the family `name` in
+    drat.envs, beside the installed plugins, for this test only."""
+    from importlib.metadata import EntryPoint
+
+    from drat_cli import registry
+
+    (folder / f"{module}.py").write_text(source)
+    monkeypatch.syspath_prepend(str(folder))
+    real = registry._entry_points
+
+    def with_plugin(group):
+        found = dict(real(group))
+        if group == "drat.envs":
+            found[name] = (EntryPoint(name, f"{module}:Family", group),)
+        return found
+
+    monkeypatch.setattr(registry, "_entry_points", with_plugin)

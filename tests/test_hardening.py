@@ -20,7 +20,7 @@ import pytest
 import torch
 import yaml
 from click.testing import CliRunner
-from conftest import progress_numbers
+from conftest import add_env_plugin, progress_numbers
 
 from drat_cli import checkpoint, registry
 from drat_cli.cli import main
@@ -513,19 +513,7 @@ def test_a_folder_that_cannot_be_created_is_a_clear_error(cli, tmp_path, monkeyp
 
 # -- 9. plugins that exit, pickles ---------------------------------------------------------
 def test_a_plugin_calling_sys_exit_is_listed_as_failed(cli, tmp_path, monkeypatch):
-    from importlib.metadata import EntryPoint
-
-    (tmp_path / "exiting_plugin.py").write_text("import sys\nsys.exit(3)\n")
-    monkeypatch.syspath_prepend(str(tmp_path))
-    real = registry._entry_points
-
-    def with_bad(group):
-        found = dict(real(group))
-        if group == "drat.envs":
-            found["exiting"] = (EntryPoint("exiting", "exiting_plugin:Family", group),)
-        return found
-
-    monkeypatch.setattr(registry, "_entry_points", with_bad)
+    add_env_plugin(monkeypatch, tmp_path, "exiting", "exiting_plugin", "import sys\nsys.exit(3)\n")
     out = cli("list", "envs").output
     text = " ".join(out.split())
     assert "exiting" in text and "SystemExit" in text and "point-robot" in text

@@ -167,19 +167,10 @@ def test_a_tensor_diagnostic_reaches_progress_csv_as_a_number(cli, tmp_path, mon
 
 
 def test_drat_list_shows_a_slow_plugins_import_time(cli, tmp_path, monkeypatch):
-    from importlib.metadata import EntryPoint
+    from conftest import add_env_plugin
 
-    (tmp_path / "slow_plugin.py").write_text("import time\ntime.sleep(1.3)\nFamily = object\n")
-    monkeypatch.syspath_prepend(str(tmp_path))
-    real = registry._entry_points
-
-    def with_slow(group):
-        found = dict(real(group))
-        if group == "drat.envs":
-            found["slow-env"] = (EntryPoint("slow-env", "slow_plugin:Family", group),)
-        return found
-
-    monkeypatch.setattr(registry, "_entry_points", with_slow)
+    slow = "import time\ntime.sleep(1.3)\nFamily = object\n"
+    add_env_plugin(monkeypatch, tmp_path, "slow-env", "slow_plugin", slow)
     text = " ".join(cli("list", "envs").output.split())
     assert "slow-env" in text and text.count("slow import") == 1, text  # built-ins: fast
     import sys
