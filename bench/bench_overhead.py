@@ -1,6 +1,9 @@
-"""DRaT's cost over PEARL: seconds per training iteration, alternating, same settings.
+"""DRaT's cost over AIR: seconds per training iteration, alternating, same settings.
 
 .venv/bin/python bench/bench_overhead.py [--quick]   →  bench/results/overhead.json
+
+`air` and `drat` at the `cpu` preset (its gradient steps, its transfer budget), one torch
+thread as a sweep's run has, medians of 5 alternating rounds; target ≤ 1.15 (issue 26).
 """
 
 import json

@@ -5,8 +5,10 @@
 For every env × method of SWEEP (a `drat sweep` folder, or one assembled with the same
 layout and sweep.json): the test-return scores of `drat plot` (final, mean of the last
 three evaluations, AUC) and, averaged over the last quarter of each run's iterations, the
-median w_d, the fractions of w_d at its lower and upper clip, ρ_l, the between-task spread
-τ, the held-out NLL of p_ψ and the value errors |mean V̂ − MC return| of V_DR and V.
+mean and median w_d, the fractions of w_d at its lower and upper clip, ρ_l, the between-task
+spread τ, the held-out NLL of p_ψ, the value errors |mean V̂ − MC return| of V_DR and V and
+their signed versions, and, where the run logged `run.diagnose_every`'s check, the signed
+bias of V̂ and of the target against the simulator's Monte-Carlo V_j^π.
 Every entry is mean ± std over seeds; a dash where the method does not log the key.
 """
 
@@ -22,6 +24,7 @@ import numpy as np
 from drat_cli.plots import run_scores, sweep_runs
 
 DIAGNOSTICS = {
+    "w_d mean": "target/w_d_mean",
     "w_d median": "target/w_d_q50",
     "w_d at ρ_l": "target/w_d_frac_clipped_low",
     "w_d at ρ_max": "target/w_d_frac_clipped_high",
@@ -30,6 +33,10 @@ DIAGNOSTICS = {
     "p_ψ held-out NLL": "dynamics/heldout_nll_mean",
     "V_DR error": "diag/value_error_dr",
     "V error": "diag/value_error_v",
+    "V_DR bias": "diag/value_bias_dr",
+    "V bias": "diag/value_bias_v",
+    "V bias vs truth": "diag/true_bias_v",
+    "target bias vs truth": "diag/true_bias_target",
 }
 SCORES = {"final": "final", "last 3": "last", "AUC": "auc"}
 

@@ -44,8 +44,14 @@ def cumulative(stats: pstats.Stats, suffix: str, name: str) -> float:
     return sum(v[3] for (f, _, fn), v in raw.items() if fn == name and f.endswith(suffix))
 
 
-def split(env: str, steps: int, extra: tuple[str, ...] = ()) -> dict[str, dict[str, float]]:
-    agents = warm_overhead_agents(env, steps, extra)
+def split(
+    env: str,
+    steps: int | None,
+    extra: tuple[str, ...] = (),
+    methods: tuple[str, ...] = ("pearl", "drat"),
+    preset: str | None = None,
+) -> dict[str, dict[str, float]]:
+    agents = warm_overhead_agents(env, steps, extra, methods=methods, preset=preset)
     out: dict[str, dict[str, float]] = {}
     for method, base in agents.items():
         profile = cProfile.Profile()
@@ -65,22 +71,25 @@ def main() -> None:
     parser.add_argument(
         "envs", nargs="*", default=["point-robot-goal-params-sparse", "hopper-params"]
     )
-    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--steps", type=int, default=150, help="0: the preset's own")
+    parser.add_argument("--methods", default="pearl,drat", help="the two methods compared")
+    parser.add_argument("--preset", default=None)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     result = {}
     for env in args.envs:
-        parts = split(env, args.steps, tuple(args.set))
+        ref, new = args.methods.split(",")
+        parts = split(env, args.steps or None, tuple(args.set), (ref, new), args.preset)
         result[env] = parts
         sets = f", {' '.join(args.set)}" if args.set else ""
         print(f"\n{env}, {args.steps} gradient steps, {args.threads} torch threads{sets} (seconds)")
-        print(f"{'':44s} {'pearl':>8s} {'drat':>8s}")
+        print(f"{'':44s} {ref:>8s} {new:>8s}")
         for label in ("iteration", *(p[0] for p in PARTS)):
-            print(f"{label:44s} {parts['pearl'][label]:8.2f} {parts['drat'][label]:8.2f}")
-        p, d = parts["pearl"], parts["drat"]
-        print(f"per gradient step, drat / pearl: {d['gradient steps'] / p['gradient steps']:.2f}")
+            print(f"{label:44s} {parts[ref][label]:8.2f} {parts[new][label]:8.2f}")
+        a, b = parts[ref]["gradient steps"], parts[new]["gradient steps"]
+        print(f"per gradient step, {new} / {ref}: {b / a:.2f}")
     print(json.dumps(result, indent=2))
 
 

@@ -30,3 +30,21 @@ def test_bench_preset_cpu_quick_writes_its_json(cli, tmp_path):
 def test_bench_rejects_an_unknown_preset(cli, tmp_path):
     out = cli("bench", "--preset", "huge", "--out", tmp_path, expect=2).output
     assert "huge" in out and "Traceback" not in out
+
+
+def test_overhead_benchmark_builds_each_method_with_its_own_settings():
+    """bench_overhead compares `air` and `drat` as a sweep runs them: the cpu preset and
+    each method's `settings` (drat's dr2 trace, the paper AIR's pool for drat-paper)."""
+    from drat_cli.bench import overhead_config
+
+    env = "point-robot-goal-params-sparse"
+    drat = overhead_config(env, "drat", None)
+    assert (drat.target.name, drat.target.trace) == ("dr2", "retrace")
+    assert drat.base.num_train_steps_per_itr == 300  # the cpu preset's, not a fixed count
+    assert drat.base.transfer_batch_size == 32
+    air = overhead_config(env, "air", 30)
+    assert (air.relabel.name, air.target.name) == ("air", "td")
+    assert air.base.num_train_steps_per_itr == 30
+    assert air.base.transfer_batch_size == drat.base.transfer_batch_size
+    paper = overhead_config(env, "drat-paper", None)
+    assert paper.relabel.pool_size == 0 and air.relabel.pool_size == 40

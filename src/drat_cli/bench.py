@@ -379,21 +379,52 @@ def run_pearl_bench(out_dir: Path, quick: bool = False, device: str = "cpu") -> 
     return result
 
 
-def warm_overhead_agents(
-    env: str, train_steps: int, overrides: tuple[str, ...] = ()
-) -> dict[str, Any]:
-    """`pearl` and `drat` PEARL bases on `env` at the same settings (`train_steps` gradient
-    steps per iteration, 400 initial steps, seed 0, then `overrides`), each past its initial
-    collection and first iteration, so that what is timed next is a steady iteration."""
+OVERHEAD_METHODS = ("air", "drat")  # issue 26: DRaT's cost over the relabelling it adds to
+
+
+def overhead_config(
+    env: str,
+    method: str,
+    train_steps: int | None,
+    overrides: tuple[str, ...] = (),
+    preset: str | None = "cpu",
+) -> Any:
+    """The run config the overhead benchmark builds `method` from: the preset's settings and
+    the method's own `settings` (e.g. `drat`'s dr2 trace), `train_steps` gradient steps per
+    iteration where given, 400 initial steps, seed 0, then `overrides`."""
     from drat_cli.config import compose, method_plugins
+
+    rel, tgt = method_plugins(method, env)
+    fixed = ["base.num_initial_steps=400"]
+    if train_steps is not None:
+        fixed.append(f"base.num_train_steps_per_itr={train_steps}")
+    return compose(
+        env,
+        "pearl",
+        rel,
+        tgt,
+        preset=preset,
+        method=method,
+        overrides=[*fixed, "run.seed=0", *overrides],
+    )
+
+
+def warm_overhead_agents(
+    env: str,
+    train_steps: int | None,
+    overrides: tuple[str, ...] = (),
+    methods: tuple[str, ...] = OVERHEAD_METHODS,
+    preset: str | None = "cpu",
+) -> dict[str, Any]:
+    """PEARL bases of `methods` on `env` (`overhead_config`), each past its initial
+    collection and first iteration, so that what is timed next is a steady iteration. The
+    methods share the preset's transfer budget (`transfer_batch_size`), so the rows they
+    transfer cost both alike."""
     from drat_cli.train import build
 
     agents = {}
-    for method in ("pearl", "drat"):
-        rel, tgt = method_plugins(method, env)
-        fixed = [f"base.num_train_steps_per_itr={train_steps}", "base.num_initial_steps=400"]
-        cfg = compose(env, "pearl", rel, tgt, overrides=[*fixed, "run.seed=0", *overrides])
-        base = build(cfg).base
+    for method in methods:
+        base = build(overhead_config(env, method, train_steps, overrides, preset)).base
         base.initial_collection()
         base.train_iteration(0)
         agents[method] = base
@@ -403,38 +434,46 @@ def warm_overhead_agents(
 def bench_overhead(
     envs: tuple[str, ...] = ("point-robot-goal-params-sparse", "hopper-params"),
     rounds: int = 4,
-    train_steps: int = 100,
-    threads: int = 2,
+    train_steps: int | None = None,
+    threads: int = 1,
+    methods: tuple[str, ...] = OVERHEAD_METHODS,
+    preset: str | None = "cpu",
 ) -> dict[str, Any]:
-    """Seconds per training iteration of `drat` vs `pearl` at the same settings.
+    """Seconds per training iteration of `methods[1]` vs `methods[0]` at the same settings.
 
     Both agents are built in this process, warmed up (initial collection and one iteration),
     then timed iteration by iteration, alternating, so drift and noise hit both alike. An
     iteration is everything the method does: collection, relabelling, the dynamics model,
-    ρ_l, and `train_steps` gradient steps.
+    ρ_l, and the preset's gradient steps (or `train_steps`).
     """
     from drat_cli.config import method_plugins
 
     torch.set_num_threads(threads)
-    out: dict[str, Any] = {"train_steps_per_iteration": train_steps, "envs": {}}
+    ref, new = methods
+    out: dict[str, Any] = {
+        "preset": preset,
+        "threads": threads,
+        "train_steps_per_iteration": train_steps or "the preset's",
+        "methods": list(methods),
+        "envs": {},
+    }
     for env in envs:
-        agents = warm_overhead_agents(env, train_steps)
-        times: dict[str, list[float]] = {"pearl": [], "drat": []}
+        agents = warm_overhead_agents(env, train_steps, methods=methods, preset=preset)
+        times: dict[str, list[float]] = {m: [] for m in methods}
         for r in range(rounds):
-            order = ("pearl", "drat") if r % 2 == 0 else ("drat", "pearl")
-            for method in order:
+            for method in methods if r % 2 == 0 else methods[::-1]:
                 t0 = time.perf_counter()
                 agents[method].train_iteration(r + 1)
                 times[method].append(time.perf_counter() - t0)
-        p, d = statistics.median(times["pearl"]), statistics.median(times["drat"])
+        a, b = statistics.median(times[ref]), statistics.median(times[new])
         out["envs"][env] = {
-            "pearl_s_per_iteration": p,
-            "drat_s_per_iteration": d,
-            "ratio": d / p,
+            f"{ref}_s_per_iteration": a,
+            f"{new}_s_per_iteration": b,
+            "ratio": b / a,
             "per_round": times,
-            "drat_plugins": method_plugins("drat", env),
+            "plugins": {m: list(method_plugins(m, env)) for m in methods},
         }
-    out["target_ratio"] = 1.3
+    out["target_ratio"] = 1.15
     return out
 
 
@@ -442,7 +481,7 @@ def run_overhead_bench(out_dir: Path, quick: bool = False) -> dict[str, Any]:
     from drat_cli.perf import tune_allocator
 
     tune_allocator()
-    result = bench_overhead(rounds=2 if quick else 3, train_steps=30 if quick else 150)
+    result = bench_overhead(rounds=2 if quick else 5, train_steps=30 if quick else None)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "overhead.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
