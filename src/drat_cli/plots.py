@@ -509,7 +509,8 @@ def plot_statistics(fam: dict[str, Any], env: str, path: Path) -> Path | None:
         ax.set_yticks(range(len(methods)), [f"{m} ({int(s['iqm'][m]['runs'])})" for m in methods])
         title = rl_stats.SCORE_TITLES[score]
         one = all(math.isnan(s["iqm"][m]["ci_low"]) for m in methods)
-        ax.set_title(f"{env}: IQM of the {title}" + (" (one seed: no CI)" if one else ", 95 % CI"))
+        ci = " (one seed: no CI)" if one else ", 95 % CI"
+        ax.set_title(f"{env}\nIQM of the {title}{ci}", fontsize=10)
         ax.set_xlabel(unit)
         ax.grid(alpha=0.3)
         ax = axes[row, 1]
