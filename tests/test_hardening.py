@@ -550,6 +550,8 @@ def test_sweep_seeds_take_counts_ranges_and_lists(tmp_path):
     for bad in ("0", "5-3", "a", "1,,2", "-1"):
         with pytest.raises(ConfigError, match="--seeds"):
             parse_seeds(bad)
+    with pytest.raises(ConfigError, match="for seed 0 alone write --seeds 0-0"):
+        parse_seeds("0")
     spec = {"envs": ["e"], "methods": ["m"], "seeds": 2, "preset": None, "overrides": []}
     (tmp_path / "sweep.json").write_text(json.dumps(spec))  # a sweep of older drat
     grown = write_spec(tmp_path, {**spec, "seeds": [3, 4]})

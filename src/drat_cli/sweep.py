@@ -63,7 +63,10 @@ def parse_seeds(text: str | int) -> list[int]:
     if re.fullmatch(r"\d+", text):
         n = int(text)
         if n < 1:
-            raise ConfigError(f"--seeds {text}: a number of seeds must be at least 1.")
+            raise ConfigError(
+                f"--seeds {text}: a bare number is a count of seeds (0..N-1) and must be at "
+                "least 1; for seed 0 alone write --seeds 0-0."
+            )
         return list(range(n))
     seeds: list[int] = []
     for part in text.split(","):
