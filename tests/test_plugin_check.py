@@ -417,3 +417,23 @@ def test_check_of_an_unknown_name_is_a_one_paragraph_error(cli):
         "error: no plugin is called 'pointrobot' (did you mean 'point-robot'?); `drat list` "
         "shows them all."
     )
+
+
+def test_an_optional_member_may_be_left_out_but_not_mistyped():
+    from drat_cli import api
+    from drat_cli.protocol_check import member_problems
+
+    class Sim:
+        Config = object
+        name = "sim"
+
+        def make(self, family, n_slots):
+            raise ValueError
+
+    assert member_problems(Sim(), api.Backend) == []
+    assert api.optional_member(Sim, api.Backend, "family_protocol") is None  # the protocol's
+    Sim.family_protocol = "AnalyticFamily"
+    (problem,) = member_problems(Sim(), api.Backend)
+    assert "`family_protocol` is a str" in problem
+    with pytest.raises(KeyError):  # a member the protocol requires has no default to read
+        api.optional_member(Sim, api.Backend, "name")

@@ -6,8 +6,11 @@ class carries a `Config` dataclass holding its defaults; the config layer builds
 plugin's section of the run config from it.
 
 Every member a component uses of another is declared here, with its type and contract;
-`drat check` checks a plugin against these protocols (members, types, signatures). How
-drat builds each kind of plugin:
+`drat check` checks a plugin against these protocols (members, types, signatures), and
+mypy checks every built-in against them (each plugin module ends with a `_: type[...]`
+line). A member declared with a value (`needs_classifier: bool = False`) is optional: a
+plugin may leave it out, and drat then reads the value declared here (`optional_member`).
+How drat builds each kind of plugin:
 
 - a family: `Family(cfg)` with its `env:` section, an omegaconf DictConfig with the keys of
   its `Config` (read them as attributes: `cfg.n_train_tasks`), and `Family()` with no
@@ -29,6 +32,7 @@ observations, float32 is accepted); learners speak torch. Actions are always nor
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
@@ -46,6 +50,22 @@ PLUGIN_GROUPS: tuple[str, ...] = (
     "drat.relabelers",
     "drat.targets",
 )
+
+
+def optional_members(proto: type) -> dict[str, Any]:
+    """The optional members of a protocol (those declared with a value) and their values."""
+    out: dict[str, Any] = {}
+    for klass in reversed(proto.__mro__):
+        if getattr(klass, "_is_protocol", False) and klass.__module__ != "typing":
+            own = vars(klass)
+            out.update({n: own[n] for n in inspect.get_annotations(klass) if n in own})
+    return out
+
+
+def optional_member(obj: object, proto: type, name: str) -> Any:
+    """`obj.name`, or the value `proto` declares for that optional member where `obj` (a
+    plugin, or its class) leaves it out. `name` must be one of `proto`'s optional members."""
+    return getattr(obj, name, optional_members(proto)[name])
 
 
 @dataclass(frozen=True)
@@ -86,7 +106,7 @@ class TaskFamily(Protocol):
     tasks, `n_train..n_train+n_test-1` the test tasks (disjoint, from `task_seed`).
     """
 
-    Config: ClassVar[type]  # a dataclass with FamilyConfig's keys (subclass it)
+    Config: ClassVar[type[Any]]  # a dataclass with FamilyConfig's keys (subclass it)
     name: str  # the family's registered name
     obs_dim: int  # size of the observation the policy sees
     state_dim: int  # size of the state `reward` and `terminated` read (StepOut.state)
@@ -139,14 +159,6 @@ class GoalFamily(TaskFamily, Protocol):
 
     def goal_from_state(self, state: np.ndarray) -> np.ndarray:
         """`[..., G]` the goal a state `[..., state_dim]` achieves."""
-        ...
-
-
-class TaskFamilyOptions(Protocol):
-    """Members of a family drat reads only where present (`TaskFamilyBase` has them)."""
-
-    def split_ids(self, split: str) -> np.ndarray:
-        """The task ids of split "train" or "test" (the gymnasium adapter reads them)."""
         ...
 
 
@@ -235,15 +247,13 @@ class VecEnv(Protocol):
 
 @runtime_checkable
 class Backend(Protocol):
-    """A simulator that builds batched environments for a family. Built with no argument.
+    """A simulator that builds batched environments for a family. Built with no argument."""
 
-    Optional: `family_protocol`, a class attribute naming the protocol (such as
-    `AnalyticFamily`) a family must implement to run on it; `drat check` checks every
-    family against the protocols of the backends it lists.
-    """
-
-    Config: ClassVar[type]  # a dataclass (no keys today: backends take no settings)
+    Config: ClassVar[type[Any]]  # a dataclass (no keys today: backends take no settings)
     name: str  # the backend's registered name
+    # optional: the protocol (such as `AnalyticFamily`) a family must implement to run here;
+    # `drat check` checks every family against the protocols of the backends it lists
+    family_protocol: ClassVar[type | None] = None
 
     def make(self, family: TaskFamily, n_slots: int) -> VecEnv:
         """`n_slots` environments of `family` stepped together (raise ValueError when the
@@ -454,7 +464,7 @@ class Relabeler(Protocol):
     small (HFR's decisions), and goes into `state_dict`.
     """
 
-    Config: ClassVar[type]  # a dataclass of its `relabel:` keys, with `name`
+    Config: ClassVar[type[Any]]  # a dataclass of its `relabel:` keys, with `name`
     name: str  # the relabeler's registered name
     mode: TransferMode  # what the transfer component does with `select`'s result (required)
 
@@ -558,16 +568,13 @@ class DynamicsModel(Protocol):
 
     def min_std(self, task_ids: Any = None, obs: Any = None, act: Any = None) -> float: ...
 
-    def predict(self, task_ids: Any, obs: Any, act: Any) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mean and std `[..., d]` of the normalised state change under `task_ids`."""
-        ...
-
     def predict_all_tasks(self, obs: Any, act: Any) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and std `[K, ..., d]` of the normalised state change under all K tasks."""
         ...
 
     def normalised_delta(self, obs: Any, next_obs: Any) -> torch.Tensor:
-        """The normalised state change of `obs → next_obs` `[..., d]` (the space of `predict`)."""
+        """The normalised state change of `obs → next_obs` `[..., d]` (the space of
+        `predict_all_tasks`)."""
         ...
 
 
@@ -578,13 +585,9 @@ class ValueTarget(Protocol):
     The transfer component reads `horizon` for every target: a multi-step target sets it
     from its config (`cfg.horizon`) whatever `needs_critic` says, and gets windows of that
     length even when it reads only `v_target_next` (TD(λ) needs no V, Q or π).
-    Optional: `rho_l_mode: str` ("mean" or "clipped_mean", default "clipped_mean"), how
-    ρ_l follows ρ_var when `updates_rho_l`; `needs_classifier: bool` (default False), whether
-    the transfer component fits the task classifier (`kernel: classifier`) each iteration
-    and hands it to `dynamics_weights` as the dynamics model's `classifier`.
     """
 
-    Config: ClassVar[type]  # a dataclass of its `target:` keys, with `name`
+    Config: ClassVar[type[Any]]  # a dataclass of its `target:` keys, with `name`
     name: str  # the target's registered name
     horizon: int  # window length H the transfer component samples (1: single steps)
     needs_critic: bool  # whether windows need V, Q and log π (else zeros are passed)
@@ -593,6 +596,12 @@ class ValueTarget(Protocol):
     needs_model_next: bool  # whether windows need V̄ at p_ψ^j's predicted next state (drae-mb)
     metrics: tuple[str, ...]  # diagnostics it reports (keys of `targets`' diagnostics)
     plots: ClassVar[dict[str, str]]  # diagnostics worth a sweep panel: key -> title
+    # optional: how ρ_l follows ρ_var when `updates_rho_l`, "mean" or "clipped_mean"
+    rho_l_mode: str = "clipped_mean"
+    # optional: whether the transfer component fits the task classifier (`kernel:
+    # classifier`) each iteration and hands it to `dynamics_weights` as the dynamics
+    # model's `classifier`
+    needs_classifier: bool = False
 
     def dynamics_weights(
         self,
@@ -714,16 +723,15 @@ class Base(Protocol):
     through `drat_cli.plugin.SampleTransfer(relabeler, target, family, settings, generator,
     device)`, giving it its `TaskBuffers` store and its `WindowCritic` (docs/plugins.md,
     "A base", walks through the example plugin's `sac` base).
-    Optional: `draws_tasks_with_replacement: bool` (class attribute, default True), how a
-    gradient step draws its `base.meta_batch` tasks; drat's notice when the meta-batch
-    exceeds the train tasks says what that means for the run.
     """
 
-    Config: ClassVar[type]  # a dataclass of its `base:` keys, with `name`
+    Config: ClassVar[type[Any]]  # a dataclass of its `base:` keys, with `name`
     name: str  # the base's registered name
     num_evals: int  # evaluation repeats per task when `evaluate` is given no count
-    metrics: tuple[str, ...]  # progress keys `train_iteration` reports (the transfer's too)
-    display: tuple[str, ...]  # the ones the live display shows beside returns
+    display: tuple[str, ...]  # progress keys the live display shows beside returns
+    # optional: whether a gradient step draws its `base.meta_batch` tasks with replacement;
+    # drat's notice when the meta-batch exceeds the train tasks says what that means
+    draws_tasks_with_replacement: ClassVar[bool] = True
 
     def initial_collection(self) -> dict[str, float]:
         """Collect the data training starts from (called once, before iteration 0)."""

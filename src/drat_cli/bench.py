@@ -238,12 +238,14 @@ def bench_preset_updates(
     Steps, the shapes' GEMMs and the square GEMM alternate round by round, so that noise
     of a shared machine hits them alike; medians over rounds.
     """
+    from drat_cli.bases.pearl.base import Pearl
     from drat_cli.config import compose
     from drat_cli.train import build
 
     run = ["run.seed=0", f"run.device={device}", "base.num_initial_steps=200"]
     cfg = compose(env, "pearl", "none", "td", preset=preset, overrides=run)
     base = build(cfg).base
+    assert isinstance(base, Pearl)  # composed with base pearl
     dev = base.device
     sizes = {k: cfg.base[k] for k in SIZE_KEYS}
     sizes = {k: list(v) if k == "encoder_hidden" else int(v) for k, v in sizes.items()}

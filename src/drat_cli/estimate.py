@@ -280,6 +280,7 @@ def load_run(path: Path, seed: int) -> LoadedRun:
     """The checkpoint's agent with its buffers (the encoder buffers give z_k)."""
     import torch
 
+    from drat_cli.bases.pearl.base import Pearl
     from drat_cli.checkpoint import CheckpointError
     from drat_cli.rundir import load_checkpoint
     from drat_cli.train import build, restore
@@ -294,11 +295,13 @@ def load_run(path: Path, seed: int) -> LoadedRun:
             "buffers give each task's latent z): give the run's checkpoints/latest.pt, not "
             "a weights-only iter_NNNNNN.pt snapshot."
         ) from None
-    critic = comps.base.critic
+    base = comps.base
+    assert isinstance(base, Pearl)  # `plan` refuses a checkpoint of another base
+    critic = base.critic
     critic.gen.manual_seed(int(seed))
     ids = np.arange(len(comps.family.tasks))
     with torch.no_grad():
-        z = torch.zeros(len(ids), int(comps.base.agent.latent_dim))
+        z = torch.zeros(len(ids), int(base.agent.latent_dim))
         train = np.asarray(comps.family.train_ids)
         z[torch.as_tensor(train)] = critic.infer_z(train).float()
     return LoadedRun(cfg, comps, z)
@@ -978,6 +981,7 @@ def run_level(
     (`run`: a checkpoint's family, policy, critic and dynamics model)."""
     import torch
 
+    from drat_cli.api import ValueTarget, optional_member
     from drat_cli.reference_policies import REFERENCE_CONTROLLERS, GaussianPolicy
     from drat_cli.targets.estimators import rho_l_update
     from drat_cli.train import construct
@@ -1127,7 +1131,7 @@ def run_level(
                     target, rows, truth, gamma, scale, w_d, log_pi, critic, rho_l
                 )
                 if bool(getattr(target, "updates_rho_l", False)) and rv is not None:
-                    mode = str(getattr(target, "rho_l_mode", "clipped_mean"))
+                    mode = str(optional_member(target, ValueTarget, "rho_l_mode"))
                     new = rho_l_update([rv[0]], [rv[1]], clip=mode != "mean")
                     if new is not None:  # Alg. 1 line 13, then line 10 with the new ρ_l
                         rho_l = float(new)

@@ -152,8 +152,7 @@ NOTES: dict[str, str] = {
 
 - build it once: `SampleTransfer(relabeler, target, family,
   TransferSettings.from_config(cfg.base), generator, device)`, `generator` the base's CPU
-  `torch.Generator`, `device` its networks' (`resolve_device(cfg.run.device)`); add its
-  `metrics` to the base's own;
+  `torch.Generator`, `device` its networks' (`resolve_device(cfg.run.device)`);
 - after the initial collection: `initial_collection_done(store)`;
 - every iteration, after collecting: `prepare(store, critic, rng, generator)`, with the
   base's `TaskBuffers` and `WindowCritic` (returns progress metrics: p_ψ's fit,

@@ -122,7 +122,9 @@ def family_problems(family: Any) -> list[str]:
     problems = []
     for backend in tuple(getattr(family, "backends", ()) or ()):
         try:
-            proto = getattr(registry.load("backends", backend), "family_protocol", None)
+            proto = api.optional_member(
+                registry.load("backends", backend), api.Backend, "family_protocol"
+            )
         except registry.PluginError as exc:
             problems.append(f"lists the backend {backend!r}, which cannot be used: {exc}")
             continue

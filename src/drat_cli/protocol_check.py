@@ -24,6 +24,8 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Any, ClassVar, Protocol, Union
 
+from drat_cli.api import optional_members
+
 
 @dataclass(frozen=True)
 class Member:
@@ -33,6 +35,7 @@ class Member:
     contract: str  # the one-line contract from the protocol's source
     hint: Any = None  # attributes: the resolved annotation
     method: Callable[..., Any] | None = None  # methods: the protocol's function
+    optional: bool = False  # declared with a value: a plugin may leave it out
 
     @property
     def is_method(self) -> bool:
@@ -48,7 +51,8 @@ def _protocol_classes(proto: type) -> list[type]:
 
 
 def _attribute_comments(klass: type) -> dict[str, str]:
-    """`name: type  # comment` lines of a class body: the comment of each annotation."""
+    """The comment of each annotation of a class body: on its line (`name: type  #
+    comment`), else the comment lines right above it."""
     try:
         source = textwrap.dedent(inspect.getsource(klass))
     except (OSError, TypeError):
@@ -60,6 +64,14 @@ def _attribute_comments(klass: type) -> dict[str, str]:
             line = lines[node.lineno - 1]
             if "#" in line:
                 out[node.target.id] = line.split("#", 1)[1].strip()
+                continue
+            above: list[str] = []
+            k = node.lineno - 2
+            while k >= 0 and lines[k].strip().startswith("#"):
+                above.insert(0, lines[k].strip().lstrip("#").strip())
+                k -= 1
+            if above:
+                out[node.target.id] = " ".join(above)
     return out
 
 
@@ -67,6 +79,7 @@ def _attribute_comments(klass: type) -> dict[str, str]:
 def protocol_members(proto: type) -> tuple[Member, ...]:
     """The attributes and public methods a protocol declares, its bases' included."""
     hints = typing.get_type_hints(proto)
+    optional = optional_members(proto)
     comments: dict[str, str] = {}
     methods: dict[str, Callable[..., Any]] = {}
     for klass in _protocol_classes(proto):
@@ -75,7 +88,7 @@ def protocol_members(proto: type) -> tuple[Member, ...]:
             if not name.startswith("_") and inspect.isfunction(value):
                 methods[name] = value
     out = [
-        Member(name, comments.get(name, ""), hint=hint)
+        Member(name, comments.get(name, ""), hint=hint, optional=name in optional)
         for name, hint in hints.items()
         if not name.startswith("_")
     ]
@@ -185,14 +198,16 @@ def signature_problem(owner: Any, name: str, protocol_fn: Callable[..., Any]) ->
 def member_problems(
     obj: Any, proto: type, attributes: bool = True, skip: frozenset[str] = frozenset()
 ) -> list[str]:
-    """One line per member of `proto` that `obj` lacks, or has of the wrong type or
-    signature. `attributes=False` checks methods only (a class whose attributes are set
-    in `__init__`)."""
+    """One line per member of `proto` that `obj` lacks (optional members aside), or has of
+    the wrong type or signature. `attributes=False` checks methods only (a class whose
+    attributes are set in `__init__`)."""
     problems = []
     for m in protocol_members(proto):
         if m.name in skip or (not attributes and not m.is_method):
             continue
         if not hasattr(obj, m.name):
+            if m.optional:
+                continue
             kind = "method" if m.is_method else describe_hint(m.hint)
             problems.append(f"lacks `{m.name}` ({kind}): {m.contract}".rstrip(": "))
             continue

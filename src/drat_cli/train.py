@@ -28,7 +28,7 @@ from omegaconf import DictConfig
 from rich.console import Console
 from rich.markup import escape
 
-from drat_cli import __version__, checkpoint, manifest, perf, preflight, registry, rundir
+from drat_cli import __version__, api, checkpoint, manifest, perf, preflight, registry, rundir
 from drat_cli.config import ConfigError, to_yaml
 from drat_cli.logging import LiveDisplay, ProgressCSV, TensorBoardLog
 from drat_cli.run_env import FAULT_ENV, NO_PLOTS_ENV
@@ -126,12 +126,14 @@ def is_disk_full(exc: BaseException) -> bool:
 
 @dataclass
 class Components:
-    family: Any
-    backend: Any
-    relabeler: Any
-    target: Any
-    base: Any
-    cfg: Any = None  # the config they were built from
+    """The plugins of one run, built from its config (`build`)."""
+
+    family: api.TaskFamily
+    backend: api.Backend
+    relabeler: api.Relabeler
+    target: api.ValueTarget
+    base: api.Base
+    cfg: DictConfig  # the config they were built from
     notices: list[str] = field(default_factory=list)  # printed before a run starts
 
 
@@ -182,7 +184,7 @@ def preflight_checks(cfg: DictConfig, family: Any) -> list[str]:
         int(family.max_path_length),
         getattr(base_cls, "Config", None),
     )
-    with_replacement = bool(getattr(base_cls, "draws_tasks_with_replacement", True))
+    with_replacement = bool(api.optional_member(base_cls, api.Base, "draws_tasks_with_replacement"))
     notice = preflight.check_meta_batch(cfg, len(family.train_ids), with_replacement)
     return [notice] if notice else []
 

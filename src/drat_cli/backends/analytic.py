@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
-from drat_cli.api import AnalyticFamily, StepOut
+from drat_cli.api import AnalyticFamily, Backend, StepOut
 
 
 @dataclass
@@ -56,9 +57,9 @@ class AnalyticVecEnv:
 
 
 class AnalyticBackend:
-    Config = AnalyticConfig
+    Config: ClassVar[type] = AnalyticConfig
     name = "analytic"
-    family_protocol = AnalyticFamily  # what a family must implement to run here
+    family_protocol: ClassVar[type | None] = AnalyticFamily  # what a family must implement here
 
     def __init__(self, cfg: AnalyticConfig | None = None) -> None:
         self.cfg = cfg or AnalyticConfig()
@@ -70,3 +71,7 @@ class AnalyticBackend:
                 f"cannot run it; its backends: {', '.join(family.backends)}."
             )
         return AnalyticVecEnv(family, n_slots)
+
+
+# mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: type[Backend] = AnalyticBackend

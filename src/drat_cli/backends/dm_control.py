@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
-from drat_cli.api import MujocoFamily
+from drat_cli.api import Backend, MujocoFamily
 from drat_cli.backends.slots import SlotVecEnv, check_pairing
 from drat_cli.envs.rand_params import apply_params
 
@@ -116,9 +116,9 @@ class SuiteVecEnv(SlotVecEnv):
 class DmControlBackend:
     """Builds dm_control-backed envs for MuJoCo families and the dm_control suite ones."""
 
-    Config = DmControlConfig
+    Config: ClassVar[type] = DmControlConfig
     name = "dm-control"
-    family_protocol = MujocoFamily  # what a family must implement to run here
+    family_protocol: ClassVar[type | None] = MujocoFamily  # what a family must implement here
 
     def __init__(self, cfg: DmControlConfig | None = None) -> None:
         self.cfg = cfg or DmControlConfig()
@@ -128,3 +128,7 @@ class DmControlBackend:
         if hasattr(family, "make_suite_task"):
             return SuiteVecEnv(family, n_slots)
         return DmControlVecEnv(family, n_slots)
+
+
+# mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: type[Backend] = DmControlBackend

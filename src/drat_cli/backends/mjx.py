@@ -29,6 +29,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from drat_cli.api import Backend
 from drat_cli.backends.slots import SlotVecEnv, check_pairing
 from drat_cli.envs.rand_params import apply_params
 
@@ -277,8 +278,9 @@ class MjxVecEnv(SlotVecEnv):
 class MjxBackend:
     """Builds `MjxVecEnv`s for families that list "mjx" among their backends."""
 
-    Config = MjxConfig
+    Config: ClassVar[type] = MjxConfig
     name = "mjx"
+    family_protocol: ClassVar[type | None] = None  # none declared: `drat check` checks none
 
     def __init__(self, cfg: MjxConfig | None = None) -> None:
         self.cfg = cfg or MjxConfig()
@@ -287,3 +289,7 @@ class MjxBackend:
         check_pairing(self.name, family)
         require_mjx()  # the missing extra before anything else
         return MjxVecEnv(family, n_slots, self.cfg)
+
+
+# mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: type[Backend] = MjxBackend

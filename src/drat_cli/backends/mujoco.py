@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
-from drat_cli.api import MujocoFamily
+from drat_cli.api import Backend, MujocoFamily
 from drat_cli.backends.slots import SlotVecEnv, check_pairing
 from drat_cli.envs.rand_params import apply_params
 
@@ -88,9 +88,9 @@ class MujocoVecEnv(SlotVecEnv):
 class MujocoBackend:
     """Builds `MujocoVecEnv`s for families that list "mujoco" among their backends."""
 
-    Config = MujocoConfig
+    Config: ClassVar[type] = MujocoConfig
     name = "mujoco"
-    family_protocol = MujocoFamily  # what a family must implement to run here
+    family_protocol: ClassVar[type | None] = MujocoFamily  # what a family must implement here
 
     def __init__(self, cfg: MujocoConfig | None = None) -> None:
         self.cfg = cfg or MujocoConfig()
@@ -98,3 +98,7 @@ class MujocoBackend:
     def make(self, family: Any, n_slots: int) -> MujocoVecEnv:
         check_pairing(self.name, family)
         return MujocoVecEnv(family, n_slots)
+
+
+# mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: type[Backend] = MujocoBackend

@@ -39,10 +39,10 @@ class TaskFamilyBase:
     """
 
     Config: ClassVar[type] = FamilyConfig
-    name: ClassVar[str] = ""
-    backends: ClassVar[tuple[str, ...]] = ("analytic",)
-    sparse: ClassVar[bool] = False
-    shared_reward: ClassVar[bool] = False
+    name: str = ""
+    backends: tuple[str, ...] = ("analytic",)
+    sparse: bool = False
+    shared_reward: bool = False
     obs_dim: int
     state_dim: int
     action_dim: int

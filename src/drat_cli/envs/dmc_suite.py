@@ -23,6 +23,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from drat_cli.api import MujocoFamily
 from drat_cli.envs.mujoco_family import MujocoFamilyConfig, MujocoTaskFamily, broadcast_reward
 
 
@@ -52,7 +53,7 @@ class DmcCheetahRunParamsConfig(MujocoFamilyConfig):
 class DmcSuiteFamily(MujocoTaskFamily):
     """A suite domain and task; state = [qpos, qvel, reward features]."""
 
-    backends: ClassVar[tuple[str, ...]] = ("dm-control",)
+    backends: tuple[str, ...] = ("dm-control",)
     sparse = False
     shared_reward = True
     max_path_length = 200
@@ -229,3 +230,7 @@ class DmcCheetahRunParams(DmcSuiteFamily):
             }
         )
         return info
+
+
+# mypy checks these built-ins against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: tuple[type[MujocoFamily], ...] = (DmcWalkerWalkParams, DmcCheetahRunParams)

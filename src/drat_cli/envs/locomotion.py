@@ -18,6 +18,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from drat_cli.api import MujocoFamily
 from drat_cli.envs.common import XYGoalRewards
 from drat_cli.envs.mujoco_family import (
     MujocoFamilyConfig,
@@ -262,7 +263,7 @@ class HumanoidGoalParamsSparse(_GoalParams):
     name = "humanoid-goal-params-sparse"
     obs_dim, state_dim, action_dim = 350, 47, 17
     # not mjx: MJX implements no PGS solver (humanoid.xml's), nor the observation extras
-    backends = ("mujoco", "dm-control")
+    backends: tuple[str, ...] = ("mujoco", "dm-control")
     reset_noise_scale = 1e-2
     n_obs_extra = 303
     healthy_z: ClassVar[tuple[float, float]] = (1.0, 2.0)
@@ -320,3 +321,12 @@ class HumanoidGoalParamsSparse(_GoalParams):
             }
         )
         return info
+
+
+# mypy checks these built-ins against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: tuple[type[MujocoFamily], ...] = (
+    HopperParams,
+    WalkerParams,
+    AntGoalParamsSparse,
+    HumanoidGoalParamsSparse,
+)

@@ -94,10 +94,10 @@ class MujocoTaskFamily(TaskFamilyBase):
     """
 
     Config: ClassVar[type] = MujocoFamilyConfig
-    backends: ClassVar[tuple[str, ...]] = ("mujoco", "dm-control", "mjx")
-    frame_skip: ClassVar[int] = 1
+    backends: tuple[str, ...] = ("mujoco", "dm-control", "mjx")
+    frame_skip: int = 1
     reset_noise_scale: ClassVar[float] = 0.0
-    n_obs_extra: ClassVar[int] = 0
+    n_obs_extra: int = 0
     model_note: ClassVar[str] = ""
 
     def __init__(self, cfg: Any = None) -> None:

@@ -21,6 +21,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from drat_cli.api import MujocoFamily
 from drat_cli.envs.common import XYGoalRewards
 from drat_cli.envs.mujoco_family import (
     MujocoFamilyConfig,
@@ -159,3 +160,7 @@ class PointRobotGoalParamsSparse(PointRobotParams):
             }
         )
         return info
+
+
+# mypy checks these built-ins against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: tuple[type[MujocoFamily], ...] = (PointRobotParams, PointRobotGoalParamsSparse)

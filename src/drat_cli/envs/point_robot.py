@@ -11,7 +11,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from drat_cli.api import TaskSet
+from drat_cli.api import AnalyticFamily, TaskSet
 from drat_cli.envs.common import FamilyConfig, TaskFamilyBase, XYGoalRewards
 
 MAX_STEP = 0.1
@@ -40,7 +40,7 @@ class PointRobot(XYGoalRewards, TaskFamilyBase):
 
     Config: ClassVar[type] = PointRobotConfig
     name = "point-robot"
-    backends = ("analytic",)
+    backends: tuple[str, ...] = ("analytic",)
     sparse = False
     shared_reward = False
     obs_dim = state_dim = action_dim = 2
@@ -109,3 +109,7 @@ class SparsePointRobot(PointRobot):
             }
         )
         return info
+
+
+# mypy checks these built-ins against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: tuple[type[AnalyticFamily], ...] = (PointRobot, SparsePointRobot)

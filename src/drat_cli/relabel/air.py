@@ -43,6 +43,7 @@ from drat_cli.api import (
     CriticView,
     Episodes,
     EpisodeStore,
+    Relabeler,
     TaskFamily,
     TransferBatch,
     TransferMode,
@@ -311,3 +312,7 @@ class AIRRelabel(StoreRelabeler):
         target = self.pool_target[here]
         reward = step_rewards(family, target, rows)
         return transfer_batch(rows, target, reward, dense_rewards(family, target, rows, reward))
+
+
+# mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: type[Relabeler] = AIRRelabel

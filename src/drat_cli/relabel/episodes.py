@@ -152,7 +152,7 @@ class StoreRelabeler(RelabelerDefaults):
     nothing to check, no state. Subclasses set `Config`, `name`, `mode` and `select`."""
 
     Config: ClassVar[type]
-    name: ClassVar[str]
+    name: str
     mode: TransferMode  # set on the class; HFR's depends on its config (relabel.move)
 
     def __init__(self, cfg: Any = None) -> None:

@@ -39,6 +39,7 @@ from drat_cli.api import (
     CriticView,
     Episodes,
     EpisodeStore,
+    Relabeler,
     TaskFamily,
     TransferBatch,
     TransferMode,
@@ -275,3 +276,7 @@ class HFRRelabel(StoreRelabeler):
         self.source = as_numpy(state["source"]).astype(np.int64)
         self.decision = as_numpy(state["decision"]).astype(np.int64)
         self.target_reward = as_numpy(state["target_reward"]).astype(np.float64)
+
+
+# mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: type[Relabeler] = HFRRelabel

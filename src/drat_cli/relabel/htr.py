@@ -26,6 +26,7 @@ from drat_cli.api import (
     CriticView,
     EpisodeStore,
     GoalFamily,
+    Relabeler,
     TaskFamily,
     TransferBatch,
     TransferMode,
@@ -162,3 +163,7 @@ class HTRRelabel(StoreRelabeler):
             t = (u * lengths[:, None]).long()
             for name, x in fields.items():
                 x[slots] = pool[name][e, t]
+
+
+# mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: type[Relabeler] = HTRRelabel

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
-from drat_cli.api import CriticView, EpisodeStore, TaskFamily, TransferMode
+from drat_cli.api import CriticView, EpisodeStore, Relabeler, TaskFamily, TransferMode
 from drat_cli.relabel.episodes import RelabelerDefaults
 
 
@@ -18,7 +19,7 @@ class NoRelabelConfig:
 class NoRelabel(RelabelerDefaults):
     """Selects nothing: a base with this relabeler is the plain base."""
 
-    Config = NoRelabelConfig
+    Config: ClassVar[type] = NoRelabelConfig
     name = "none"
     mode = TransferMode.NONE
 
@@ -34,3 +35,7 @@ class NoRelabel(RelabelerDefaults):
         critic: CriticView | None,
     ) -> None:
         return None
+
+
+# mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: type[Relabeler] = NoRelabel

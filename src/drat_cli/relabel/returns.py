@@ -13,7 +13,14 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from drat_cli.api import CriticView, EpisodeStore, TaskFamily, TransferBatch, TransferMode
+from drat_cli.api import (
+    CriticView,
+    EpisodeStore,
+    Relabeler,
+    TaskFamily,
+    TransferBatch,
+    TransferMode,
+)
 from drat_cli.relabel.episodes import (
     StoreRelabeler,
     dense_rewards,
@@ -82,3 +89,7 @@ class ReturnRelabel(StoreRelabeler):
         reward = per_step[ti, col]
         dense = dense_rewards(family, targets[ti], chosen, reward)
         return transfer_batch(chosen, targets[ti], reward, dense)
+
+
+# mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: type[Relabeler] = ReturnRelabel

@@ -40,7 +40,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from drat_cli.api import TransferWindows
+from drat_cli.api import TransferWindows, ValueTarget
 from drat_cli.targets.drae import DRAEConfig, RecursiveTarget
 from drat_cli.targets.estimators import PreparedWindows, dr2_values
 
@@ -131,3 +131,7 @@ class DR2Target(RecursiveTarget):
         del nxt, windows, gamma
         assert isinstance(p, PreparedModelWindows) and p.y is not None
         return p.y
+
+
+# mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: type[ValueTarget] = DR2Target

@@ -38,7 +38,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from drat_cli.api import DynamicsModel, TargetOutput, TransferWindows
+from drat_cli.api import DynamicsModel, TargetOutput, TransferWindows, ValueTarget
 from drat_cli.targets.estimators import (
     LOG_RATIO_MODES,
     RHO_VAR_EPS,
@@ -560,3 +560,7 @@ class DRAEMBTarget(RecursiveTarget):
             raise ValueError("drae-mb needs V̄ at the model's next state (v_target_model_next)")
         v_model = torch.where(p.valid, torch.as_tensor(model_next).to(p.reward), 0.0)
         return model_based_targets(p.reward, p.w_d, nxt, p.v_target_next, v_model, gamma, p.done)
+
+
+# mypy checks these built-ins against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: tuple[type[ValueTarget], ...] = (DRTarget, DRAETarget, DRAEMBTarget)

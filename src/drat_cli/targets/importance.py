@@ -17,6 +17,7 @@ from typing import Any, ClassVar
 
 import torch
 
+from drat_cli.api import ValueTarget
 from drat_cli.targets.drae import WEIGHT_KINDS, RecursiveTarget
 from drat_cli.targets.estimators import PreparedWindows, is_values
 
@@ -64,3 +65,7 @@ class ISTarget(RecursiveTarget):
     def _estimate(self, p: PreparedWindows, gamma: float) -> torch.Tensor:
         clip = float(self.cfg.max_abs_value)
         return is_values(p.reward, p.rho_pi, p.w_d, p.bootstrap, gamma, p.done, clip=clip)
+
+
+# mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: type[ValueTarget] = ISTarget

@@ -11,7 +11,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from drat_cli.api import DynamicsModel, TargetOutput, TransferWindows
+from drat_cli.api import DynamicsModel, TargetOutput, TransferWindows, ValueTarget
 from drat_cli.targets.estimators import PreparedWindows
 
 
@@ -63,6 +63,8 @@ class TDTarget(UnweightedTarget):
     needs_dynamics: bool = False
     needs_critic: bool = False  # the base need not evaluate V, Q or π on transferred windows
     updates_rho_l: bool = False
+    rho_l_mode: str = "clipped_mean"  # never read: ρ_l does not follow this target
+    needs_classifier: bool = False
     needs_model_next: bool = False
     metrics: tuple[str, ...] = ("target_mean", "target_std")
     plots: ClassVar[dict[str, str]] = {}
@@ -79,3 +81,7 @@ class TDTarget(UnweightedTarget):
         y = torch.where(p.valid, p.reward + gamma * not_done * p.v_target_next, 0.0)
         mean, std = p.masked_stats(y)
         return TargetOutput(y, {"target_mean": mean, "target_std": std}, None, None)
+
+
+# mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: type[ValueTarget] = TDTarget

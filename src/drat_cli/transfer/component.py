@@ -44,6 +44,7 @@ from drat_cli.api import (
     TransferRows,
     ValueTarget,
     WindowCritic,
+    optional_member,
 )
 from drat_cli.buffers import TaskBuffers
 from drat_cli.device import to_device
@@ -148,7 +149,8 @@ class SampleTransfer:
             )
         # `kernel: classifier`: the task classifiers, refitted every iteration (no state)
         self.classifier: TransitionClassifier | None = None
-        if self.dynamics is not None and bool(getattr(target, "needs_classifier", False)):
+        needs_classifier = bool(optional_member(target, ValueTarget, "needs_classifier"))
+        if self.dynamics is not None and needs_classifier:
             cfg = getattr(target, "cfg", None)
             self.classifier = TransitionClassifier(
                 n_tasks=len(family.train_ids),
@@ -489,7 +491,7 @@ class SampleTransfer:
                 if self.target.updates_rho_l:
                     # `target.rho_l: mean` (drae): the paper's unclipped mean of ρ_var; the
                     # target clamps it to [0, 1] where it is used as w_d's lower clip
-                    mode = str(getattr(self.target, "rho_l_mode", "clipped_mean"))
+                    mode = str(optional_member(self.target, ValueTarget, "rho_l_mode"))
                     if mode == "mean":
                         mean = rho_l_update(self._rho_var, self._rho_kept, clip=False)
                         assert mean is not None

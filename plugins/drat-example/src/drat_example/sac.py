@@ -108,7 +108,6 @@ class SACConfig:
     }
 
 
-METRICS = ("collect/steps", "loss/qf", "loss/vf", "loss/policy", "q/mean", "transfer/rows")
 DISPLAY = ("loss/qf", "loss/vf", "loss/policy")
 
 
@@ -334,7 +333,6 @@ class SAC:
             generator=self.gen,
             device=self.device,
         )
-        self.metrics = (*METRICS, *self.transfer.metrics)
         self.display = DISPLAY
 
     # -- collection ---------------------------------------------------------------------

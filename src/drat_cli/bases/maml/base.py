@@ -24,7 +24,15 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from drat_cli.api import Backend, Relabeler, TaskFamily, TransferMode, TransferRows, ValueTarget
+from drat_cli.api import (
+    Backend,
+    Base,
+    Relabeler,
+    TaskFamily,
+    TransferMode,
+    TransferRows,
+    ValueTarget,
+)
 from drat_cli.bases import evaluation_tasks
 from drat_cli.bases.maml import baseline as bl
 from drat_cli.bases.maml.critic_view import Q_HATS, MamlCritic
@@ -136,18 +144,6 @@ class MamlConfig:
 
 
 DISPLAY = ("maml/return_pre", "maml/return_post", "loss/outer")
-METRICS = (
-    "collect/steps",
-    "maml/return_pre",
-    "maml/return_post",
-    "maml/transfer_rows",
-    "loss/outer_first",
-    "loss/outer",
-    "maml/inner_kl",
-    "maml/kl_penalty",
-    "maml/trpo_kl",
-    "maml/trpo_accepted",
-)
 
 
 def refuse_relabeler(relabeler: Relabeler) -> None:
@@ -172,10 +168,10 @@ def refuse_relabeler(relabeler: Relabeler) -> None:
 class Maml:
     """MAML base plugin. `cfg` is the whole resolved run config (an omegaconf DictConfig)."""
 
-    Config = MamlConfig
+    Config: ClassVar[type] = MamlConfig
     name = "maml"
     # an iteration's meta-batch is drawn without replacement (at most every train task once)
-    draws_tasks_with_replacement = False
+    draws_tasks_with_replacement: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -267,8 +263,7 @@ class Maml:
             max(int(c.rollouts_per_task) * self.horizon, 1),
             tasks=family.train_ids,
         )
-        self.metrics = (*METRICS, *self.transfer.metrics)
-        self.display = DISPLAY
+        self.display: tuple[str, ...] = DISPLAY
 
     # -- samples ------------------------------------------------------------------------
     def process(self, roll: Rollouts) -> tuple[Samples, np.ndarray]:
@@ -507,3 +502,7 @@ class Maml:
         self.gen.set_state(state["gen"])
         self.transfer.load_state_dict(state["transfer"])
         self.store.n_episodes = int(state.get("store_episodes", 0))  # older checkpoints: 0
+
+
+# mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: type[Base] = Maml

@@ -21,7 +21,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from drat_cli.api import Backend, Relabeler, TaskFamily, TransferMode, ValueTarget
+from drat_cli.api import Backend, Base, Relabeler, TaskFamily, TransferMode, ValueTarget
 from drat_cli.bases import evaluation_tasks
 from drat_cli.bases.mql import history as hist
 from drat_cli.bases.mql.adapt import BETA_FEATURES, AdaptSettings, adapt
@@ -114,7 +114,6 @@ class MqlConfig:
 
 
 DISPLAY = ("loss/critic", "loss/actor", "mql/return_explore")
-METRICS = ("collect/steps", "mql/return_explore", "loss/critic", "loss/actor")
 
 
 def refuse_relabeler(relabeler: Relabeler) -> None:
@@ -133,8 +132,10 @@ def refuse_relabeler(relabeler: Relabeler) -> None:
 class Mql:
     """MQL base plugin. `cfg` is the whole resolved run config (an omegaconf DictConfig)."""
 
-    Config = MqlConfig
+    Config: ClassVar[type] = MqlConfig
     name = "mql"
+    # no meta-batch (no `base.meta_batch`): its batches pool every train task's data
+    draws_tasks_with_replacement: ClassVar[bool] = True
 
     def __init__(
         self,
@@ -203,8 +204,7 @@ class Mql:
             noise_clip=float(c.noise_clip),
             policy_freq=int(c.policy_freq),
         )
-        self.metrics = METRICS
-        self.display = DISPLAY
+        self.display: tuple[str, ...] = DISPLAY
 
     # -- data ---------------------------------------------------------------------------
     def run(
@@ -365,3 +365,7 @@ class Mql:
         self.td3.load_state_dict(state["optim"])
         self.rng.bit_generator.state = state["rng"]
         self.gen.set_state(state["gen"])
+
+
+# mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: type[Base] = Mql

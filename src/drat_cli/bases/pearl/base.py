@@ -18,11 +18,11 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from drat_cli.api import Backend, Relabeler, TaskFamily, ValueTarget
+from drat_cli.api import Backend, Base, Relabeler, TaskFamily, ValueTarget
 from drat_cli.bases import evaluation_tasks
 from drat_cli.bases.pearl.agent import PearlAgent
 from drat_cli.bases.pearl.critic_view import PearlCritic
-from drat_cli.bases.pearl.learner import METRICS, PearlLearner
+from drat_cli.bases.pearl.learner import PearlLearner
 from drat_cli.bases.pearl.rollout import ONLINE, POSTERIOR, PRIOR, Phase, run_phases
 from drat_cli.buffers import EpisodeSubset, TaskBuffers, transition_fields
 from drat_cli.device import resolve_device, to_device
@@ -145,9 +145,9 @@ DISPLAY = ("loss/qf", "loss/vf", "loss/policy", "loss/kl")  # beside the returns
 class Pearl:
     """PEARL base plugin. `cfg` is the whole resolved run config (an omegaconf DictConfig)."""
 
-    Config = PearlConfig
+    Config: ClassVar[type] = PearlConfig
     name = "pearl"
-    draws_tasks_with_replacement = True  # a gradient step's tasks, as oyster draws them
+    draws_tasks_with_replacement: ClassVar[bool] = True  # a step's tasks, as oyster draws them
 
     def __init__(
         self,
@@ -229,8 +229,7 @@ class Pearl:
         # meta-batch, batch and context sizes, read once (a config lookup per gradient step
         # costs as much as a small op)
         self._sizes = (int(c.meta_batch), int(c.batch_size), int(c.embedding_batch_size))
-        self.metrics = ("collect/steps", *METRICS, *self.transfer.metrics)
-        self.display = DISPLAY
+        self.display: tuple[str, ...] = DISPLAY
 
     # -- data ---------------------------------------------------------------------------
     def collect(self, task_ids: np.ndarray, phases: list[Phase]) -> int:
@@ -419,3 +418,7 @@ class Pearl:
         self.rng.bit_generator.state = state["rng"]
         self.gen.set_state(state["gen"])
         self.transfer.load_state_dict(state["transfer"])
+
+
+# mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)
+_: type[Base] = Pearl

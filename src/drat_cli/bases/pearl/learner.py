@@ -28,20 +28,6 @@ from drat_cli.api import TransferRows
 from drat_cli.bases.pearl.agent import PearlAgent
 from drat_cli.bases.pearl.networks import kl_to_standard_normal
 
-METRICS = (
-    "loss/qf",
-    "loss/vf",
-    "loss/policy",
-    "loss/kl",
-    "q/mean",
-    "z/var_mean",
-    "grad/qf_norm",
-    "grad/context_norm",
-    "grad/vf_norm",
-    "grad/policy_norm",
-)
-
-
 TRANSFER_LOSSES = ("all", "critic")
 
 
