@@ -905,7 +905,3 @@ def _with_progress(work, quiet: bool):
             click.echo(what)
 
     return work(plain)
-
-
-def entry() -> None:  # pragma: no cover - console script shim
-    sys.exit(main())

@@ -56,7 +56,6 @@ from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationE
 from drat_cli import registry
 
 SECTIONS = ("run", "env", "base", "relabel", "target")
-REGISTRY_DIRS = {"env": "envs", "base": "bases", "relabel": "relabelers", "target": "targets"}
 PLUGIN_GROUP_OF = {"env": "envs", "base": "bases", "relabel": "relabelers", "target": "targets"}
 
 
@@ -620,14 +619,6 @@ def method_label(env: str, relabel: str, target: str, base: str = DEFAULT_BASE) 
         if method_plugins(name, env) == (relabel, target) and method_base(name) == base:
             return name
     return f"{relabel}+{target}"
-
-
-def resolve_plugins(
-    env: str, relabel: str | None, target: str | None, method: str | None
-) -> tuple[str, str, str]:
-    """--method expands to --relabel/--target; what is not given comes from `drat`."""
-    base, rel, tgt, label = resolve_run_plugins(env, None, relabel, target, method)
-    return rel, tgt, label
 
 
 def resolve_run_plugins(
