@@ -14,9 +14,10 @@ Ray's wall time includes starting (and stopping) its local instance. Modes:
 - `local`: `--executor local --jobs J` (J = min(4, cores));
 - `ray`: `--executor ray --jobs J`, on a local Ray instance of J CPUs.
 
-The targets (issue 14): ray ≤ 1.15 × local, and both ≥ 1.6 × faster than sequential, on
-a 2-core machine with nothing else running. The script also checks that the three modes
-wrote the same numbers (progress.csv without its timing columns).
+The targets (docs/benchmarks.md, "Sweep engines"): ray ≤ 1.15 × local, and both ≥ 1.6 ×
+faster than sequential, on a 2-core machine with nothing else running. The script also
+checks that the three modes wrote the same numbers (progress.csv without its timing
+columns).
 
 Each mode is then run a second time on its finished sweep directory (`rerun_finished_s`):
 what resuming a finished sweep costs. The driver finds every run finished before it starts

@@ -1,5 +1,6 @@
-"""Benchmark of the maml base (issue 12): its sampler's env steps per second against a bare
-backend loop with the same batched policy forward, and the time of one meta-gradient step.
+"""Benchmark of the maml base (docs/benchmarks.md, "The maml base's sampler"): its
+sampler's env steps per second against a bare backend loop with the same batched policy
+forward, and the time of one meta-gradient step.
 
     .venv/bin/python bench/bench_maml.py            # point-robot-params and hopper-params
     .venv/bin/python bench/bench_maml.py --quick    # a few seconds, to check that it runs

@@ -3,7 +3,8 @@
 .venv/bin/python bench/bench_overhead.py [--quick]   →  bench/results/overhead.json
 
 `air` and `drat` at the `cpu` preset (its gradient steps, its transfer budget), one torch
-thread as a sweep's run has, medians of 5 alternating rounds; target ≤ 1.15 (issue 26).
+thread as a sweep's run has, medians of 5 alternating rounds; target ≤ 1.15
+(docs/benchmarks.md, "DRaT's cost over AIR").
 """
 
 import json

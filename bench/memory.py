@@ -42,7 +42,7 @@ FAMILIES = (
     "dmc-walker-walk-params",
     "dmc-cheetah-run-params",
 )
-LIMIT = 24e9  # bytes: the 24 GB the issue asks about
+LIMIT = 24e9  # bytes: the 24 GB machine of docs/benchmarks.md, "Memory"
 WINDOW = 500  # the relabelers' cache_size default
 
 

@@ -1,5 +1,5 @@
 """Equal transferred-row budget for every value target, and padding kept out of DRaE's σ,
-ρ_l and weight diagnostics under `kernel: paper` (issue 11)."""
+ρ_l and weight diagnostics under `kernel: paper` (docs/design.md, "The estimators")."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""`drae`'s `target.kernel` and `target.rho_l` against direct computations (issue 11)."""
+"""`drae`'s `target.kernel` and `target.rho_l` against direct computations (docs/design.md,
+"The estimators")."""
 
 from __future__ import annotations
 

@@ -9,7 +9,8 @@ Only a deliberate change of the numbers refreshes a fixture, in its own commit:
 so far the recursive targets' (`ist`, `dr`, `drat`) for equal transferred-row budgets,
 `hfr` when it began to move relabelled trajectories (`relabel.move=true`, its default), and
 every method with transferred rows when they began to train V and the policy too
-(`base.transfer_losses=all`) and AIR began to break ties by advantage (issue 11). When
+(`base.transfer_losses=all`) and AIR began to break ties by advantage (the fair baselines
+of docs/results.md, "A dynamics weight that carries information, and a fair comparison"). When
 `drat` took the `drae-mb` target, its fixtures became `drat-paper`'s (AIR + `drae`, the
 same numbers) and `drat` got new ones. When AIR began to run as Generalized Hindsight does
 (every new trajectory a candidate, a FIFO pool per target, V(s0, z) = min Q at the
@@ -21,8 +22,9 @@ When `drat` took the `dr2` target with `trace: retrace` (the target `drat estima
 closest to the truth, docs/results.md), its two fixtures (sparse, hopper) were refreshed.
 A fixture `ENV-M.VARIANT.csv` is the same run with the overrides `VARIANTS[VARIANT]`: `hfr.copy`
 holds the numbers `hfr` recorded before moves existed, and `M.before11` the numbers before
-issue 11's baselines, which the keys in `VARIANTS` (and `AIR_BEFORE11`) keep: these also
-restore AIR's one candidate per task without a pool and the windows that fit inside.
+those fair baselines (the variant's name, kept with its fixtures), which the keys in
+`VARIANTS` (and `AIR_BEFORE11`) keep: these also restore AIR's one candidate per task
+without a pool and the windows that fit inside.
 Three representative methods run in `make test`; the whole set is `slow`.
 """
 
@@ -38,9 +40,9 @@ GOLDEN = Path(__file__).parent / "fixtures" / "golden"
 VARIANTS = {
     # hfr as it was: relabelled copies, not moves, training the Q loss only
     "copy": ("relabel.move=false", "base.transfer_losses=critic"),
-    # before issue 11's fair baselines: transferred rows in the Q loss only, AIR's ties by
-    # raw return (the tie-break key exists for the air relabeler only); and windows that
-    # fit inside their trajectory, as before equal step coverage
+    # before the fair baselines (docs/results.md): transferred rows in the Q loss only,
+    # AIR's ties by raw return (the tie-break key exists for the air relabeler only); and
+    # windows that fit inside their trajectory, as before equal step coverage
     "before11": ("base.transfer_losses=critic", "base.transfer_window_starts=inside"),
 }
 # AIR before: ties by raw return, one candidate per task, no pool, no min_return

@@ -1,5 +1,5 @@
-"""The maml base end to end (issue 12): transfer into the inner step, refusals, methods
-choosing their base, determinism and resume after a kill."""
+"""The maml base end to end (docs/design.md, "The MAML base"): transfer into the inner step,
+refusals, methods choosing their base, determinism and resume after a kill."""
 
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
 """The maml base's mathematics against closed forms, finite differences and hand computations
-(issue 12): the meta-gradient, first-order MAML, the outer objectives, the baseline, GAE."""
+(docs/design.md, "The MAML base"): the meta-gradient, first-order MAML, the outer
+objectives, the baseline, GAE."""
 
 from __future__ import annotations
 

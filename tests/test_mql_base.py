@@ -1,6 +1,6 @@
-"""The mql base (issue 13): history windows, the TD3 target, the propensity weights β, the
-adaptation leaving the meta-trained state alone, refusals, presets, determinism and resume
-after a kill."""
+"""The mql base (docs/design.md, "The MQL base"): history windows, the TD3 target, the
+propensity weights β, the adaptation leaving the meta-trained state alone, refusals,
+presets, determinism and resume after a kill."""
 
 from __future__ import annotations
 

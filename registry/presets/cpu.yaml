@@ -24,15 +24,17 @@ bases:
     dynamics_hidden: [64, 64]
     dynamics_train_steps: 50
     dynamics_batch_size: 128
-  mql:               # uncalibrated (issue 13): the cpu preset's widths and learning rate,
-                     # a shorter adaptation than the Walker script's 400 steps of 1280
+  mql:               # uncalibrated (docs/results.md, "MQL beside PEARL, IST, HFR and DRaT"):
+                     # the cpu preset's widths and learning rate, a shorter adaptation
+                     # than the Walker script's 400 steps of 1280
     hidden_sizes: [64, 64]
     batch_size: 128
     lr: 1.0e-3
     num_evals: 1
     main_snap_iters: 100
     sample_mult: 2
-  maml:              # at most ~8 minutes a run on 2 cores (uncalibrated, issue 12)
+  maml:              # at most ~8 minutes a run on 2 cores (uncalibrated; docs/results.md,
+                     # "DRaE-transferred samples in a gradient learner's inner step")
     meta_batch: 10
     rollouts_per_task: 10
     num_evals: 5

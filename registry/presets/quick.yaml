@@ -10,7 +10,8 @@ bases:
   pearl:
     net_size: 64       # small networks, many tasks per step: the most learning per second here
     meta_batch: 16
-  mql:               # 64-wide networks, a short adaptation (uncalibrated, issue 13)
+  mql:               # 64-wide networks, a short adaptation (uncalibrated; docs/results.md,
+                     # "MQL beside PEARL, IST, HFR and DRaT")
     hidden_sizes: [64, 64]
     num_initial_steps: 200
     num_train_steps: 100

@@ -381,7 +381,8 @@ def run_pearl_bench(out_dir: Path, quick: bool = False, device: str = "cpu") -> 
     return result
 
 
-OVERHEAD_METHODS = ("air", "drat")  # issue 26: DRaT's cost over the relabelling it adds to
+# DRaT's cost over the relabelling it adds to (docs/benchmarks.md, "DRaT's cost over AIR")
+OVERHEAD_METHODS = ("air", "drat")
 
 
 def overhead_config(

@@ -11,7 +11,8 @@ scales, ranks do not. Ties (the norm in sparse families, where most returns are 
 default (`tie_break: advantage`), to the task of the highest advantage, Generalized
 Hindsight's rule: the trajectory's discounted, reward-scaled return under the task minus
 the critic's V(s_0, z_k) at its start state under that task's latent. `tie_break: return`
-(this project's rule before issue 11) breaks them by raw return instead, and a tie that
+(this project's earlier rule; docs/results.md, "A dynamics weight that carries
+information, and a fair comparison") breaks them by raw return instead, and a tie that
 remains goes to the trajectory's own task when that is among the tied (so it is not
 transferred), else to the lowest task id.
 

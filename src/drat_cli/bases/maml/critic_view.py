@@ -3,9 +3,10 @@
 The "latent" of a task under MAML is its fitted linear baseline: z_j = the coefficients of
 task j's baseline (`[B, F]`, one row per window), so V̂_j(s_t) = features(s_t, t) · z_j and
 V̄ = V̂ (there is no target network). Q̂ has two forms (`base.q_hat`):
-- `td` (default, the issue's): Q̂_j(s_t, a_t) = r_j(t) + γ (1 − d_t) V̂_j(s_{t+1}). With
-  ρπ = 1 and w_d = 1 the DR recursion then returns V̂_j itself, and a transferred step's
-  advantage y − V̂_j(s_t) is its one-step TD residual under task j's baseline.
+- `td` (default; docs/design.md, "The MAML base"): Q̂_j(s_t, a_t) = r_j(t) + γ (1 − d_t)
+  V̂_j(s_{t+1}). With ρπ = 1 and w_d = 1 the DR recursion then returns V̂_j itself, and a
+  transferred step's advantage y − V̂_j(s_t) is its one-step TD residual under task j's
+  baseline.
 - `value`: Q̂_j(s_t, a_t) = V̂_j(s_t), an action-free control variate. With ρπ = 1 and
   w_d = 1 DR is then the discounted return of the window (bootstrapped with V̂_j where it
   is cut), so over whole trajectories a transferred copy of a task's own episode gets
