@@ -187,7 +187,10 @@ def compose_from_options(
     "--run-dir",
     type=click.Path(file_okay=False),
     default=None,
-    help="where the run is written [runs/ENV-BASE-RELABEL-TARGET-sSEED-TIME]",
+    help=(
+        "where the run is written [runs/ENV-BASE-METHOD-sSEED-YYYYMMDD-HHMMSS, METHOD being "
+        "run.method: the method's name, else RELABEL+TARGET]"
+    ),
 )
 @click.option(
     "--resume",
