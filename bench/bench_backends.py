@@ -123,7 +123,7 @@ def time_vecenv(env: Any, actions: np.ndarray, obs: np.ndarray, policy_args: tup
 
 def pearl_collector(family: str, backend: str):
     """A PEARL base (paper-size policy) collecting on N_SLOTS tasks with `backend`."""
-    from drat_cli.config import compose
+    from drat_cli.compose import compose
     from drat_cli.train import build
 
     cfg = compose(

@@ -25,7 +25,7 @@ import torch
 from drat_cli.bases.maml.losses import adapt
 from drat_cli.bases.maml.policy import sample
 from drat_cli.bases.maml.sampler import collect
-from drat_cli.config import compose
+from drat_cli.compose import compose
 from drat_cli.train import build
 
 

@@ -27,7 +27,8 @@ import numpy as np
 WORKER = r"""
 import json, sys, time
 import torch
-from drat_cli.config import compose, method_plugins
+from drat_cli.compose import compose
+from drat_cli.methods import method_plugins
 from drat_cli.perf import tune_allocator
 from drat_cli.train import build
 env, method, threads = sys.argv[1], sys.argv[2], int(sys.argv[3])

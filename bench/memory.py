@@ -27,7 +27,8 @@ import torch
 from scipy.stats import binom
 
 from drat_cli.buffers import GROWTH, INITIAL_CAPACITY, TaskBuffers, transition_fields
-from drat_cli.config import compose, method_plugins
+from drat_cli.compose import compose
+from drat_cli.methods import method_plugins
 from drat_cli.train import build
 
 FAMILIES = (

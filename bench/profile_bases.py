@@ -18,7 +18,8 @@ import time
 
 import torch
 
-from drat_cli.config import compose, method_plugins
+from drat_cli.compose import compose
+from drat_cli.methods import method_plugins
 from drat_cli.perf import tune_allocator
 from drat_cli.train import build
 

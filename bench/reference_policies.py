@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from drat_cli import registry
-from drat_cli.config import compose
+from drat_cli.compose import compose
 from drat_cli.reference_policies import p_controller, zero_policy
 
 ENVS = ("point-robot-params", "point-robot-goal-params-sparse", "hopper-params")

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 import drat_cli.bases.pearl.base as pearl_base
-from drat_cli.config import compose
+from drat_cli.compose import compose
 from drat_cli.perf import tune_allocator
 from drat_cli.train import build
 

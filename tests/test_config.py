@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from drat_cli.config import ConfigError, compose, registry_names
+from drat_cli.compose import compose
+from drat_cli.config import ConfigError, registry_names
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -66,17 +67,17 @@ def test_one_merge_of_every_layer_is_the_layer_by_layer_merge(monkeypatch):
     pearl and on a sparse-goal family with a method of each other base."""
     from omegaconf import OmegaConf
 
-    from drat_cli import config
-    from drat_cli.config import method_base, method_plugins
+    import drat_cli.compose as composition
+    from drat_cli.methods import method_base, method_plugins
 
     seen = []
-    one_merge = config._merge_layers
+    one_merge = composition._merge_layers
 
     def recording(cfg, layers):
         seen.append((cfg, list(layers)))
         return one_merge(cfg, layers)
 
-    monkeypatch.setattr(config, "_merge_layers", recording)
+    monkeypatch.setattr(composition, "_merge_layers", recording)
     for env in registry_names("envs"):
         compose(env, "pearl", "none", "td", preset="smoke", overrides=["run.seed=3"])
     env = "point-robot-goal-params-sparse"
@@ -90,7 +91,7 @@ def test_one_merge_of_every_layer_is_the_layer_by_layer_merge(monkeypatch):
         assert len(layers) >= 4  # env, base, preset (and more): a real sequence
         layered = schema
         for layer, where in layers:
-            layered = config._merge(layered, layer, where)
+            layered = composition._merge(layered, layer, where)
         assert OmegaConf.to_yaml(one_merge(schema, layers)) == OmegaConf.to_yaml(layered)
 
 
@@ -145,10 +146,11 @@ def test_wheel_ships_registry_yaml(tmp_path):
 
 
 def test_a_preset_extends_another_and_circles_are_refused(tmp_path, monkeypatch):
+    import drat_cli.compose as composition
     from drat_cli import config
 
-    base = config.compose("point-robot-goal-params-sparse", "pearl", "air", "td", preset="cpu")
-    long = config.compose("point-robot-goal-params-sparse", "pearl", "air", "td", preset="cpu-long")
+    base = compose("point-robot-goal-params-sparse", "pearl", "air", "td", preset="cpu")
+    long = compose("point-robot-goal-params-sparse", "pearl", "air", "td", preset="cpu-long")
     assert base.base.net_size == long.base.net_size == 64  # cpu's generic part
     assert base.base.num_steps_posterior == long.base.num_steps_posterior == 600  # its envs part
     assert (base.run.iterations, long.run.iterations) == (48, 120)  # cpu-long's own layer
@@ -158,7 +160,7 @@ def test_a_preset_extends_another_and_circles_are_refused(tmp_path, monkeypatch)
     (tmp_path / "presets" / "b.yaml").write_text("extends: a\n")
     monkeypatch.setattr(config, "registry_root", lambda: tmp_path)
     with pytest.raises(config.ConfigError, match="in a circle: a → b → a"):
-        config.preset_layers("a")
+        composition.preset_layers("a")
 
 
 def test_a_preset_section_for_an_unknown_family_is_an_error(tmp_path, monkeypatch):

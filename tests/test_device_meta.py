@@ -26,7 +26,7 @@ from drat_cli.bases.maml.policy import PolicySpec, log_prob, sample
 from drat_cli.bases.mql.history import Batch
 from drat_cli.bases.mql.networks import Nets
 from drat_cli.bases.mql.td3 import prox_penalty, td3_target
-from drat_cli.config import compose
+from drat_cli.compose import compose
 from drat_cli.dynamics import DynamicsEnsemble
 from drat_cli.targets import estimators as est
 from drat_cli.targets import kernels

@@ -191,7 +191,7 @@ def test_rho_max_null_leaves_the_weights_unclipped_above():
 
 
 def test_rho_max_null_is_accepted_by_the_config():
-    from drat_cli.config import compose
+    from drat_cli.compose import compose
 
     cfg = compose(
         "point-robot", "pearl", "air", "drae", preset="smoke", overrides=["target.rho_max=null"]

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from drat_cli import registry
-from drat_cli.config import ConfigError, compose
+from drat_cli.compose import compose
+from drat_cli.config import ConfigError
 from drat_cli.estimate import EstimateSettings, plan, run_estimate
 from drat_cli.reference_policies import (
     REFERENCE_CONTROLLERS,

@@ -10,7 +10,8 @@ import math
 import pytest
 
 from drat_cli import registry
-from drat_cli.config import method_base, registry_names
+from drat_cli.config import registry_names
+from drat_cli.methods import method_base
 
 FAMILIES = [n for n in registry.names("envs")]
 HAVE_MJX = all(importlib.util.find_spec(m) is not None for m in ("jax", "mujoco.mjx"))

@@ -71,7 +71,7 @@ def split_name(run_name: str) -> tuple[str, str]:
 
 
 def uses_air(env: str, method: str) -> bool:
-    from drat_cli.config import method_plugins
+    from drat_cli.methods import method_plugins
 
     return method_plugins(method, env)[0] == "air"
 

@@ -51,7 +51,7 @@ def one_paragraph(out: str) -> str:
     ],
 )
 def test_a_divergence_names_the_step_sizes_of_the_run_base(base, keys):
-    from drat_cli.config import compose
+    from drat_cli.compose import compose
     from drat_cli.train import step_size_keys
 
     cfg = compose("point-robot", base, "none", "td", preset="smoke", overrides=[])
@@ -352,8 +352,8 @@ def test_bad_config_files_are_clear_errors(cli, tmp_path, content, needle):
 
 
 def test_a_plugin_config_gets_the_same_range_checks():
-    from drat_cli.config import declared_ranges
     from drat_cli.envs.locomotion import HopperParamsConfig
+    from drat_cli.ranges import declared_ranges
 
     ranges = declared_ranges(HopperParamsConfig)  # inherited from two base dataclasses
     assert ranges["n_train_tasks"] == ">= 1" and ranges["log_scale_limit"] == ">= 0"

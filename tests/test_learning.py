@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drat_cli.config import compose
+from drat_cli.compose import compose
 from drat_cli.train import build, evaluate_checkpoint
 
 

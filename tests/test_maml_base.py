@@ -13,7 +13,8 @@ from conftest import progress_numbers
 from drat_cli.api import TransferBatch, TransferMode
 from drat_cli.bases.maml import baseline as bl
 from drat_cli.bases.maml.critic_view import MamlCritic
-from drat_cli.config import compose, resolve_run_plugins
+from drat_cli.compose import compose
+from drat_cli.methods import resolve_run_plugins
 from drat_cli.targets.drae import DRAETarget
 from drat_cli.transfer import SampleTransfer, TransferSettings
 
@@ -247,12 +248,14 @@ def test_sweep_runs_maml_methods_on_their_base(tmp_path, monkeypatch):
     from drat_cli import sweep
 
     monkeypatch.setattr(sweep, "_run_locked", lambda *a: 0)  # no processes: the checks only
-    import drat_cli.config as config
+    import drat_cli.compose as composition
 
     calls = []
-    orig = config.compose
+    orig = composition.compose
     monkeypatch.setattr(
-        config, "compose", lambda env, base, *a, **k: calls.append(base) or orig(env, base, *a, **k)
+        composition,
+        "compose",
+        lambda env, base, *a, **k: calls.append(base) or orig(env, base, *a, **k),
     )
     from rich.console import Console
 

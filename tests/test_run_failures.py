@@ -19,7 +19,8 @@ from conftest import progress_numbers
 
 from drat_cli import checkpoint, preflight, registry
 from drat_cli.cli import main
-from drat_cli.config import ConfigError, compose
+from drat_cli.compose import compose
+from drat_cli.config import ConfigError
 
 SMOKE = ("--env", "point-robot", "--method", "pearl", "--preset", "smoke", "--quiet")
 

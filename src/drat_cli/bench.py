@@ -129,7 +129,7 @@ def square_gemm_rate(n: int = 1024, repeats: int = 3, device: str | torch.device
 
 
 def build_pearl(env: str, overrides: dict[str, Any], seed: int = 0, device: str = "cpu"):
-    from drat_cli.config import compose
+    from drat_cli.compose import compose
     from drat_cli.train import build
 
     dotlist = [
@@ -239,7 +239,7 @@ def bench_preset_updates(
     of a shared machine hits them alike; medians over rounds.
     """
     from drat_cli.bases.pearl.base import Pearl
-    from drat_cli.config import compose
+    from drat_cli.compose import compose
     from drat_cli.train import build
 
     run = ["run.seed=0", f"run.device={device}", "base.num_initial_steps=200"]
@@ -395,7 +395,8 @@ def overhead_config(
     """The run config the overhead benchmark builds `method` from: the preset's settings and
     the method's own `settings` (e.g. `drat`'s dr2 trace), `train_steps` gradient steps per
     iteration where given, 400 initial steps, seed 0, then `overrides`."""
-    from drat_cli.config import compose, method_plugins
+    from drat_cli.compose import compose
+    from drat_cli.methods import method_plugins
 
     rel, tgt = method_plugins(method, env)
     fixed = ["base.num_initial_steps=400"]
@@ -449,7 +450,7 @@ def bench_overhead(
     iteration is everything the method does: collection, relabelling, the dynamics model,
     ρ_l, and the preset's gradient steps (or `train_steps`).
     """
-    from drat_cli.config import method_plugins
+    from drat_cli.methods import method_plugins
 
     torch.set_num_threads(threads)
     ref, new = methods

@@ -150,7 +150,9 @@ def compose_from_options(
     seed=None,
     sources=None,
 ):
-    from drat_cli.config import ConfigError, compose, parse_overrides, resolve_run_plugins
+    from drat_cli.compose import compose, parse_overrides
+    from drat_cli.config import ConfigError
+    from drat_cli.methods import resolve_run_plugins
 
     if env is None:
         from drat_cli import registry
@@ -368,7 +370,8 @@ def list_cmd(group):
 
 def list_methods() -> None:
     """One row per registry/methods/*.yaml: its base, relabelers and target."""
-    from drat_cli.config import method_spec, registry_names
+    from drat_cli.config import registry_names
+    from drat_cli.methods import method_spec
 
     table = Table(title="drat methods (registry/methods)")
     for col in ("method", "base", "relabel", "relabel (shared reward)", "target"):

@@ -231,7 +231,7 @@ def _fields(cls: Any) -> tuple[Any, ...]:
 
 def compose_level(s: EstimateSettings, level: float | None, spec: TargetSpec) -> Any:
     """The run config of `spec` on the family at mismatch `level` (PEARL's settings)."""
-    from drat_cli.config import compose
+    from drat_cli.compose import compose
 
     overrides = [f"run.seed={s.seed}", *s.overrides, *(f"target.{o}" for o in spec.overrides)]
     if level is not None:

@@ -271,7 +271,7 @@ def _raised(exc: BaseException) -> str:
 def build(group: str, name: str, cls: Any) -> Any:
     """The plugin as drat builds it for a run, from its Config's defaults (a base: its
     class, since a base needs a whole run to be built)."""
-    from drat_cli.config import _schema_node
+    from drat_cli.compose import _schema_node
 
     if group == "drat.backends":
         return cls()

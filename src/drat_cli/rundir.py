@@ -32,7 +32,8 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from drat_cli import checkpoint, manifest
-from drat_cli.config import ConfigError, _merge, load_resolved, parse_overrides, read_text_file
+from drat_cli.compose import _merge, load_resolved, parse_overrides
+from drat_cli.config import ConfigError, read_text_file
 from drat_cli.config import to_yaml as config_yaml
 from drat_cli.runlock import LOCK_FILE
 
@@ -271,7 +272,7 @@ def plan_resume(run_dir: Path, overrides: list[str]) -> ResumePlan:
         check_restartable(run_dir, latest)
     new = _merge(cfg, layer, "the command-line overrides") if layer is not None else cfg
     if layer is not None:
-        from drat_cli.config import check_ranges
+        from drat_cli.ranges import check_ranges
 
         check_ranges(new, "the command-line overrides")
     total = int(new.run.iterations)

@@ -212,8 +212,9 @@ def run_sweep(
 ) -> int:
     """Run the grid (`seeds`: a list, or N for 0..N-1); returns the number of failed runs.
     `jobs`: runs submitted at a time [1 for the local pool; every pending run otherwise]."""
-    from drat_cli.config import compose, resolve_run_plugins
+    from drat_cli.compose import compose
     from drat_cli.executors import EXECUTORS
+    from drat_cli.methods import resolve_run_plugins
 
     engine = engine or Engine()
     seeds = seed_list(seeds)

@@ -22,7 +22,7 @@ class FamilyConfig:
     n_test_tasks: int = 20
     task_seed: int = 1337
 
-    # valid values, checked by drat_cli.config.check_ranges (subclasses add their own)
+    # valid values, checked by drat_cli.ranges.check_ranges (subclasses add their own)
     RANGES: ClassVar[dict[str, str]] = {
         "n_train_tasks": ">= 1",
         "n_test_tasks": ">= 1",

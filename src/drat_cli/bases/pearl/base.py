@@ -91,7 +91,7 @@ class PearlConfig:
     dynamics_eval_every: int = 10
     dynamics_patience: int = 3
 
-    # valid values, checked by drat_cli.config.check_ranges before anything is built
+    # valid values, checked by drat_cli.ranges.check_ranges before anything is built
     RANGES: ClassVar[dict[str, str]] = {
         **dict.fromkeys(
             (
