@@ -123,8 +123,8 @@ def time_vecenv(env: Any, actions: np.ndarray, obs: np.ndarray, policy_args: tup
 
 def pearl_collector(family: str, backend: str):
     """A PEARL base (paper-size policy) collecting on N_SLOTS tasks with `backend`."""
+    from drat_cli.components import build
     from drat_cli.compose import compose
-    from drat_cli.train import build
 
     cfg = compose(
         family,

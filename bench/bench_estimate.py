@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from drat_cli import registry
+from drat_cli.components import construct
 from drat_cli.estimate import (
     EstimateSettings,
     compose_level,
@@ -37,7 +38,6 @@ from drat_cli.estimate import (
     run_estimate,
     write_outputs,
 )
-from drat_cli.train import construct
 from drat_cli.truth import SettableSim
 
 ENVS = ("point-robot-goal-params-sparse", "point-robot-params", "hopper-params")

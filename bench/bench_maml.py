@@ -25,8 +25,8 @@ import torch
 from drat_cli.bases.maml.losses import adapt
 from drat_cli.bases.maml.policy import sample
 from drat_cli.bases.maml.sampler import collect
+from drat_cli.components import build
 from drat_cli.compose import compose
-from drat_cli.train import build
 
 
 def bare_loop(base, theta, tasks, episodes, rng, gen) -> int:

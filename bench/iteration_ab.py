@@ -30,7 +30,7 @@ import torch
 from drat_cli.compose import compose
 from drat_cli.methods import method_plugins
 from drat_cli.perf import tune_allocator
-from drat_cli.train import build
+from drat_cli.components import build
 env, method, threads = sys.argv[1], sys.argv[2], int(sys.argv[3])
 tune_allocator()
 torch.set_num_threads(threads)

@@ -27,9 +27,9 @@ import torch
 from scipy.stats import binom
 
 from drat_cli.buffers import GROWTH, INITIAL_CAPACITY, TaskBuffers, transition_fields
+from drat_cli.components import build
 from drat_cli.compose import compose
 from drat_cli.methods import method_plugins
-from drat_cli.train import build
 
 FAMILIES = (
     "point-robot",

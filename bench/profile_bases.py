@@ -18,10 +18,10 @@ import time
 
 import torch
 
+from drat_cli.components import build
 from drat_cli.compose import compose
 from drat_cli.methods import method_plugins
 from drat_cli.perf import tune_allocator
-from drat_cli.train import build
 
 KEEP = ("drat_cli", "optim", "autograd", "mujoco", "run_backward")
 

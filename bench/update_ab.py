@@ -27,9 +27,9 @@ import numpy as np
 import torch
 
 import drat_cli.bases.pearl.base as pearl_base
+from drat_cli.components import build
 from drat_cli.compose import compose
 from drat_cli.perf import tune_allocator
-from drat_cli.train import build
 
 PKG = "drat_cli.bases.pearl"
 

@@ -26,13 +26,13 @@ from drat_cli.bases.maml.policy import PolicySpec, log_prob, sample
 from drat_cli.bases.mql.history import Batch
 from drat_cli.bases.mql.networks import Nets
 from drat_cli.bases.mql.td3 import prox_penalty, td3_target
+from drat_cli.components import build
 from drat_cli.compose import compose
 from drat_cli.dynamics import DynamicsEnsemble
 from drat_cli.targets import estimators as est
 from drat_cli.targets import kernels
 from drat_cli.targets.importance import ISConfig, ISTarget
 from drat_cli.targets.td import TDTarget
-from drat_cli.train import build
 from drat_cli.transfer import SampleTransfer, TransferSettings
 
 META = torch.device("meta")

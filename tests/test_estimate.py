@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from drat_cli import registry
+from drat_cli.components import construct
 from drat_cli.compose import compose
 from drat_cli.config import ConfigError
 from drat_cli.estimate import EstimateSettings, plan, run_estimate
@@ -21,7 +22,6 @@ from drat_cli.reference_policies import (
     GaussianPolicy,
     straight_line_controller,
 )
-from drat_cli.train import construct
 from drat_cli.truth import (
     RolloutSpec,
     SettableSim,

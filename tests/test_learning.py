@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from drat_cli.components import build
 from drat_cli.compose import compose
-from drat_cli.train import build, evaluate_checkpoint
+from drat_cli.train import evaluate_checkpoint
 
 
 def straight_line_return(family, episodes: int = 200, seed: int = 0) -> float:

@@ -125,7 +125,7 @@ def test_transferred_advantages_share_the_task_normalisation_with_its_own():
     normalised together, the padding stays 0."""
     from drat_cli.api import TransferRows
     from drat_cli.bases.maml.losses import Samples
-    from drat_cli.train import build
+    from drat_cli.components import build
 
     cfg = compose("point-robot", "maml", "air", "drae", preset="smoke", overrides=[])
     base = build(cfg).base

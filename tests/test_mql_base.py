@@ -18,9 +18,9 @@ from drat_cli.bases.mql.propensity import BETA_FLOOR, fit_classifier, propensity
 from drat_cli.bases.mql.sampler import rollout
 from drat_cli.bases.mql.td3 import td3_target
 from drat_cli.buffers import TaskBuffers
+from drat_cli.components import build
 from drat_cli.compose import compose
 from drat_cli.methods import resolve_run_plugins
-from drat_cli.train import build
 
 SMOKE = ("--env", "point-robot", "--preset", "smoke", "--quiet")
 

@@ -129,8 +129,8 @@ def square_gemm_rate(n: int = 1024, repeats: int = 3, device: str | torch.device
 
 
 def build_pearl(env: str, overrides: dict[str, Any], seed: int = 0, device: str = "cpu"):
+    from drat_cli.components import build
     from drat_cli.compose import compose
-    from drat_cli.train import build
 
     dotlist = [
         f"base.{k}={json.dumps(v) if isinstance(v, list) else v}" for k, v in overrides.items()
@@ -239,8 +239,8 @@ def bench_preset_updates(
     of a shared machine hits them alike; medians over rounds.
     """
     from drat_cli.bases.pearl.base import Pearl
+    from drat_cli.components import build
     from drat_cli.compose import compose
-    from drat_cli.train import build
 
     run = ["run.seed=0", f"run.device={device}", "base.num_initial_steps=200"]
     cfg = compose(env, "pearl", "none", "td", preset=preset, overrides=run)
@@ -424,7 +424,7 @@ def warm_overhead_agents(
     collection and first iteration, so that what is timed next is a steady iteration. The
     methods share the preset's transfer budget (`transfer_batch_size`), so the rows they
     transfer cost both alike."""
-    from drat_cli.train import build
+    from drat_cli.components import build
 
     agents = {}
     for method in methods:

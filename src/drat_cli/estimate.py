@@ -282,8 +282,9 @@ def load_run(path: Path, seed: int) -> LoadedRun:
 
     from drat_cli.bases.pearl.base import Pearl
     from drat_cli.checkpoint import CheckpointError
+    from drat_cli.components import build
     from drat_cli.rundir import load_checkpoint
-    from drat_cli.train import build, restore
+    from drat_cli.train import restore
 
     payload, cfg = load_checkpoint(path)
     comps = build(cfg, check=False)
@@ -308,7 +309,7 @@ def load_run(path: Path, seed: int) -> LoadedRun:
 
 
 def build_target(s: EstimateSettings, level: float | None, spec: TargetSpec) -> Any:
-    from drat_cli.train import construct
+    from drat_cli.components import construct
 
     cfg = compose_level(s, level, spec)
     try:
@@ -964,7 +965,7 @@ def summarise(err: np.ndarray, spread: float, rng: np.random.Generator) -> dict[
 # -- one mismatch level -------------------------------------------------------------------
 def family_of_level(s: EstimateSettings, level: float | None, spec: TargetSpec) -> Any:
     """The family at mismatch `level` (what a rollout worker builds for itself)."""
-    from drat_cli.train import construct
+    from drat_cli.components import construct
 
     cfg = compose_level(s, level, spec)
     return construct("envs", cfg.env.name, cfg.env)
@@ -982,9 +983,9 @@ def run_level(
     import torch
 
     from drat_cli.api import ValueTarget, optional_member
+    from drat_cli.components import construct
     from drat_cli.reference_policies import REFERENCE_CONTROLLERS, GaussianPolicy
     from drat_cli.targets.estimators import rho_l_update
-    from drat_cli.train import construct
     from drat_cli.truth import RolloutSpec, SettableSim
 
     s = p.settings

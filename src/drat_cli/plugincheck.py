@@ -343,7 +343,7 @@ def check_names(names: list[str]) -> list[CheckResult]:
 
 # -- the plugins of a run -------------------------------------------------------------
 def run_problems(cfg: Any, parts: list[tuple[str, str, Any]]) -> list[str]:
-    """The checks of `check_plugin` on plugins built for a run (`train.build`): `parts`
+    """The checks of `check_plugin` on plugins built for a run (`components.build`): `parts`
     are (group, name, instance); each problem is prefixed with the plugin it is about.
     Reads the live instances; the calls that could change one (a target's `targets`,
     `load_state_dict`) go to fresh instances built from the same config section."""

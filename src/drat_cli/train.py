@@ -1,7 +1,9 @@
 """The training loop around a base: logging, checkpoints, the NaN guard, resume, evaluation.
 
 What may be done with a run directory (new run, resume, restart) is decided in
-`drat_cli.rundir`; this module holds the directory's lock while it trains.
+`drat_cli.rundir`; this module holds the directory's lock while it trains. The plugins a
+run trains are built from its config in `drat_cli.components`; restoring a checkpoint into
+them (after checking that it fits) is here.
 """
 
 from __future__ import annotations
@@ -17,7 +19,6 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -28,14 +29,15 @@ from omegaconf import DictConfig
 from rich.console import Console
 from rich.markup import escape
 
-from drat_cli import __version__, api, checkpoint, manifest, perf, preflight, registry, rundir
-from drat_cli.config import ConfigError, to_yaml
+from drat_cli import __version__, checkpoint, manifest, perf, registry, rundir
+from drat_cli.components import Components, build
+from drat_cli.config import to_yaml
 from drat_cli.logging import LiveDisplay, ProgressCSV, TensorBoardLog
 from drat_cli.run_env import FAULT_ENV, NO_PLOTS_ENV
 from drat_cli.rundir import CHECKPOINTS, LATEST, RunError
 from drat_cli.runlock import DirectoryLock
 
-__all__ = ["RunError", "DivergedError", "train", "resume_run", "build", "evaluate_checkpoint"]
+__all__ = ["RunError", "DivergedError", "train", "resume_run", "evaluate_checkpoint"]
 
 FAULT_POINTS = ("before-checkpoint", "after-snapshot", "after-checkpoint")
 DIVERGED_EXIT = 3  # the exit code of `drat train` when training produced NaN or inf
@@ -122,101 +124,6 @@ def last_good(run_dir: Path, saved: int) -> str:
 
 def is_disk_full(exc: BaseException) -> bool:
     return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
-
-
-@dataclass
-class Components:
-    """The plugins of one run, built from its config (`build`)."""
-
-    family: api.TaskFamily
-    backend: api.Backend
-    relabeler: api.Relabeler
-    target: api.ValueTarget
-    base: api.Base
-    cfg: DictConfig  # the config they were built from
-    notices: list[str] = field(default_factory=list)  # printed before a run starts
-
-
-def build(cfg: DictConfig, check: bool = True) -> Components:
-    """Instantiate the plugins a config names, checking the family/backend pairing and,
-    with `check`, each plugin against its protocol (drat check's checks) before the base
-    is built on them: a plugin that would fail inside a run is refused here."""
-    try:
-        family = construct("envs", cfg.env.name, cfg.env)
-        backend_name = cfg.env.backend or family.backends[0]
-        if backend_name not in family.backends:
-            registry.entry_point("backends", backend_name)  # unknown names get the usual error
-            raise ConfigError(
-                f"env {family.name!r} does not run on backend {backend_name!r}; "
-                f"its backends: {', '.join(family.backends)}."
-            )
-        backend = construct("backends", backend_name)
-        notices = preflight_checks(cfg, family)  # before any network or buffer exists
-        relabeler = construct("relabelers", cfg.relabel.name, cfg.relabel)
-        relabeler.check_family(family)
-        target = construct("targets", cfg.target.name, cfg.target)
-        parts = [
-            ("drat.envs", str(cfg.env.name), family),
-            ("drat.backends", str(backend_name), backend),
-            ("drat.relabelers", str(cfg.relabel.name), relabeler),
-            ("drat.targets", str(cfg.target.name), target),
-        ]
-        if check:
-            refuse_problems(cfg, parts)
-        base = construct("bases", cfg.base.name, cfg, family, backend, relabeler, target)
-        if check:
-            refuse_problems(cfg, [("drat.bases", str(cfg.base.name), base)])
-    except registry.PluginError as exc:
-        raise ConfigError(str(exc)) from None
-    except ValueError as exc:  # plugins reject bad config values with ValueError
-        raise ConfigError(str(exc)) from None
-    return Components(family, backend, relabeler, target, base, cfg, notices)
-
-
-def preflight_checks(cfg: DictConfig, family: Any) -> list[str]:
-    """Refuse sizes this machine cannot hold (drat_cli.preflight), and the notices a run
-    of `cfg` prints first (a meta-batch larger than the train tasks)."""
-    base_cls = registry.load("bases", str(cfg.base.name))
-    preflight.check_memory(
-        cfg,
-        int(family.obs_dim),
-        int(family.action_dim),
-        int(family.max_path_length),
-        getattr(base_cls, "Config", None),
-    )
-    with_replacement = bool(api.optional_member(base_cls, api.Base, "draws_tasks_with_replacement"))
-    notice = preflight.check_meta_batch(cfg, len(family.train_ids), with_replacement)
-    return [notice] if notice else []
-
-
-def construct(group: str, name: str, *args: Any) -> Any:
-    """A plugin built from `args`; a third-party plugin's own failure (not a ValueError,
-    the way plugins reject config values) becomes a PluginError naming it."""
-    cls = registry.load(group, name)
-    try:
-        return cls(*args)
-    except ValueError:
-        raise
-    except Exception as exc:
-        ep = registry.entry_point(group, name)
-        if registry.is_builtin(ep):
-            raise
-        dist, version = registry._dist_of(ep)
-        first = checkpoint.plain_text(str(exc)).strip().splitlines()
-        raise registry.PluginError(
-            f"{registry._kind(registry.normalise_group(group))} {name!r} ({dist} {version}) "
-            f"failed to build from its config: {type(exc).__name__}: {first[0] if first else ''}"
-            f"; `drat check {name}` checks it on its own."
-        ) from None
-
-
-def refuse_problems(cfg: DictConfig, parts: list[tuple[str, str, Any]]) -> None:
-    """A PluginError when built plugins fail drat check's checks."""
-    from drat_cli.plugincheck import refusal, run_problems
-
-    problems = run_problems(cfg, parts)
-    if problems:
-        raise registry.PluginError(refusal(problems))
 
 
 def eval_rng(seed: int, iteration: int, split: str) -> np.random.Generator:
