@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drat_cli.plots import run_scores, sweep_runs
+from drat_cli.scores import run_scores, sweep_runs
 
 DIAGNOSTICS = {
     "w_d mean": "target/w_d_mean",

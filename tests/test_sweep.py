@@ -90,7 +90,7 @@ def test_sweep_rejects_bad_names_before_starting(cli, tmp_path):
 
 def test_run_scores_by_hand():
     """first / final / mean of the last 3 / AUC over env steps, NaN rows (no eval) skipped."""
-    from drat_cli.plots import run_scores, summarise
+    from drat_cli.scores import run_scores, summarise
 
     nan = float("nan")
     returns = [(100, -10.0), (150, nan), (200, -6.0), (300, -4.0), (400, -2.0)]
@@ -120,7 +120,7 @@ def test_off_scale_picks_the_diverging_method_only():
 def test_references_file_is_read_or_rejected_clearly(tmp_path):
     import pytest
 
-    from drat_cli.plots import read_references
+    from drat_cli.scores import read_references
 
     assert read_references(tmp_path) == {}
     (tmp_path / "references.json").write_text('{"e": {"standing still": -35.9}}')

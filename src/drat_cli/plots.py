@@ -1,4 +1,8 @@
-"""Learning curves as PNG, drawn from progress.csv files only (so any run can be re-plotted)."""
+"""Learning curves as PNG, drawn from progress.csv files only (so any run can be re-plotted).
+
+The drawing only: a run's and a sweep's scores and the summary tables a sweep's plots are
+written with are `drat_cli.scores`.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +17,14 @@ if TYPE_CHECKING:
 from drat_cli import manifest
 from drat_cli import stats as rl_stats
 from drat_cli.logging import read_progress
+from drat_cli.scores import (
+    PRE_RETURN_KEY,
+    RETURN_KEY,
+    read_references,
+    summary_tables,
+    sweep_runs,
+    write_summary,
+)
 
 
 def _pyplot():
@@ -197,24 +209,6 @@ def declared_diagnostics(run_dir: Path) -> dict[str, str]:
     return out
 
 
-def sweep_runs(sweep_dir: Path) -> dict[str, dict[str, list[list[dict[str, float]]]]]:
-    """env → method → list (over seeds) of progress rows."""
-    import json
-
-    spec = json.loads((sweep_dir / "sweep.json").read_text())
-    out: dict[str, dict[str, list]] = {}
-    for env in spec["envs"]:
-        for method in spec["methods"]:
-            seeds = spec["seeds"]  # a list, or a count N (sweeps before --seeds took lists)
-            for seed in range(seeds) if isinstance(seeds, int) else seeds:
-                path = sweep_dir / env / method / f"seed{seed}" / "progress.csv"
-                if path.is_file():
-                    rows = read_progress(path)
-                    if rows:
-                        out.setdefault(env, {}).setdefault(method, []).append(rows)
-    return out
-
-
 def curve(runs: list[list[dict[str, float]]], key: str):
     """Mean and std over seeds of `key` against mean env steps, at iterations all seeds have."""
     import numpy as np
@@ -224,82 +218,6 @@ def curve(runs: list[list[dict[str, float]]], key: str):
     vals = np.array([[r[i].get(key, math.nan) for i in range(n)] for r in runs])
     keep = ~np.isnan(vals).any(0)
     return steps[keep], vals[:, keep].mean(0), vals[:, keep].std(0)
-
-
-LAST_K = 3  # evaluations averaged into the "last" score: one evaluation is noisy
-
-
-RETURN_KEY = "eval/return_test"
-# the unadapted (pre-update) test return of bases that adapt at evaluation (maml, mql)
-PRE_RETURN_KEY = "eval/return_test_pre"
-
-
-def run_scores(rows: list[dict[str, float]], key: str = RETURN_KEY) -> dict[str, float] | None:
-    """One run's test-return scores: first and final evaluation, the mean of the last
-    LAST_K evaluations, and the area under the curve over env steps divided by its span
-    (the mean return over steps). None for a run that has not evaluated yet."""
-    import numpy as np
-
-    pts = [(x["env_steps"], x[key]) for x in rows if not math.isnan(x.get(key, math.nan))]
-    if not pts:
-        return None
-    s, v = np.array(pts).T
-    auc = np.trapezoid(v, s) / (s[-1] - s[0]) if len(s) > 1 else v[-1]
-    return {
-        "first": float(v[0]),
-        "final": float(v[-1]),
-        "last": float(v[-LAST_K:].mean()),
-        "auc": float(auc),
-    }
-
-
-SCORES = ("first", "final", "last", "auc")
-
-
-def summarise(data: dict) -> list[dict]:
-    """run_scores per env and method, as mean and std over seeds; methods that log the
-    pre-update return also get `pre_<score>_mean` / `_std` (the return before adapting)."""
-    import numpy as np
-
-    rows = []
-    for env, methods in data.items():
-        for method, runs in methods.items():
-            scores = [x for x in (run_scores(r) for r in runs) if x is not None]
-            if not scores:
-                continue
-            row: dict = {"env": env, "method": method, "seeds": len(scores)}
-            pre = [x for x in (run_scores(r, PRE_RETURN_KEY) for r in runs) if x is not None]
-            for prefix, found in (("", scores), ("pre_", pre)):
-                if not found:
-                    continue
-                for key in SCORES:
-                    vals = [x[key] for x in found]
-                    row[f"{prefix}{key}_mean"] = float(np.mean(vals))
-                    row[f"{prefix}{key}_std"] = float(np.std(vals))
-            rows.append(row)
-    return rows
-
-
-def summary_markdown(rows: list[dict]) -> str:
-    """summary.md: the test-return scores, and a second table of the pre-update scores of
-    the methods that adapt at evaluation."""
-    head = (
-        "| env | method | seeds | first evaluation | final evaluation "
-        f"| mean of the last {LAST_K} | AUC (mean return over steps) |"
-    )
-    lines = [head, "|---|---|---|---|---|---|---|"]
-    pre_lines: list[str] = []
-    for r in rows:
-        for prefix, out in (("", lines), ("pre_", pre_lines)):
-            if f"{prefix}final_mean" not in r:
-                continue
-            cells = " | ".join(
-                f"{r[f'{prefix}{k}_mean']:.3f} ± {r[f'{prefix}{k}_std']:.3f}" for k in SCORES
-            )
-            out.append(f"| {r['env']} | {r['method']} | {r['seeds']} | {cells} |")
-    if pre_lines:
-        lines += ["", "Before adapting (pre-update test return):", "", *lines[:2], *pre_lines]
-    return "\n".join(lines) + "\n"
 
 
 def off_scale(means: dict[str, Sequence[float]], factor: float = 10.0) -> list[str]:
@@ -319,30 +237,11 @@ def off_scale(means: dict[str, Sequence[float]], factor: float = 10.0) -> list[s
     return sorted(m for m, v in med.items() if abs(v - centre) > factor * spread)
 
 
-def read_references(sweep_dir: Path) -> dict[str, dict[str, float]]:
-    """Optional horizontal lines per family from SWEEP/references.json:
-    {"env": {"label": return, ...}}, e.g. bench/reference_policies.py's policies."""
-    import json
-
-    path = sweep_dir / "references.json"
-    if not path.is_file():
-        return {}
-    try:
-        data = json.loads(path.read_text())
-        return {e: {str(k): float(v) for k, v in d.items()} for e, d in data.items()}
-    except (ValueError, AttributeError, TypeError) as exc:
-        raise ValueError(
-            f"{path}: expected {{env: {{label: number}}}} ({exc}); fix or delete the file."
-        ) from None
-
-
 def plot_sweep(sweep_dir: str | Path, reps: int = rl_stats.BOOTSTRAP_REPS) -> list[Path]:
     """Per family: test return vs env steps (mean ± std over seeds, a line per method;
     dashed, the pre-update return of the methods that adapt at evaluation), the
     diagnostics of the paper's Figs. 4–5, the w_d distribution of the methods that log it
-    (<env>-w_d.png), and summary.md / summary.json with final and AUC."""
-    import json
-
+    (<env>-w_d.png), and summary.md / summary.json with final and AUC (drat_cli.scores)."""
     sweep_dir = Path(sweep_dir)
     data = sweep_runs(sweep_dir)
     plt = _pyplot()
@@ -425,68 +324,13 @@ def plot_sweep(sweep_dir: str | Path, reps: int = rl_stats.BOOTSTRAP_REPS) -> li
         w_d_path = plot_w_d(w_d, env, out_dir / f"{env}-w_d.png")
         if w_d_path is not None:
             written.append(w_d_path)
-    rows = summarise(data)
-    stats = sweep_statistics(data, references, reps)
-    add_statistics(rows, stats)
+    rows, stats = summary_tables(data, references, reps)
     for env, fam in stats.items():
         drawn = plot_statistics(fam, env, out_dir / f"{env}-statistics.png")
         if drawn is not None:
             written.append(drawn)
-    (sweep_dir / "summary.json").write_text(json.dumps(_json_ready(rows), indent=2) + "\n")
-    (sweep_dir / "summary.md").write_text(
-        summary_markdown(rows) + "\n" + rl_stats.statistics_markdown(stats, reps)
-    )
-    written += [sweep_dir / "summary.md", sweep_dir / "summary.json"]
+    written += write_summary(sweep_dir, rows, stats, reps)
     return written
-
-
-def sweep_statistics(
-    data: dict, references: dict[str, dict[str, float]], reps: int = rl_stats.BOOTSTRAP_REPS
-) -> dict[str, Any]:
-    """drat_cli.stats.family_statistics of every family of a sweep, from run_scores."""
-    out = {}
-    for env, methods in data.items():
-        scores: dict[str, dict[str, list[float]]] = {}
-        for method, runs in methods.items():
-            found = [x for x in (run_scores(r) for r in runs) if x is not None]
-            if found:
-                scores[method] = {k: [x[k] for x in found] for k in rl_stats.SCORED}
-        if scores:
-            out[env] = rl_stats.family_statistics(scores, references.get(env, {}), reps)
-    return out
-
-
-def add_statistics(rows: list[dict], stats: dict[str, Any]) -> None:
-    """Each summary row gains its method's IQM and CI per score (`iqm_auc`, `iqm_auc_ci`,
-    ...), whether they are normalised, and its probabilities of improvement over the
-    family's other methods (`p_improvement_auc`: {other: [p, ci_low, ci_high]})."""
-    for row in rows:
-        fam = stats.get(row["env"])
-        if fam is None:
-            continue
-        row["normalised"] = fam["normalised"]
-        for score, s in fam["scores"].items():
-            r = s["iqm"].get(row["method"])
-            if r is None:
-                continue
-            row[f"iqm_{score}"] = r["iqm"]
-            row[f"iqm_{score}_ci"] = [r["ci_low"], r["ci_high"]]
-            row[f"p_improvement_{score}"] = {
-                p["y"]: [p["p"], p["ci_low"], p["ci_high"]]
-                for p in s["improvement"]
-                if p["x"] == row["method"]
-            }
-
-
-def _json_ready(value: Any) -> Any:
-    """NaN (a CI of one seed) as null: summary.json stays valid JSON."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _json_ready(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
-    return value
 
 
 def plot_statistics(fam: dict[str, Any], env: str, path: Path) -> Path | None:
