@@ -28,12 +28,12 @@ from drat_cli.bases.mql.networks import Nets
 from drat_cli.bases.mql.td3 import prox_penalty, td3_target
 from drat_cli.components import build
 from drat_cli.compose import compose
-from drat_cli.dynamics import DynamicsEnsemble
 from drat_cli.targets import estimators as est
 from drat_cli.targets import kernels
 from drat_cli.targets.importance import ISConfig, ISTarget
 from drat_cli.targets.td import TDTarget
 from drat_cli.transfer import SampleTransfer, TransferSettings
+from drat_cli.transfer.dynamics import DynamicsEnsemble
 
 META = torch.device("meta")
 # state the bases keep on the host whatever run.device says: the trajectory store, the CPU

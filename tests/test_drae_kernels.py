@@ -11,7 +11,6 @@ import torch
 from conftest import progress_numbers
 
 from drat_cli.api import TransferMode
-from drat_cli.dynamics import DynamicsEnsemble
 from drat_cli.targets.drae import DRAEConfig, DRAETarget
 from drat_cli.targets.estimators import drae_weights, log_ratio_to_weight, rho_l_update
 from drat_cli.targets.kernels import (
@@ -22,6 +21,7 @@ from drat_cli.targets.kernels import (
     smoothed_ratio_log_weight,
 )
 from drat_cli.transfer.component import SampleTransfer
+from drat_cli.transfer.dynamics import DynamicsEnsemble
 
 K, D, A, M, T = 4, 3, 2, 5, 6
 QKEYS = ("w_d_q05", "w_d_q25", "w_d_q50", "w_d_q75", "w_d_q95")

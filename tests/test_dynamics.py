@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from drat_cli.dynamics import DynamicsEnsemble
+from drat_cli.transfer.dynamics import DynamicsEnsemble
 
 K, D, U = 3, 3, 2  # tasks, state dim, action dim
 HIDDEN = (32, 32)

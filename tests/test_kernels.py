@@ -14,8 +14,8 @@ from drat_cli.targets.kernels import (
     model_based_targets,
     paper_log_weight,
     smoothed_ratio_log_weight,
-    windows_per_slot,
 )
+from drat_cli.transfer.windows import windows_per_slot
 
 D = 3
 

@@ -12,11 +12,11 @@ import torch
 import yaml
 
 from drat_cli.api import TransferWindows, ValueTarget
-from drat_cli.dynamics import DynamicsEnsemble
 from drat_cli.targets.drae import DRAETarget, DRTarget
 from drat_cli.targets.estimators import drae_log_ratio, drae_weights, rho_l_update
 from drat_cli.targets.importance import ISTarget
 from drat_cli.targets.td import TDTarget
+from drat_cli.transfer.dynamics import DynamicsEnsemble
 
 GAMMA = 0.9
 NAN, INF = math.nan, math.inf

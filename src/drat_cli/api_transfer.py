@@ -252,7 +252,7 @@ class TargetOutput(NamedTuple):
 
 
 class DynamicsModel(Protocol):
-    """The part of p_ψ (dynamics.DynamicsEnsemble) a value target uses for w_d."""
+    """The part of p_ψ (transfer.dynamics.DynamicsEnsemble) a value target uses for w_d."""
 
     obs_dim: int
     n_tasks: int  # K, the tasks (members) `predict_all_tasks` returns

@@ -133,18 +133,6 @@ def masked_quantiles(
     return {q: float(v) for q, v in zip(qs, out, strict=True)}
 
 
-def windows_per_slot(budget: int, horizon: int) -> list[int]:
-    """Lengths of the windows that fill a slot's transferred-row budget exactly.
-
-    ⌈budget / H⌉ windows of H rows, the last one truncated, so every target gets `budget`
-    rows per slot whatever its horizon (TD: H = 1, `budget` one-step windows).
-    """
-    if budget < 0 or horizon < 1:
-        raise ValueError(f"need budget >= 0 and horizon >= 1, got {budget}, {horizon}")
-    full, rest = divmod(budget, horizon)
-    return [horizon] * full + ([rest] if rest else [])
-
-
 def model_based_targets(
     reward: torch.Tensor,
     w_d: torch.Tensor,

@@ -48,11 +48,11 @@ from drat_cli.api import (
 )
 from drat_cli.buffers import TaskBuffers
 from drat_cli.device import to_device
-from drat_cli.dynamics import DynamicsEnsemble
 from drat_cli.targets.classifier import TransitionClassifier
 from drat_cli.targets.estimators import ROW_WEIGHT_MAX, rho_l_update, slot_row_weights
 from drat_cli.transfer.batch_check import batch_problems, refusal
 from drat_cli.transfer.diagnostics import WEIGHT_DIAGNOSTICS, diagnostic_floats
+from drat_cli.transfer.dynamics import DynamicsEnsemble
 from drat_cli.transfer.windows import TransferSet, evaluate_windows, sample_budget_windows
 
 

@@ -12,7 +12,18 @@ import numpy as np
 import torch
 
 from drat_cli.api import TransferBatch, TransferWindows, WindowCritic
-from drat_cli.targets.kernels import windows_per_slot
+
+
+def windows_per_slot(budget: int, horizon: int) -> list[int]:
+    """Lengths of the windows that fill a slot's transferred-row budget exactly.
+
+    ⌈budget / H⌉ windows of H rows, the last one truncated, so every target gets `budget`
+    rows per slot whatever its horizon (TD: H = 1, `budget` one-step windows).
+    """
+    if budget < 0 or horizon < 1:
+        raise ValueError(f"need budget >= 0 and horizon >= 1, got {budget}, {horizon}")
+    full, rest = divmod(budget, horizon)
+    return [horizon] * full + ([rest] if rest else [])
 
 
 @dataclass
