@@ -20,7 +20,8 @@ import os
 import sys
 from pathlib import Path
 
-from drat_cli.sweep import iterations_done, seed_list
+from drat_cli.sweep import seed_list
+from drat_cli.sweep_run import iterations_done
 
 
 def planned_iterations(run_dir: Path) -> int | None:

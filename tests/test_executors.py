@@ -261,7 +261,7 @@ def test_a_sweep_whose_driver_was_killed_skips_finished_runs_and_resumes_the_oth
     driver.wait()
     wait_until_free([run_dir(sweep, r) for r in PEARL_RUNS])
 
-    from drat_cli.sweep import RunSpec, run_state
+    from drat_cli.sweep_run import RunSpec, run_state
 
     def state(run: str) -> str:
         return run_state(RunSpec("point-robot", "pearl", int(run[-1]), run_dir(sweep, run)), 2)

@@ -28,7 +28,6 @@ be; `load_resolved` re-composes a saved config.
 from __future__ import annotations
 
 import difflib
-from dataclasses import fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +40,7 @@ from drat_cli.config import (
     ConfigError,
     RunConfig,
     _parse_yaml,
+    _schema_node,
     _split_section,
     plugin_preset_envs,
     plugin_yaml,
@@ -49,18 +49,6 @@ from drat_cli.config import (
 )
 from drat_cli.methods import method_settings
 from drat_cli.ranges import check_ranges
-
-
-def _schema_node(cls: type, name: str) -> DictConfig:
-    config_cls = getattr(cls, "Config", None)
-    if config_cls is None or not is_dataclass(config_cls):
-        raise ConfigError(
-            f"plugin {name!r} ({cls.__module__}.{cls.__qualname__}) has no Config dataclass."
-        )
-    node = OmegaConf.structured(config_cls)
-    if "name" in [f.name for f in fields(config_cls)]:
-        node.name = name
-    return node
 
 
 def _keys_of(node: Any, prefix: str = "") -> list[str]:

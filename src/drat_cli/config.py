@@ -2,7 +2,8 @@
 
 - `ConfigError`, the error of a config that cannot be composed;
 - `SECTIONS` (run, env, base, relabel, target), the plugin group of each plugin section
-  (`PLUGIN_GROUP_OF`) and `RunConfig`, the keys under `run:`;
+  (`PLUGIN_GROUP_OF`), `RunConfig`, the keys under `run:`, and a plugin's section as its
+  `Config` dataclass gives it (`_schema_node`: composition and `drat check` build from it);
 - reading YAML: drat's registry (`registry/` in the repository, shipped as the package
   data of `drat_cli.registry_yaml`), a plugin's own registry files (`drat_registry/` in its
   distribution, `drat_cli.plugin_registry`) and user files (`--config FILE`), each parsed
@@ -17,7 +18,7 @@ from __future__ import annotations
 
 import copy
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, is_dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any, ClassVar
@@ -64,6 +65,18 @@ class RunConfig:
         "threads": ">= 1",
         "device": "{auto, cpu, cuda}",
     }
+
+
+def _schema_node(cls: type, name: str) -> DictConfig:
+    config_cls = getattr(cls, "Config", None)
+    if config_cls is None or not is_dataclass(config_cls):
+        raise ConfigError(
+            f"plugin {name!r} ({cls.__module__}.{cls.__qualname__}) has no Config dataclass."
+        )
+    node = OmegaConf.structured(config_cls)
+    if "name" in [f.name for f in fields(config_cls)]:
+        node.name = name
+    return node
 
 
 def registry_root():

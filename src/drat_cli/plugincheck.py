@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from drat_cli import api, checkpoint, registry
+from drat_cli.config import _schema_node
 from drat_cli.envs.common import FamilyConfig
 from drat_cli.protocol_check import member_problems
 
@@ -271,8 +272,6 @@ def _raised(exc: BaseException) -> str:
 def build(group: str, name: str, cls: Any) -> Any:
     """The plugin as drat builds it for a run, from its Config's defaults (a base: its
     class, since a base needs a whole run to be built)."""
-    from drat_cli.compose import _schema_node
-
     if group == "drat.backends":
         return cls()
     if group == "drat.bases":

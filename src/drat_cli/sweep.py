@@ -13,7 +13,8 @@ write one run at the same time.
 Where the runs execute is an executor (drat_cli.executors: the local pool, Ray tasks,
 SLURM jobs through submitit; docs/scaling.md). The driver here only submits RunJobs,
 waits for any, retries killed runs and draws the display; whether a run is finished, to be
-resumed or new is decided where it starts (`run_state`, called by the job itself).
+resumed or new is decided where it starts (`drat_cli.sweep_run.run_state`, called by the
+job itself).
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,20 +40,9 @@ from rich.progress import (
 from drat_cli.config import ConfigError
 from drat_cli.executors import ExecutorOptions, Outcome, RunJob, log_tail
 from drat_cli.runlock import DirectoryLock
+from drat_cli.sweep_run import RunSpec, iterations_done, run_state
 
 SPEC_FILE = "sweep.json"
-
-
-@dataclass
-class RunSpec:
-    env: str
-    method: str
-    seed: int
-    path: Path
-
-    @property
-    def label(self) -> str:
-        return f"{self.env} · {self.method} · seed {self.seed}"
 
 
 def parse_seeds(text: str | int) -> list[int]:
@@ -98,24 +87,6 @@ def grid(sweep_dir: Path, envs: list[str], methods: list[str], seeds: list[int])
     ]
 
 
-def iterations_done(run_dir: Path) -> int:
-    path = run_dir / "progress.csv"
-    if not path.is_file():
-        return 0
-    with path.open() as fh:
-        return max(sum(1 for _ in fh) - 1, 0)
-
-
-def run_state(spec: RunSpec, total: int) -> str:
-    """finished | resume (it has a config.yaml: `train --resume` continues or restarts it)
-    | fresh (no run yet)"""
-    if (spec.path / "checkpoints" / "latest.pt").is_file() and iterations_done(spec.path) >= total:
-        return "finished"
-    if (spec.path / "config.yaml").is_file():
-        return "resume"
-    return "fresh"
-
-
 def read_spec(sweep_dir: Path) -> dict | None:
     path = sweep_dir / SPEC_FILE
     if not path.is_file():
@@ -156,29 +127,6 @@ def write_spec(sweep_dir: Path, spec: dict) -> dict:
             f"({exc.strerror or exc}: {exc.filename or path})."
         ) from None
     return spec
-
-
-def command(
-    spec: RunSpec, state: str, preset: str | None, overrides: list[str], threads: int
-) -> list[str]:
-    # not --quiet: with output to the log file, training prints one line per iteration
-    base = [sys.executable, "-m", "drat_cli", "train"]
-    if state == "resume":
-        return [*base, "--resume", str(spec.path)]
-    cmd = [
-        *base,
-        "--env",
-        spec.env,
-        "--method",
-        spec.method,
-        "--seed",
-        str(spec.seed),
-        "--run-dir",
-        str(spec.path),
-    ]
-    if preset:
-        cmd += ["--preset", preset]
-    return [*cmd, f"run.threads={threads}", *overrides]
 
 
 @dataclass

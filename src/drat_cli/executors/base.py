@@ -3,7 +3,7 @@
 
 A job carries no decision about its run directory: `execute` looks at the directory when
 the run starts (on the worker, in the SLURM job, in the driver for the local pool) and
-picks finished / resume / fresh there (`drat_cli.sweep.run_state`), so that a job that an
+picks finished / resume / fresh there (`drat_cli.sweep_run.run_state`), so that a job that an
 engine retries or requeues continues from the run's latest checkpoint.
 
 Nothing here imports ray or submitit; this module is imported on every sweep.
@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Protocol
 
 from drat_cli.run_env import FAULT_ENV, NO_PLOTS_ENV
+from drat_cli.sweep_run import RunSpec, command, run_state
 
 # environment variables of the driver that a run gets wherever it runs (a Ray worker or a
 # SLURM job does not inherit the driver's environment at the time of the sweep)
@@ -111,8 +112,6 @@ class Executor(Protocol):
 def job_command(job: RunJob) -> tuple[str, list[str]]:
     """The run's state, decided from its directory now, and the `drat train` command for
     it (the same command the local pool has always run)."""
-    from drat_cli.sweep import RunSpec, command, run_state
-
     spec = RunSpec(job.env, job.method, job.seed, Path(job.path))
     state = run_state(spec, job.total)
     return state, command(spec, state, job.preset, list(job.overrides), job.threads)
