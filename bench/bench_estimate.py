@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drat_cli import registry
+from drat_cli import discovery
 from drat_cli.components import construct
 from drat_cli.estimate import (
     EstimateSettings,
@@ -57,7 +57,7 @@ DR2 = ("dr2,trace=is", "dr2,trace=retrace")
 
 def targets() -> list[str]:
     names = list(TARGETS)
-    if "dr2" in registry.names("targets"):
+    if "dr2" in discovery.names("targets"):
         names += list(DR2)
     return names
 
@@ -130,7 +130,7 @@ def main() -> None:
             "q_se_over_spread": [lv["truth"]["q_se_rms_over_spread"] for lv in result["levels"]],
         }
         if "mujoco" in construct("envs", env).backends and not hasattr(
-            registry.load("envs", env), "analytic_step"
+            discovery.load("envs", env), "analytic_step"
         ):
             bare = bare_rate(env, slots=int(result["levels"][-1]["truth"]["slots"]), steps=20)
             row["bare_mj_step_env_steps_per_s"] = bare

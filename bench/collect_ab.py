@@ -28,7 +28,7 @@ from bench_backends import pearl_collector, time_pearl_collect  # noqa: E402
 import drat_cli.backends.slots as slots  # noqa: E402
 import drat_cli.bases.pearl.base as pearl_base  # noqa: E402
 import drat_cli.envs.locomotion as locomotion  # noqa: E402
-from drat_cli import registry  # noqa: E402
+from drat_cli import discovery  # noqa: E402
 
 
 def load(name: str, path: Path) -> ModuleType:
@@ -72,7 +72,7 @@ def main() -> None:
     new = pieces(sys.modules["drat_cli.bases.pearl.rollout"], slots, locomotion)
     for family in args.envs:
         base = pearl_collector(family, "mujoco")
-        horizon = int(registry.load("envs", family).max_path_length)  # as bench_backends
+        horizon = int(discovery.load("envs", family).max_path_length)  # as bench_backends
         for _ in range(2):  # warm-up: buffers grown, caches filled
             time_pearl_collect(base, horizon)
         times: dict[str, list[float]] = {"old": [], "new": []}

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drat_cli import registry
+from drat_cli import discovery
 from drat_cli.compose import compose
 from drat_cli.reference_policies import p_controller, zero_policy
 
@@ -55,8 +55,8 @@ def main() -> None:
     results = {}
     for name in ENVS:
         cfg = compose(name, "pearl", "none", "td", preset=args.preset)
-        family = registry.load("envs", name)(cfg.env)
-        backend = registry.load("backends", family.backends[0])()
+        family = discovery.load("envs", name)(cfg.env)
+        backend = discovery.load("backends", family.backends[0])()
         row = {}
         policies = [("zero_actions", zero_policy)]
         if name in GOAL_ENVS:

@@ -140,11 +140,11 @@ def add_env_plugin(monkeypatch, folder: Path, name: str, module: str, source: st
     drat.envs, beside the installed plugins, for this test only."""
     from importlib.metadata import EntryPoint
 
-    from drat_cli import registry
+    from drat_cli import discovery
 
     (folder / f"{module}.py").write_text(source)
     monkeypatch.syspath_prepend(str(folder))
-    real = registry._entry_points
+    real = discovery._entry_points
 
     def with_plugin(group):
         found = dict(real(group))
@@ -152,4 +152,4 @@ def add_env_plugin(monkeypatch, folder: Path, name: str, module: str, source: st
             found[name] = (EntryPoint(name, f"{module}:Family", group),)
         return found
 
-    monkeypatch.setattr(registry, "_entry_points", with_plugin)
+    monkeypatch.setattr(discovery, "_entry_points", with_plugin)

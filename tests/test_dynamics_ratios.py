@@ -424,7 +424,7 @@ def test_maml_smoke_train_with_dr2(cli, tmp_path, extra):
 
 
 def test_drat_check_dr2_passes(cli):
-    from drat_cli.plugincheck import check_names
+    from drat_cli.plugin_checks import check_names
 
     results = check_names(["dr2"])
     assert [(r.name, list(r.problems)) for r in results] == [("dr2", [])]

@@ -12,7 +12,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from drat_cli import registry
+from drat_cli import discovery
 from drat_cli.components import construct
 from drat_cli.compose import compose
 from drat_cli.config import ConfigError
@@ -234,11 +234,11 @@ def broken_target(tmp_path, monkeypatch):
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: drat-broken\nVersion: 0.1\n")
     (info / "entry_points.txt").write_text("[drat.targets]\nno-values = drat_broken:NoValues\n")
     monkeypatch.syspath_prepend(str(site))
-    registry.clear_cache()
+    discovery.clear_cache()
     yield "no-values"
     sys.modules.pop("drat_broken", None)
     monkeypatch.undo()
-    registry.clear_cache()
+    discovery.clear_cache()
 
 
 def test_a_target_plugin_that_misses_the_protocol_is_refused(tmp_path, broken_target, no_rollouts):

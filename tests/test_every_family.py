@@ -9,11 +9,11 @@ import math
 
 import pytest
 
-from drat_cli import registry
+from drat_cli import discovery
 from drat_cli.config import registry_names
 from drat_cli.methods import method_base
 
-FAMILIES = [n for n in registry.names("envs")]
+FAMILIES = [n for n in discovery.names("envs")]
 HAVE_MJX = all(importlib.util.find_spec(m) is not None for m in ("jax", "mujoco.mjx"))
 # mjx compiles each model first (15-60 s here): one family in the fast tests, the rest slow
 MJX_FAST = ("point-robot-params",)
@@ -30,7 +30,7 @@ def pair(family: str, backend: str):
     return pytest.param(family, backend, marks=marks)
 
 
-PAIRS = [pair(f, b) for f in FAMILIES for b in registry.load("envs", f).backends]
+PAIRS = [pair(f, b) for f in FAMILIES for b in discovery.load("envs", f).backends]
 METHODS = registry_names("methods")
 # the smoke preset made smaller where these tests look only at whether a family (or method)
 # runs: fewer tasks and gradient steps, one evaluation at the end; every phase of
@@ -87,7 +87,7 @@ OWN_STEP_COUNTS = ("maml", "mql")
 def run_method(cli, tmp_path, family, method):
     run = tmp_path / "run"
     args = ("train", "--env", family, "--method", method, "--preset", "smoke", "--quiet")
-    if method == "htr" and not hasattr(registry.load("envs", family), "goal_from_state"):
+    if method == "htr" and not hasattr(discovery.load("envs", family), "goal_from_state"):
         out = cli(*args, "--run-dir", run, expect=2).output
         assert "goal" in out  # HTR needs goals; a clear error, not a traceback
         return

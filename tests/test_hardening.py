@@ -22,7 +22,7 @@ import yaml
 from click.testing import CliRunner
 from conftest import add_env_plugin, progress_numbers
 
-from drat_cli import checkpoint, registry
+from drat_cli import checkpoint, discovery
 from drat_cli.cli import main
 from drat_cli.runlock import LOCK_FILE, DirectoryLock, LockError
 
@@ -517,8 +517,8 @@ def test_a_plugin_calling_sys_exit_is_listed_as_failed(cli, tmp_path, monkeypatc
     out = cli("list", "envs").output
     text = " ".join(out.split())
     assert "exiting" in text and "SystemExit" in text and "point-robot" in text
-    with pytest.raises(registry.PluginError, match="SystemExit"):
-        registry.load("envs", "exiting")
+    with pytest.raises(discovery.PluginError, match="SystemExit"):
+        discovery.load("envs", "exiting")
 
 
 def test_a_plain_pickle_is_not_loaded_and_torchs_advice_is_not_repeated(cli, tmp_path):

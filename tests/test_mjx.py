@@ -17,7 +17,7 @@ import warnings
 import numpy as np
 import pytest
 
-from drat_cli import registry
+from drat_cli import discovery
 from drat_cli.backends.mujoco import MujocoBackend
 
 HAVE_MJX = all(importlib.util.find_spec(m) is not None for m in ("jax", "mujoco.mjx"))
@@ -40,7 +40,7 @@ _FAMILIES: dict[str, object] = {}
 
 def family(name: str):
     if name not in _FAMILIES:
-        _FAMILIES[name] = registry.load("envs", name)()
+        _FAMILIES[name] = discovery.load("envs", name)()
     return _FAMILIES[name]
 
 
@@ -149,9 +149,9 @@ def test_check_env_through_make_gymnasium_env():
 @needs_mjx
 def test_humanoid_does_not_offer_mjx():
     # MJX has no PGS solver (humanoid.xml's) and no observation extras
-    fam = registry.load("envs", "humanoid-goal-params-sparse")
+    fam = discovery.load("envs", "humanoid-goal-params-sparse")
     assert "mjx" not in fam.backends
-    assert "mjx" in registry.load("envs", "hopper-params").backends
+    assert "mjx" in discovery.load("envs", "hopper-params").backends
 
 
 def test_without_the_extra_mjx_is_exit_2_naming_it(cli, tmp_path, monkeypatch):

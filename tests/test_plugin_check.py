@@ -9,7 +9,7 @@ import textwrap
 import pytest
 from conftest import pip_install_into
 
-from drat_cli import registry
+from drat_cli import discovery
 
 # the installs of the plugin tests run in one pytest-xdist worker (tests/test_plugin_example)
 pytestmark = pytest.mark.xdist_group("drat-example")
@@ -205,10 +205,10 @@ def throwaway_site(tmp_path_factory):
 @pytest.fixture
 def throwaway(throwaway_site, monkeypatch):
     monkeypatch.syspath_prepend(str(throwaway_site))
-    registry.clear_cache()
+    discovery.clear_cache()
     yield throwaway_site
     monkeypatch.undo()
-    registry.clear_cache()
+    discovery.clear_cache()
     for name in [m for m in sys.modules if m.split(".")[0] == "drat_throwaway"]:
         del sys.modules[name]
 
@@ -280,7 +280,7 @@ def one_line(text: str) -> str:
 def test_each_mistake_is_one_problem_in_check_and_refused_by_train(
     throwaway, cli, tmp_path, group, name, problem, options
 ):
-    from drat_cli.plugincheck import check_plugin
+    from drat_cli.plugin_checks import check_plugin
 
     result = check_plugin(group, name)
     assert result.distribution == "drat-throwaway" and result.problems == (problem,)
@@ -376,7 +376,7 @@ def test_a_checkpoint_a_weights_only_load_refuses_names_the_component(throwaway,
 
 
 def test_every_builtin_passes_check(cli):
-    from drat_cli.plugincheck import check_names
+    from drat_cli.plugin_checks import check_names
 
     results = check_names([])
     assert {r.name for r in results} >= {"point-robot", "pearl", "air", "drae-mb", "mujoco"}
@@ -421,7 +421,7 @@ def test_check_of_an_unknown_name_is_a_one_paragraph_error(cli):
 
 def test_an_optional_member_may_be_left_out_but_not_mistyped():
     from drat_cli import api
-    from drat_cli.protocol_check import member_problems
+    from drat_cli.conformance import member_problems
 
     class Sim:
         Config = object

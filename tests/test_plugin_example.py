@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from conftest import pip_install_into, progress_numbers
 
-from drat_cli import registry
+from drat_cli import discovery
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -39,10 +39,10 @@ def plugin_site(tmp_path_factory):
 def plugin_in_process(plugin_site, monkeypatch):
     """The installed plugin seen by this process, as PYTHONPATH shows it to a new one."""
     monkeypatch.syspath_prepend(str(plugin_site))
-    registry._entry_points.cache_clear()
+    discovery._entry_points.cache_clear()
     yield plugin_site
     monkeypatch.undo()
-    registry._entry_points.cache_clear()
+    discovery._entry_points.cache_clear()
     for name in [m for m in sys.modules if m.split(".")[0] == "drat_example"]:
         del sys.modules[name]
 
@@ -88,7 +88,7 @@ def test_train_uses_the_plugin_family_and_relabeler(cli, plugin_in_process, tmp_
 
 
 def test_the_value_target_passes_check_and_trains(cli, plugin_in_process):
-    from drat_cli.plugincheck import check_plugin
+    from drat_cli.plugin_checks import check_plugin
 
     assert check_plugin("drat.targets", "td-lambda").problems == ()
     assert "td-lambda" in cli("check", "td-lambda", "example-line", "random").output
@@ -208,7 +208,7 @@ def test_the_plugin_ships_its_family_settings_and_preset_section(cli, plugin_in_
 
 
 def test_a_plugin_preset_file_holds_only_its_own_families():
-    from drat_cli.plugin_registry import check_preset_layer
+    from drat_cli.plugin_registry_yaml import check_preset_layer
 
     with pytest.raises(ValueError) as err:
         check_preset_layer({"base": {"meta_batch": 2}}, "P", ["example-line"])
@@ -254,7 +254,7 @@ def test_the_skeleton_base_imports_only_the_public_api():
 
 
 def test_the_skeleton_base_passes_check(cli, plugin_in_process):
-    from drat_cli.plugincheck import check_plugin
+    from drat_cli.plugin_checks import check_plugin
 
     result = check_plugin("drat.bases", "sac")
     assert result.problems == () and result.distribution == "drat-example"

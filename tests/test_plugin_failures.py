@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from drat_cli import registry
+from drat_cli import discovery
 from drat_cli.relabel.air import AIRRelabel
 from drat_cli.targets.drae import DRAETarget
 from drat_cli.transfer.batch_check import batch_problems
@@ -132,7 +132,7 @@ def test_diagnostics_become_floats_and_others_are_refused_by_key():
     assert got["a"] == 8.0 and got["b"] == 0.5 and got["c"] == 3.0 and np.isnan(got["d"])
     assert all(type(v) is float for v in got.values())
     for bad in (np.zeros(3), "high", float("inf"), [1.0]):
-        with pytest.raises(registry.PluginError) as err:
+        with pytest.raises(discovery.PluginError) as err:
             diagnostic_floats({"a": bad}, "targets", "drae", declared, set())
         text = str(err.value)
         assert "target 'drae' (drat-cli 0.1.0)" in text and "'a'" in text, text
@@ -176,7 +176,7 @@ def test_drat_list_shows_a_slow_plugins_import_time(cli, tmp_path, monkeypatch):
     import sys
 
     del sys.modules["slow_plugin"]  # a new drat process imports it anew
-    status = {r.name: r.status for r in registry.list_plugins("envs")}
+    status = {r.name: r.status for r in discovery.list_plugins("envs")}
     assert status["slow-env"].startswith("ok, slow import: 1.")
     assert status["point-robot"] == "ok"
 
@@ -185,7 +185,7 @@ def test_drat_checks_trial_of_select_finds_a_broken_batch():
     from drat_cli.relabel_probe import ZeroCritic, probe_family, select_problems, synthetic_store
 
     for name in ("air", "htr", "return"):
-        rel = registry.load("relabelers", name)()
+        rel = discovery.load("relabelers", name)()
         family = probe_family(rel)
         batch = rel.select(
             family, synthetic_store(family, np.random.default_rng(0)), family.train_ids,

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from drat_cli import config, registry
+from drat_cli import config, discovery
 
 
 def install_fake_dist(folder, monkeypatch, name: str, entry_points: str) -> None:
@@ -18,7 +18,7 @@ def install_fake_dist(folder, monkeypatch, name: str, entry_points: str) -> None
     (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 1.0\n")
     (info / "entry_points.txt").write_text(entry_points)
     monkeypatch.syspath_prepend(str(folder))
-    registry._entry_points.cache_clear()
+    discovery._entry_points.cache_clear()
 
 
 @pytest.fixture
@@ -33,7 +33,7 @@ def broken_dist(tmp_path, monkeypatch):
     )
     (folder / "fakeplug_broken.py").write_text("raise ImportError('boom: needs libfoo')\n")
     yield
-    registry._entry_points.cache_clear()
+    discovery._entry_points.cache_clear()
 
 
 @pytest.fixture
@@ -45,7 +45,7 @@ def rival_dist(tmp_path, monkeypatch):
         "[drat.relabelers]\nnone = drat_cli.relabel.none:NoRelabel\n",
     )
     yield
-    registry._entry_points.cache_clear()
+    discovery._entry_points.cache_clear()
 
 
 def test_builtins_are_discovered_through_entry_points():
@@ -56,27 +56,27 @@ def test_builtins_are_discovered_through_entry_points():
         ("relabelers", "none"),
         ("targets", "td"),
     ):
-        cls = registry.load(group, name)
+        cls = discovery.load(group, name)
         assert cls.name == name
-        assert registry.entry_point(group, name).dist.name == "drat-cli"
+        assert discovery.entry_point(group, name).dist.name == "drat-cli"
 
 
 def test_unknown_name_names_valid_ones_and_closest():
-    with pytest.raises(registry.PluginError) as err:
-        registry.load("envs", "pointrobot")
+    with pytest.raises(discovery.PluginError) as err:
+        discovery.load("envs", "pointrobot")
     msg = str(err.value)
     assert "'pointrobot'" in msg and "did you mean 'point-robot'" in msg
     assert "sparse-point-robot" in msg
-    with pytest.raises(registry.PluginError, match="unknown plugin group 'env'.*'envs'"):
-        registry.names("env")
+    with pytest.raises(discovery.PluginError, match="unknown plugin group 'env'.*'envs'"):
+        discovery.names("env")
 
 
 def test_broken_plugin_is_reported_and_does_not_break_others(broken_dist, cli, tmp_path):
-    with pytest.raises(registry.PluginError) as err:
-        registry.load("envs", "broken-env")
+    with pytest.raises(discovery.PluginError) as err:
+        discovery.load("envs", "broken-env")
     msg = str(err.value)
     assert "broken-env" in msg and "fakeplug 1.0" in msg and "boom: needs libfoo" in msg
-    rows = {(r.group, r.name): r for r in registry.list_plugins()}
+    rows = {(r.group, r.name): r for r in discovery.list_plugins()}
     assert rows[("drat.envs", "broken-env")].status.startswith("error: ImportError")
     assert rows[("drat.envs", "fine-env")].status == "ok"
     assert rows[("drat.envs", "point-robot")].status == "ok"
@@ -100,23 +100,23 @@ def second_rival_dist(tmp_path, monkeypatch):
             "[drat.relabelers]\ntwin = drat_cli.relabel.none:NoRelabel\n",
         )
     yield
-    registry._entry_points.cache_clear()
+    discovery._entry_points.cache_clear()
 
 
 def test_a_plugin_never_takes_a_builtins_name(rival_dist, cli, tmp_path):
     # the plain name stays the built-in's
-    ep = registry.entry_point("relabelers", "none")
+    ep = discovery.entry_point("relabelers", "none")
     assert ep.dist.name == "drat-cli"
     # the plugin's entry is chosen as DISTRIBUTION:NAME
-    assert registry.entry_point("relabelers", "rivalplug:none").dist.name == "rivalplug"
-    assert registry.entry_point("relabelers", "RivalPlug:none").dist.name == "rivalplug"
-    rows = {r.name: r for r in registry.list_plugins("relabelers")}
+    assert discovery.entry_point("relabelers", "rivalplug:none").dist.name == "rivalplug"
+    assert discovery.entry_point("relabelers", "RivalPlug:none").dist.name == "rivalplug"
+    rows = {r.name: r for r in discovery.list_plugins("relabelers")}
     assert rows["none"].distribution == "drat-cli" and rows["none"].status == "ok"
     assert rows["rivalplug:none"].status == (
         "shadowed: the built-in 'none' keeps the name; choose this as 'rivalplug:none'"
     )
-    with pytest.raises(registry.PluginError) as err:
-        registry.entry_point("relabelers", "nosuchdist:none")
+    with pytest.raises(discovery.PluginError) as err:
+        discovery.entry_point("relabelers", "nosuchdist:none")
     assert str(err.value) == (
         "no distribution 'nosuchdist' registers 'none' in drat.relabelers; it is registered "
         "as drat-cli:none, rivalplug:none."
@@ -155,8 +155,8 @@ def test_a_plugin_never_takes_a_builtins_name(rival_dist, cli, tmp_path):
 
 
 def test_two_third_party_plugins_with_one_name_are_an_error(second_rival_dist, cli, tmp_path):
-    with pytest.raises(registry.PluginError) as err:
-        registry.load("relabelers", "twin")
+    with pytest.raises(discovery.PluginError) as err:
+        discovery.load("relabelers", "twin")
     msg = str(err.value)
     assert msg == (
         "the name 'twin' in drat.relabelers is registered twice, by otherplug 1.0 "
@@ -164,7 +164,7 @@ def test_two_third_party_plugins_with_one_name_are_an_error(second_rival_dist, c
         "choose one as 'otherplug:twin' or 'rivalplug:twin', or uninstall one of these "
         "distributions."
     )
-    statuses = {r.name: r.status for r in registry.list_plugins("relabelers")}
+    statuses = {r.name: r.status for r in discovery.list_plugins("relabelers")}
     assert statuses["rivalplug:twin"] == (
         "error: name also registered by otherplug; choose this as 'rivalplug:twin'"
     )
@@ -183,7 +183,7 @@ def test_two_third_party_plugins_with_one_name_are_an_error(second_rival_dist, c
         expect=2,
     ).output
     assert "registered twice" in out and not (tmp_path / "r").exists()
-    assert registry.entry_point("relabelers", "otherplug:twin").dist.name == "otherplug"
+    assert discovery.entry_point("relabelers", "otherplug:twin").dist.name == "otherplug"
 
 
 @pytest.fixture
@@ -194,9 +194,9 @@ def stray_dist(tmp_path, monkeypatch):
         "strayplug",
         "[drat.relabeler]\nmyrel = drat_cli.relabel.none:NoRelabel\n",
     )
-    registry.clear_cache()
+    discovery.clear_cache()
     yield
-    registry.clear_cache()
+    discovery.clear_cache()
 
 
 def test_entry_points_in_a_misspelt_group_are_warned_about(stray_dist, cli, tmp_path):
@@ -205,11 +205,11 @@ def test_entry_points_in_a_misspelt_group_are_warned_about(stray_dist, cli, tmp_
         "drat does not read (did you mean 'drat.relabelers'?); drat's groups are drat.envs, "
         "drat.backends, drat.bases, drat.relabelers, drat.targets."
     )
-    assert [s.warning() for s in registry.stray_entry_points()] == [warning]
+    assert [s.warning() for s in discovery.stray_entry_points()] == [warning]
     out = cli("list").output
     assert "warning: " + warning in " ".join(out.split())
-    with pytest.raises(registry.PluginError) as err:
-        registry.load("relabelers", "myrel")
+    with pytest.raises(discovery.PluginError) as err:
+        discovery.load("relabelers", "myrel")
     assert str(err.value).endswith(
         "(strayplug 1.0 registers 'myrel' in the group 'drat.relabeler', which drat does not "
         "read; it belongs in 'drat.relabelers')"
@@ -240,7 +240,7 @@ def test_list_methods_shows_what_each_method_chooses(cli):
 
 def test_loading_is_lazy():
     code = (
-        "import sys; from drat_cli import registry; registry.load('envs', 'point-robot');"
+        "import sys; from drat_cli import discovery; discovery.load('envs', 'point-robot');"
         "print(any(m.startswith(('mujoco', 'dm_control', 'drat_cli.bases')) "
         "for m in sys.modules))"
     )

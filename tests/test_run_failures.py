@@ -17,7 +17,7 @@ import torch
 from click.testing import CliRunner
 from conftest import progress_numbers
 
-from drat_cli import checkpoint, preflight, registry
+from drat_cli import checkpoint, discovery, preflight
 from drat_cli.cli import main
 from drat_cli.compose import compose
 from drat_cli.config import ConfigError
@@ -77,10 +77,10 @@ def test_the_estimate_names_the_part_and_the_available_memory():
 def test_no_built_in_preset_is_refused_on_the_projects_machine():
     """24 GB, the machine this project runs on: every family, base and shipped preset fits
     (a false refusal would be worse than the traceback it replaces)."""
-    for env in registry.names("envs"):
-        family = registry.load("envs", env)()
+    for env in discovery.names("envs"):
+        family = discovery.load("envs", env)()
         for base in ("pearl", "maml", "mql"):
-            config_cls = registry.load("bases", base).Config
+            config_cls = discovery.load("bases", base).Config
             for preset in ("smoke", "quick", "cpu", "paper"):
                 cfg = compose(env, base, "none", "td", preset=preset)
                 dims = (family.obs_dim, family.action_dim, family.max_path_length)

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from drat_cli.api import PLUGIN_GROUPS
-from drat_cli.registry import BUILTIN_DISTRIBUTION
+from drat_cli.discovery import BUILTIN_DISTRIBUTION
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 # the protocols a built-in of each group may be asserted against

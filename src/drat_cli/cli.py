@@ -47,7 +47,7 @@ class UserError(click.ClickException):
 # own `exit_code` (train.DivergedError 3, DiskFullError 4, InterruptedRun 130 / 143) keeps it.
 USER_ERRORS = (
     ("drat_cli.config", "ConfigError"),
-    ("drat_cli.registry", "PluginError"),
+    ("drat_cli.discovery", "PluginError"),
     ("drat_cli.checkpoint", "CheckpointError"),
     ("drat_cli.train", "RunError"),
     ("drat_cli.runlock", "LockError"),
@@ -155,9 +155,9 @@ def compose_from_options(
     from drat_cli.methods import resolve_run_plugins
 
     if env is None:
-        from drat_cli import registry
+        from drat_cli import discovery
 
-        raise ConfigError(f"--env is required; valid envs: {', '.join(registry.names('envs'))}.")
+        raise ConfigError(f"--env is required; valid envs: {', '.join(discovery.names('envs'))}.")
     base, relabel, target, label = resolve_run_plugins(env, base, relabel, target, method)
     if seed is not None:
         given = parse_overrides(list(overrides)).get("run", {}).get("seed")
@@ -349,7 +349,7 @@ def json_safe(value):
 def list_cmd(group):
     """List plugins (envs, backends, bases, relabelers, targets) and whether they load, or
     the registry's methods (`drat list methods`): what each `--method` chooses."""
-    from drat_cli.registry import PluginError, list_plugins
+    from drat_cli.discovery import PluginError, list_plugins
 
     if group == "methods":
         list_methods()
@@ -395,7 +395,7 @@ def check_cmd(names):
     a target's targets on small windows, and a state_dict() round trip through
     torch.load(weights_only=True). One line per problem; exit code 1 when there is one.
     """
-    from drat_cli.plugincheck import check_names
+    from drat_cli.plugin_checks import check_names
 
     results = check_names(list(names))
     table = Table(title="drat check")
@@ -421,7 +421,7 @@ def status_style(status: str) -> str:
 
 def warn_stray_entry_points() -> None:
     """One warning per entry point in a `drat.*` group drat does not read (a typo)."""
-    from drat_cli.registry import stray_entry_points
+    from drat_cli.discovery import stray_entry_points
 
     for stray in stray_entry_points():
         err_console.print(
@@ -478,9 +478,9 @@ def envs_group():
 @friendly_errors
 def envs_show(name):
     """Describe a task family: sizes, horizon, varying parameters, reward."""
-    from drat_cli import registry
+    from drat_cli import discovery
 
-    family = registry.load("envs", name)()
+    family = discovery.load("envs", name)()
     table = Table(title=name, show_header=False)
     table.add_column("what", style="bold")
     table.add_column("value", overflow="fold")

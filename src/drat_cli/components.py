@@ -14,7 +14,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from drat_cli import api, checkpoint, preflight, registry
+from drat_cli import api, checkpoint, discovery, preflight
 from drat_cli.config import ConfigError
 
 
@@ -39,7 +39,7 @@ def build(cfg: DictConfig, check: bool = True) -> Components:
         family = construct("envs", cfg.env.name, cfg.env)
         backend_name = cfg.env.backend or family.backends[0]
         if backend_name not in family.backends:
-            registry.entry_point("backends", backend_name)  # unknown names get the usual error
+            discovery.entry_point("backends", backend_name)  # unknown names get the usual error
             raise ConfigError(
                 f"env {family.name!r} does not run on backend {backend_name!r}; "
                 f"its backends: {', '.join(family.backends)}."
@@ -60,7 +60,7 @@ def build(cfg: DictConfig, check: bool = True) -> Components:
         base = construct("bases", cfg.base.name, cfg, family, backend, relabeler, target)
         if check:
             refuse_problems(cfg, [("drat.bases", str(cfg.base.name), base)])
-    except registry.PluginError as exc:
+    except discovery.PluginError as exc:
         raise ConfigError(str(exc)) from None
     except ValueError as exc:  # plugins reject bad config values with ValueError
         raise ConfigError(str(exc)) from None
@@ -70,7 +70,7 @@ def build(cfg: DictConfig, check: bool = True) -> Components:
 def preflight_checks(cfg: DictConfig, family: Any) -> list[str]:
     """Refuse sizes this machine cannot hold (drat_cli.preflight), and the notices a run
     of `cfg` prints first (a meta-batch larger than the train tasks)."""
-    base_cls = registry.load("bases", str(cfg.base.name))
+    base_cls = discovery.load("bases", str(cfg.base.name))
     preflight.check_memory(
         cfg,
         int(family.obs_dim),
@@ -86,19 +86,19 @@ def preflight_checks(cfg: DictConfig, family: Any) -> list[str]:
 def construct(group: str, name: str, *args: Any) -> Any:
     """A plugin built from `args`; a third-party plugin's own failure (not a ValueError,
     the way plugins reject config values) becomes a PluginError naming it."""
-    cls = registry.load(group, name)
+    cls = discovery.load(group, name)
     try:
         return cls(*args)
     except ValueError:
         raise
     except Exception as exc:
-        ep = registry.entry_point(group, name)
-        if registry.is_builtin(ep):
+        ep = discovery.entry_point(group, name)
+        if discovery.is_builtin(ep):
             raise
-        dist, version = registry._dist_of(ep)
+        dist, version = discovery._dist_of(ep)
         first = checkpoint.plain_text(str(exc)).strip().splitlines()
-        raise registry.PluginError(
-            f"{registry._kind(registry.normalise_group(group))} {name!r} ({dist} {version}) "
+        raise discovery.PluginError(
+            f"{discovery._kind(discovery.normalise_group(group))} {name!r} ({dist} {version}) "
             f"failed to build from its config: {type(exc).__name__}: {first[0] if first else ''}"
             f"; `drat check {name}` checks it on its own."
         ) from None
@@ -106,8 +106,8 @@ def construct(group: str, name: str, *args: Any) -> Any:
 
 def refuse_problems(cfg: DictConfig, parts: list[tuple[str, str, Any]]) -> None:
     """A PluginError when built plugins fail drat check's checks."""
-    from drat_cli.plugincheck import refusal, run_problems
+    from drat_cli.plugin_checks import refusal, run_problems
 
     problems = run_problems(cfg, parts)
     if problems:
-        raise registry.PluginError(refusal(problems))
+        raise discovery.PluginError(refusal(problems))

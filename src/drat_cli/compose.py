@@ -9,7 +9,7 @@ Layers, later wins:
     section, then `envs.<env>` and its `bases.<base>`) ← --config FILE ← key=value overrides
 
 A plugin's YAML comes from its own distribution (`drat_registry/`, see
-`drat_cli.plugin_registry`) in the place drat's file has for a built-in, and a plugin
+`drat_cli.plugin_registry_yaml`) in the place drat's file has for a built-in, and a plugin
 family's preset sections (its distribution's `drat_registry/presets/PRESET.yaml`) are
 applied right after drat's preset layer of that name (before its `extends` child).
 `drat config show --sources` lists the layers a config was composed of, in order.
@@ -34,7 +34,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
 
-from drat_cli import registry
+from drat_cli import discovery
 from drat_cli.config import (
     PLUGIN_GROUP_OF,
     ConfigError,
@@ -112,11 +112,11 @@ def parse_overrides(overrides: list[str]) -> DictConfig:
 def _check_env_names(per_env: dict[str, Any], where: str) -> None:
     """A preset's `envs:` keys must be task families (a base's keys put there by mistake
     would be silently ignored otherwise)."""
-    known = registry.names(PLUGIN_GROUP_OF["env"])
+    known = discovery.names(PLUGIN_GROUP_OF["env"])
     for env in per_env:
         if env not in known:
             raise ConfigError(
-                f"{where}: `envs.{env}` is not a task family{registry.closest_hint(env, known)}; "
+                f"{where}: `envs.{env}` is not a task family{discovery.closest_hint(env, known)}; "
                 f"the families: {', '.join(known)}."
             )
 
@@ -161,10 +161,10 @@ def compose(
     classes = {}
     for section, name in chosen.items():
         try:
-            classes[section] = registry.load(PLUGIN_GROUP_OF[section], name)
-        except registry.PluginError as exc:
+            classes[section] = discovery.load(PLUGIN_GROUP_OF[section], name)
+        except discovery.PluginError as exc:
             raise ConfigError(str(exc)) from None
-    from drat_cli.plugincheck import composition_problems, refusal
+    from drat_cli.plugin_checks import composition_problems, refusal
 
     problems = composition_problems(
         {s: ("drat." + PLUGIN_GROUP_OF[s], chosen[s], classes[s]) for s in chosen}

@@ -6,7 +6,7 @@
   `Config` dataclass gives it (`_schema_node`: composition and `drat check` build from it);
 - reading YAML: drat's registry (`registry/` in the repository, shipped as the package
   data of `drat_cli.registry_yaml`), a plugin's own registry files (`drat_registry/` in its
-  distribution, `drat_cli.plugin_registry`) and user files (`--config FILE`), each parsed
+  distribution, `drat_cli.plugin_registry_yaml`) and user files (`--config FILE`), each parsed
   once per process and checked to be a mapping of config sections;
 - `to_yaml`, a resolved config as the text config.yaml and checkpoints hold.
 
@@ -26,7 +26,7 @@ from typing import Any, ClassVar
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
-from drat_cli import registry
+from drat_cli import discovery
 
 SECTIONS = ("run", "env", "base", "relabel", "target")
 PLUGIN_GROUP_OF = {"env": "envs", "base": "bases", "relabel": "relabelers", "target": "targets"}
@@ -173,11 +173,11 @@ def _split_section(data: dict[str, Any], key: str, where: str) -> tuple[dict, di
 def plugin_yaml(kind: str, name: str) -> tuple[str, dict[str, Any] | None]:
     """(where, data) of the registry YAML of the plugin `name` of `kind` (envs, bases,
     relabelers, targets): drat's file for a built-in, the plugin's own for a plugin."""
-    from drat_cli import plugin_registry
+    from drat_cli import plugin_registry_yaml
 
     group = "drat." + kind
-    if plugin_registry.is_plugin(group, name):
-        found = plugin_registry.plugin_file(kind, group, name)
+    if plugin_registry_yaml.is_plugin(group, name):
+        found = plugin_registry_yaml.plugin_file(kind, group, name)
         if found is None:
             return f"{kind}/{name}.yaml", None
         return found[0], _parse_yaml(found[1], found[0])
@@ -187,15 +187,15 @@ def plugin_yaml(kind: str, name: str) -> tuple[str, dict[str, Any] | None]:
 def plugin_preset_envs(preset: str, env: str) -> tuple[str, dict[str, Any]] | None:
     """(where, section) of the plugin family `env`'s own settings for the preset layer
     `preset`, from its distribution's preset file; None when it has none."""
-    from drat_cli import plugin_registry
+    from drat_cli import plugin_registry_yaml
 
-    found = plugin_registry.preset_section(preset, env)
+    found = plugin_registry_yaml.preset_section(preset, env)
     if found is None:
         return None
     where, text, plain = found
     try:
-        envs = plugin_registry.check_preset_layer(
-            _parse_yaml(text, where), where, plugin_registry.own_families(env)
+        envs = plugin_registry_yaml.check_preset_layer(
+            _parse_yaml(text, where), where, plugin_registry_yaml.own_families(env)
         )
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
@@ -209,7 +209,7 @@ def read_named_yaml(kind: str, what: str, name: str) -> dict[str, Any]:
     if data is None:
         valid = registry_names(kind)
         raise ConfigError(
-            f"unknown {what} {name!r}{registry.closest_hint(name, valid)}; "
+            f"unknown {what} {name!r}{discovery.closest_hint(name, valid)}; "
             f"valid {what}s: {', '.join(valid)}."
         )
     return data

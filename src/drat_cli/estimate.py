@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from drat_cli import registry
+from drat_cli import discovery
 from drat_cli.config import ConfigError
 
 DEFAULT_ETAS = (0.0, 0.1, 0.3)
@@ -116,8 +116,8 @@ class Plan:
 # -- refusals ---------------------------------------------------------------------------
 def plan(settings: EstimateSettings) -> Plan:
     """Check everything `drat estimate` can refuse, before any rollout."""
-    from drat_cli import registry
-    from drat_cli.plugincheck import check_plugin
+    from drat_cli import discovery
+    from drat_cli.plugin_checks import check_plugin
     from drat_cli.reference_policies import REFERENCE_CONTROLLERS
     from drat_cli.truth import settable_kind
 
@@ -147,12 +147,12 @@ def plan(settings: EstimateSettings) -> Plan:
     if not s.targets:
         raise ConfigError("give at least one --target (see `drat list targets`).")
     try:
-        registry.entry_point("envs", s.env)
-    except registry.PluginError as exc:
+        discovery.entry_point("envs", s.env)
+    except discovery.PluginError as exc:
         raise ConfigError(str(exc)) from None
-    family_cls = registry.load("envs", s.env)
+    family_cls = discovery.load("envs", s.env)
     settable = [
-        n for n in registry.names("envs") if n in REFERENCE_CONTROLLERS
+        n for n in discovery.names("envs") if n in REFERENCE_CONTROLLERS
     ]  # built-in families with both a settable state and a reference controller
     kind = settable_kind(family_cls)
     if kind is None:
@@ -190,8 +190,8 @@ def plan(settings: EstimateSettings) -> Plan:
     problems = []
     for spec in specs:
         try:
-            registry.entry_point("targets", spec.name)
-        except registry.PluginError as exc:
+            discovery.entry_point("targets", spec.name)
+        except discovery.PluginError as exc:
             raise ConfigError(str(exc)) from None
         result = check_plugin("drat.targets", spec.name)
         problems += [f"target {spec.name!r} ({result.distribution}): {p}" for p in result.problems]
@@ -1173,13 +1173,13 @@ def target_failures(label: str) -> Iterator[None]:
     plugin) stops `drat estimate` with one paragraph naming it, not a traceback."""
     try:
         yield
-    except (ConfigError, registry.PluginError):
+    except (ConfigError, discovery.PluginError):
         raise
     except Exception as exc:
         name = label.split(",", 1)[0]
         first = str(exc).strip().splitlines()
-        raise registry.PluginError(
-            f"{registry.label('targets', name)} failed while drat estimate judged {label!r}: "
+        raise discovery.PluginError(
+            f"{discovery.label('targets', name)} failed while drat estimate judged {label!r}: "
             f"{type(exc).__name__}: {first[0] if first else ''}"
         ) from None
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from drat_cli import registry
+from drat_cli import discovery
 from drat_cli.config import ConfigError, _split_section, read_named_yaml, registry_names
 
 DEFAULT_METHOD = "drat"
@@ -60,8 +60,8 @@ def method_plugins(method: str, env: str) -> tuple[str, str]:
     """(relabeler, target) that `--method` names for this family (registry/methods/)."""
     spec = method_spec(method)
     try:
-        family = registry.load("envs", env)
-    except registry.PluginError as exc:
+        family = discovery.load("envs", env)
+    except discovery.PluginError as exc:
         raise ConfigError(str(exc)) from None
     shared = bool(getattr(family, "shared_reward", False))
     relabel = spec.get("relabel_shared_reward", spec["relabel"]) if shared else spec["relabel"]

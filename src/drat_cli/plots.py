@@ -194,15 +194,15 @@ def declared_diagnostics(run_dir: Path) -> dict[str, str]:
     target that cannot be loaded declares nothing)."""
     import yaml
 
-    from drat_cli import registry
+    from drat_cli import discovery
     from drat_cli.transfer.component import PLOTS
 
     out = dict(PLOTS)
     path = Path(run_dir) / "config.yaml"
     try:
         name = yaml.safe_load(path.read_text())["target"]["name"]
-        target = registry.load("targets", name)
-    except (OSError, KeyError, TypeError, yaml.YAMLError, registry.PluginError):
+        target = discovery.load("targets", name)
+    except (OSError, KeyError, TypeError, yaml.YAMLError, discovery.PluginError):
         return out
     for key, title in getattr(target, "plots", {}).items():
         out[f"target/{key}"] = title

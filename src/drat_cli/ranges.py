@@ -26,7 +26,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from drat_cli import registry
+from drat_cli import discovery
 from drat_cli.config import PLUGIN_GROUP_OF, SECTIONS, ConfigError, RunConfig
 
 _COMPARISON = re.compile(r"^\s*(>=|>|<=|<)\s*(\S+)\s*$")
@@ -109,8 +109,8 @@ def _config_classes(cfg: DictConfig) -> dict[str, type]:
     out: dict[str, type] = {"run": RunConfig}
     for section, group in PLUGIN_GROUP_OF.items():
         try:
-            plugin = registry.load(group, str(cfg[section].name))
-        except registry.PluginError as exc:
+            plugin = discovery.load(group, str(cfg[section].name))
+        except discovery.PluginError as exc:
             raise ConfigError(str(exc)) from None
         config_cls = getattr(plugin, "Config", None)
         if isinstance(config_cls, type) and is_dataclass(config_cls):
@@ -121,7 +121,7 @@ def _config_classes(cfg: DictConfig) -> dict[str, type]:
 def check_ranges(cfg: DictConfig, where: str = "") -> None:
     """Refuse a config any of whose values lies outside its declared range (all at once)."""
     classes = _config_classes(cfg)
-    family = registry.load(PLUGIN_GROUP_OF["env"], str(cfg.env.name))
+    family = discovery.load(PLUGIN_GROUP_OF["env"], str(cfg.env.name))
     horizon = getattr(family, "max_path_length", None)
     context = {"horizon": horizon if isinstance(horizon, int) else None}
     problems = []

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from drat_cli import registry
+from drat_cli import discovery
 from drat_cli.transfer.batch_check import batch_problems
 
 PROBE_FAMILIES = ("sparse-point-robot", "point-robot")
@@ -56,7 +56,7 @@ class ZeroCritic:
 def probe_family(relabeler: Any) -> Any | None:
     """The first of PROBE_FAMILIES the relabeler accepts, small; None if it takes neither."""
     for name in PROBE_FAMILIES:
-        cls = registry.load("envs", name)
+        cls = discovery.load("envs", name)
         family = cls(dataclasses.replace(cls.Config(), n_train_tasks=N_TRAIN, n_test_tasks=1))
         try:
             relabeler.check_family(family)

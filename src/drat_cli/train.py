@@ -29,7 +29,7 @@ from omegaconf import DictConfig
 from rich.console import Console
 from rich.markup import escape
 
-from drat_cli import __version__, checkpoint, manifest, perf, registry, rundir
+from drat_cli import __version__, checkpoint, discovery, manifest, perf, rundir
 from drat_cli.components import Components, build
 from drat_cli.config import to_yaml
 from drat_cli.logging import LiveDisplay, ProgressCSV, TensorBoardLog
@@ -149,8 +149,8 @@ def plugin_versions(cfg: DictConfig) -> dict[str, dict[str, str]]:
         ("relabel", "relabelers"),
         ("target", "targets"),
     ):
-        ep = registry.entry_point(group, cfg[section].name)
-        distribution, version = registry._dist_of(ep)
+        ep = discovery.entry_point(group, cfg[section].name)
+        distribution, version = discovery._dist_of(ep)
         out[section] = {
             "name": cfg[section].name,
             "entry_point": ep.value,
@@ -333,10 +333,10 @@ def check_checkpointable(cfg: DictConfig, comps: Components, it: int) -> None:
         problem = checkpoint.weights_only_problem(obj.state_dict(), f"{section}.state_dict()")
         if problem:
             name = str(cfg[section].name)
-            dist, version = registry._dist_of(registry.entry_point(group, name))
+            dist, version = discovery._dist_of(discovery.entry_point(group, name))
             raise RunError(
                 f"training stopped at iteration {it}, before its checkpoint was written: "
-                f"the {registry._kind('drat.' + group)} {name!r} ({dist} {version}) keeps "
+                f"the {discovery._kind('drat.' + group)} {name!r} ({dist} {version}) keeps "
                 f"state a checkpoint cannot hold: {problem}. `drat eval` and `--resume` could "
                 "never read such a checkpoint, so the run stops now rather than at its end; "
                 "fix the plugin's state_dict and start the run again."

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from drat_cli import registry
+from drat_cli import discovery
 from drat_cli.api import (
     Batch,
     Relabeler,
@@ -274,7 +274,7 @@ class SampleTransfer:
         problems = batch_problems(batch, self.family, self.family.train_ids)
         if problems:
             name = str(self.relabeler.name)
-            raise registry.PluginError(refusal(registry.label("relabelers", name), problems))
+            raise discovery.PluginError(refusal(discovery.label("relabelers", name), problems))
 
     def model_rewards(self, batch: TransferBatch, ts: TransferSet) -> dict[str, torch.Tensor]:
         """r̂_j `[M, T]`: task j's reward (and dense reward) of (s_t, a_t, ŝ'_j), the fields

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from drat_cli import registry
+from drat_cli import discovery
 
 # what the built-in targets' `dynamics_weights` report besides their `metrics`
 WEIGHT_DIAGNOSTICS = frozenset(
@@ -71,8 +71,8 @@ def diagnostic_floats(
             shape = getattr(value, "shape", None)
             if shape is not None:
                 what += f" of shape {tuple(shape)}"
-            raise registry.PluginError(
-                f"{registry.label('targets', target)} reported the diagnostic {key!r} from "
+            raise discovery.PluginError(
+                f"{discovery.label('targets', target)} reported the diagnostic {key!r} from "
                 f"{where} as {value!r} ({what}); a diagnostic must be one finite number or "
                 "NaN (a Python float or int, a numpy scalar, or a one-element tensor), since "
                 "progress.csv and the plots read numbers."
@@ -80,7 +80,7 @@ def diagnostic_floats(
         if key not in declared and key not in warned:
             warned.add(key)
             warnings.warn(
-                f"{registry.label('targets', target)} reports the diagnostic {key!r}, which "
+                f"{discovery.label('targets', target)} reports the diagnostic {key!r}, which "
                 "its `metrics` does not declare; it is written to progress.csv all the same "
                 "(declare it so that displays and plots know it).",
                 UserWarning,

@@ -1,4 +1,4 @@
-# example-line's own settings, shipped with the plugin (drat_cli.plugin_registry): they take
+# example-line's own settings, shipped with the plugin (drat_cli.plugin_registry_yaml): they take
 # the place drat's registry/envs/NAME.yaml has for a built-in family
 env:
   n_train_tasks: 12

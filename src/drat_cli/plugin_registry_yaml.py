@@ -24,7 +24,7 @@ from importlib import resources
 from importlib.metadata import EntryPoint
 from typing import Any
 
-from drat_cli import registry
+from drat_cli import discovery
 
 FOLDER = "drat_registry"
 
@@ -32,10 +32,10 @@ FOLDER = "drat_registry"
 def _owner(group: str, name: str) -> EntryPoint | None:
     """The selected entry point of a plugin, or None for a built-in (or an unknown name)."""
     try:
-        ep = registry.entry_point(group, name)
-    except registry.PluginError:
+        ep = discovery.entry_point(group, name)
+    except discovery.PluginError:
         return None
-    return None if registry.is_builtin(ep) else ep
+    return None if discovery.is_builtin(ep) else ep
 
 
 def _read(ep: EntryPoint, relative: str) -> tuple[str, str] | None:
@@ -48,7 +48,7 @@ def _read(ep: EntryPoint, relative: str) -> tuple[str, str] | None:
         text = path.read_text(encoding="utf-8")
     except (ModuleNotFoundError, OSError, UnicodeDecodeError):
         return None
-    dist, version = registry._dist_of(ep)
+    dist, version = discovery._dist_of(ep)
     return f"{dist} {version}: {package}/{FOLDER}/{relative}", text
 
 
@@ -80,11 +80,11 @@ def own_families(env: str) -> list[str]:
     ep = _owner("drat.envs", env)
     if ep is None:
         return []
-    dist = registry._dist_of(ep)[0]
+    dist = discovery._dist_of(ep)[0]
     return [
         n
-        for n, eps in registry._entry_points("drat.envs").items()
-        if any(registry._dist_of(e)[0] == dist for e in eps)
+        for n, eps in discovery._entry_points("drat.envs").items()
+        if any(discovery._dist_of(e)[0] == dist for e in eps)
     ]
 
 

@@ -11,7 +11,7 @@ Three layers, each needing less of the plugin than the next:
 - `class_problems`: the `Config` dataclass (a `name` key; a family's has FamilyConfig's
   keys) and the constructor's signature, from the class alone (config composition uses
   this, so that a bad Config is named before its keys are);
-- `member_problems` (drat_cli.protocol_check): members, types and signatures of a built
+- `member_problems` (drat_cli.conformance): members, types and signatures of a built
   plugin against its protocol in drat_cli.api;
 - `behaviour_problems`: one call of what a protocol's contract promises: the family's
   `reward(..., dense=True)` on the relabelers' broadcast shapes, a target's `targets` on
@@ -29,10 +29,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from drat_cli import api, checkpoint, registry
+from drat_cli import api, checkpoint, discovery
 from drat_cli.config import _schema_node
+from drat_cli.conformance import member_problems
 from drat_cli.envs.common import FamilyConfig
-from drat_cli.protocol_check import member_problems
 
 PROTOCOLS: dict[str, type] = {
     "drat.envs": api.TaskFamily,
@@ -124,9 +124,9 @@ def family_problems(family: Any) -> list[str]:
     for backend in tuple(getattr(family, "backends", ()) or ()):
         try:
             proto = api.optional_member(
-                registry.load("backends", backend), api.Backend, "family_protocol"
+                discovery.load("backends", backend), api.Backend, "family_protocol"
             )
-        except registry.PluginError as exc:
+        except discovery.PluginError as exc:
             problems.append(f"lists the backend {backend!r}, which cannot be used: {exc}")
             continue
         if isinstance(proto, type):
@@ -281,13 +281,13 @@ def build(group: str, name: str, cls: Any) -> Any:
 
 def check_plugin(group: str, name: str) -> CheckResult:
     """Every check of one plugin; build failures and import errors are problems too."""
-    group = registry.normalise_group(group)
+    group = discovery.normalise_group(group)
     dist, version = "unknown", "unknown"
     try:
-        ep = registry.entry_point(group, name)
-        dist, version = registry._dist_of(ep)
-        cls = registry.load(group, name)
-    except registry.PluginError as exc:
+        ep = discovery.entry_point(group, name)
+        dist, version = discovery._dist_of(ep)
+        cls = discovery.load(group, name)
+    except discovery.PluginError as exc:
         return CheckResult(name, group, dist, version, (str(exc),))
     problems = class_problems(group, cls)
     if problems:
@@ -324,17 +324,17 @@ def check_names(names: list[str]) -> list[CheckResult]:
     `names` is empty. An unknown name is a PluginError."""
     results = []
     if not names:
-        for info in registry.list_plugins():
+        for info in discovery.list_plugins():
             results.append(check_plugin(info.group, info.name))
         return results
     for name in names:
-        plain = registry.split_name(name)[1]
-        groups = [g for g in api.PLUGIN_GROUPS if plain in registry.names(g)]
+        plain = discovery.split_name(name)[1]
+        groups = [g for g in api.PLUGIN_GROUPS if plain in discovery.names(g)]
         if not groups:
-            every = sorted({n for g in api.PLUGIN_GROUPS for n in registry.names(g)})
-            raise registry.PluginError(
-                f"no plugin is called {name!r}{registry.closest_hint(plain, every)}; "
-                f"`drat list` shows them all.{registry._stray_hint('its group', plain)}"
+            every = sorted({n for g in api.PLUGIN_GROUPS for n in discovery.names(g)})
+            raise discovery.PluginError(
+                f"no plugin is called {name!r}{discovery.closest_hint(plain, every)}; "
+                f"`drat list` shows them all.{discovery._stray_hint('its group', plain)}"
             )
         results += [check_plugin(g, name) for g in groups]
     return results
@@ -360,9 +360,9 @@ def run_problems(cfg: Any, parts: list[tuple[str, str, Any]]) -> list[str]:
             problems += state_problems(obj, "target", fresh)
         elif group == "drat.relabelers":
             problems += state_problems(obj, "relabel", fresh)
-        ep = registry.entry_point(group, name)
-        dist, version = registry._dist_of(ep)
-        out += [f"{registry._kind(group)} {name!r} ({dist} {version}): {p}" for p in problems]
+        ep = discovery.entry_point(group, name)
+        dist, version = discovery._dist_of(ep)
+        out += [f"{discovery._kind(group)} {name!r} ({dist} {version}): {p}" for p in problems]
     return out
 
 
@@ -385,8 +385,8 @@ def composition_problems(classes: dict[str, tuple[str, str, Any]]) -> list[str]:
     class)}; each problem prefixed with its plugin."""
     out = []
     for group, name, cls in classes.values():
-        ep = registry.entry_point(group, name)
-        dist, version = registry._dist_of(ep)
-        label = f"{registry._kind(group)} {name!r} ({dist} {version})"
+        ep = discovery.entry_point(group, name)
+        dist, version = discovery._dist_of(ep)
+        label = f"{discovery._kind(group)} {name!r} ({dist} {version})"
         out += [f"{label}: {p}" for p in class_problems(group, cls)]
     return out
