@@ -131,3 +131,27 @@ def test_pre_update_scores_for_the_methods_that_adapt_at_evaluation(tmp_path):
     assert "| env-a | pearl | 2 |" in before and "| env-a | maml | 2 |" in before
     assert "| env-a | maml | 2 | -0.500 ± 0.500 | 1.000 ± 0.500 |" in after
     assert "pearl" not in after
+
+
+def test_a_sweep_plotted_while_it_runs_leaves_out_and_lists_the_unfinished_runs(tmp_path):
+    """A run whose config asks for more iterations than it has logged is not scored (its
+    partial AUC would count, and its length would cut the family's curves); summary.md
+    names it. A hand-made run without config.yaml counts as it is."""
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    spec = {"envs": ["env-a"], "methods": ["pearl"], "seeds": [0, 1, 2]}
+    (sweep / "sweep.json").write_text(json.dumps(spec))
+    for seed, (done, planned) in enumerate(((6, 6), (3, 6), (6, None))):
+        run = sweep / "env-a" / "pearl" / f"seed{seed}"
+        write_progress(run / "progress.csv", base_rows(done, offset=seed))
+        if planned is not None:
+            (run / "config.yaml").write_text(f"run:\n  iterations: {planned}\n  seed: {seed}\n")
+    left_out: list[str] = []
+    plots.plot_sweep(sweep, reps=100, left_out=left_out)
+    assert left_out == ["env-a · pearl · seed 1 (3/6)"]
+    row = json.loads((sweep / "summary.json").read_text())[0]
+    assert row["seeds"] == 2 and row["final_mean"] == 5.0  # seeds 0 and 2, 6 iterations each
+    assert (
+        "Left out, unfinished (iterations done / planned): env-a · pearl · seed 1 (3/6)."
+        in (sweep / "summary.md").read_text()
+    )

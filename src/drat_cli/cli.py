@@ -510,15 +510,18 @@ def plot_cmd(directory, reps):
     bootstrap CIs, probabilities of improvement, performance profiles in
     plots/ENV-statistics.png; docs/results.md says how they are read). An
     optional SWEEP/references.json ({env: {label: return}}) adds horizontal lines.
+    Runs still training (fewer iterations than their config asks for) are left out and
+    listed, so a sweep can be plotted while it runs.
     """
     from drat_cli.plots import plot_run, plot_sweep
     from drat_cli.train import RunError
 
     path = Path(directory)
+    left_out: list[str] = []
     if (path / "sweep.json").is_file():
         try:
             with console.status("drawing the sweep's figures and bootstrapping its statistics"):
-                written = plot_sweep(path, reps)
+                written = plot_sweep(path, reps, left_out)
         except ValueError as exc:  # a malformed references.json: name the file, no traceback
             raise RunError(str(exc)) from None
     elif (path / "progress.csv").is_file():
@@ -530,6 +533,8 @@ def plot_cmd(directory, reps):
         )
     for p in written:
         console.print(f"wrote {p}")
+    if left_out:
+        console.print(f"left out {len(left_out)} unfinished runs: {'; '.join(left_out)}")
 
 
 @main.command("sweep")

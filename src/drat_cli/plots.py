@@ -237,13 +237,18 @@ def off_scale(means: dict[str, Sequence[float]], factor: float = 10.0) -> list[s
     return sorted(m for m, v in med.items() if abs(v - centre) > factor * spread)
 
 
-def plot_sweep(sweep_dir: str | Path, reps: int = rl_stats.BOOTSTRAP_REPS) -> list[Path]:
+def plot_sweep(
+    sweep_dir: str | Path,
+    reps: int = rl_stats.BOOTSTRAP_REPS,
+    left_out: list[str] | None = None,
+) -> list[Path]:
     """Per family: test return vs env steps (mean ± std over seeds, a line per method;
     dashed, the pre-update return of the methods that adapt at evaluation), the
     diagnostics of the paper's Figs. 4–5, the w_d distribution of the methods that log it
     (<env>-w_d.png), and summary.md / summary.json with final and AUC (drat_cli.scores)."""
     sweep_dir = Path(sweep_dir)
-    data = sweep_runs(sweep_dir)
+    left_out = [] if left_out is None else left_out  # unfinished runs, listed in summary.md
+    data = sweep_runs(sweep_dir, left_out)
     plt = _pyplot()
     out_dir = sweep_dir / "plots"
     out_dir.mkdir(exist_ok=True)
@@ -329,7 +334,7 @@ def plot_sweep(sweep_dir: str | Path, reps: int = rl_stats.BOOTSTRAP_REPS) -> li
         drawn = plot_statistics(fam, env, out_dir / f"{env}-statistics.png")
         if drawn is not None:
             written.append(drawn)
-    written += write_summary(sweep_dir, rows, stats, reps)
+    written += write_summary(sweep_dir, rows, stats, reps, left_out)
     return written
 
 

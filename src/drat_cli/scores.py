@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -18,8 +19,30 @@ from drat_cli import stats as rl_stats
 from drat_cli.logging import read_progress
 
 
-def sweep_runs(sweep_dir: Path) -> dict[str, dict[str, list[list[dict[str, float]]]]]:
-    """env → method → list (over seeds) of progress rows."""
+def planned_iterations(run_dir: Path) -> int | None:
+    """The iterations a run's saved config.yaml asks for; None without one (a folder
+    assembled by hand from progress.csv files)."""
+    import yaml
+
+    path = run_dir / "config.yaml"
+    if not path.is_file():
+        return None
+    try:
+        run = (yaml.safe_load(path.read_text()) or {}).get("run") or {}
+        return int(run["iterations"])
+    except (yaml.YAMLError, KeyError, TypeError, ValueError, AttributeError):
+        return None
+
+
+def sweep_runs(
+    sweep_dir: Path, left_out: list[str] | None = None
+) -> dict[str, dict[str, list[list[dict[str, float]]]]]:
+    """env → method → list (over seeds) of progress rows of the sweep's finished runs.
+
+    A run whose config.yaml asks for more iterations than its progress.csv has (still
+    training, or stopped) is left out, and its label appended to `left_out`: its
+    unfinished curve would cut its family's curves to its length and score a partial AUC.
+    """
     import json
 
     spec = json.loads((sweep_dir / "sweep.json").read_text())
@@ -28,11 +51,18 @@ def sweep_runs(sweep_dir: Path) -> dict[str, dict[str, list[list[dict[str, float
         for method in spec["methods"]:
             seeds = spec["seeds"]  # a list, or a count N (sweeps before --seeds took lists)
             for seed in range(seeds) if isinstance(seeds, int) else seeds:
-                path = sweep_dir / env / method / f"seed{seed}" / "progress.csv"
-                if path.is_file():
-                    rows = read_progress(path)
-                    if rows:
-                        out.setdefault(env, {}).setdefault(method, []).append(rows)
+                run = sweep_dir / env / method / f"seed{seed}"
+                path = run / "progress.csv"
+                if not path.is_file():
+                    continue
+                rows = read_progress(path)
+                planned = planned_iterations(run)
+                if planned is not None and len(rows) < planned:
+                    if left_out is not None:
+                        left_out.append(f"{env} · {method} · seed {seed} ({len(rows)}/{planned})")
+                    continue
+                if rows:
+                    out.setdefault(env, {}).setdefault(method, []).append(rows)
     return out
 
 
@@ -190,12 +220,20 @@ def summary_tables(
 
 
 def write_summary(
-    sweep_dir: Path, rows: list[dict], stats: dict[str, Any], reps: int = rl_stats.BOOTSTRAP_REPS
+    sweep_dir: Path,
+    rows: list[dict],
+    stats: dict[str, Any],
+    reps: int = rl_stats.BOOTSTRAP_REPS,
+    left_out: Sequence[str] = (),
 ) -> list[Path]:
-    """summary.json (the rows, NaN as null) and summary.md (the score tables, then the
-    statistics' tables) in `sweep_dir`; the paths written."""
+    """summary.json (the rows, NaN as null) and summary.md (the score tables, a line on the
+    unfinished runs left out, then the statistics' tables) in `sweep_dir`; the paths
+    written."""
     (sweep_dir / "summary.json").write_text(json.dumps(_json_ready(rows), indent=2) + "\n")
+    note = ""
+    if left_out:
+        note = f"\nLeft out, unfinished (iterations done / planned): {'; '.join(left_out)}.\n"
     (sweep_dir / "summary.md").write_text(
-        summary_markdown(rows) + "\n" + rl_stats.statistics_markdown(stats, reps)
+        summary_markdown(rows) + note + "\n" + rl_stats.statistics_markdown(stats, reps)
     )
     return [sweep_dir / "summary.md", sweep_dir / "summary.json"]
