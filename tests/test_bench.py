@@ -41,10 +41,10 @@ def test_overhead_benchmark_builds_each_method_with_its_own_settings():
     drat = overhead_config(env, "drat", None)
     assert (drat.target.name, drat.target.trace) == ("dr2", "retrace")
     assert drat.base.num_train_steps_per_itr == 300  # the cpu preset's, not a fixed count
-    assert drat.base.transfer_batch_size == 32
+    assert drat.transfer.batch_size == 32
     air = overhead_config(env, "air", 30)
     assert (air.relabel.name, air.target.name) == ("air", "td")
     assert air.base.num_train_steps_per_itr == 30
-    assert air.base.transfer_batch_size == drat.base.transfer_batch_size
+    assert air.transfer.batch_size == drat.transfer.batch_size
     paper = overhead_config(env, "drat-paper", None)
     assert paper.relabel.pool_size == 0 and air.relabel.pool_size == 40

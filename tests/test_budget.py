@@ -38,7 +38,7 @@ def test_every_target_gets_the_same_rows_per_slot(horizon):
     z = torch.randn(len(slot_tasks), 5, generator=torch.Generator().manual_seed(0))
     counts = {}
     for name, target in targets(horizon).items():
-        transfer = make_transfer(batch, target)  # transfer_batch_size = 12
+        transfer = make_transfer(batch, target)  # TransferSettings.batch_size = 12
         # the transfer set as `prepare` builds it (w_d = 1: the row count does not need p_ψ)
         transfer.transfer_set = TransferSet.from_batch(batch, N_TASKS, None)
         rows = transfer.critic_rows(slot_tasks, z, RecordingCritic(), np.random.default_rng(4))

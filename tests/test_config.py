@@ -186,7 +186,7 @@ def test_a_methods_settings_and_a_familys_relabeler_section_refine_the_plugins()
     )
     assert (paper.relabel.candidates, paper.relabel.pool_size) == ("per_task", 0)
     assert paper.relabel.min_return is None and paper.relabel.start_value == "v"
-    assert paper.base.transfer_window_starts == "inside"
+    assert paper.transfer.window_starts == "inside"
     assert "registry/methods/drat-paper.yaml (settings.relabelers.air)" in sources
     assert sources.index("registry/envs/point-robot-goal-params-sparse.yaml (relabelers.air)") < (
         sources.index("registry/methods/drat-paper.yaml (settings.relabelers.air)")
@@ -198,7 +198,7 @@ def test_a_methods_settings_and_a_familys_relabeler_section_refine_the_plugins()
             40,
             0.0,
         )
-        assert cfg.base.transfer_window_starts == "steps" and cfg.relabel.start_value == "q"
+        assert cfg.transfer.window_starts == "steps" and cfg.relabel.start_value == "q"
     dense = compose_from_options("point-robot", None, None, None, "air", None, None, None, ())
     assert dense.relabel.min_return is None
     # an override still wins over the method's settings

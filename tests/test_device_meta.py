@@ -172,7 +172,7 @@ def test_the_transfer_component_moves_its_inputs_to_its_device():
     target = SpyTarget()
     relabeler = FixedRelabeler(batch)
     assert relabeler.mode is TransferMode.TRANSFER
-    settings = TransferSettings(transfer_batch_size=4)
+    settings = TransferSettings(batch_size=4)
     transfer = SampleTransfer(
         relabeler, target, Family(), settings, torch.Generator().manual_seed(0), device=META
     )

@@ -281,7 +281,7 @@ def test_critic_rows_carry_the_self_normalised_weights_per_slot(monkeypatch):
 
     st = object.__new__(comp.SampleTransfer)
     st.target, st.device, st.horizon = Target(), torch.device("cpu"), 4
-    st.settings = comp.TransferSettings(transfer_batch_size=6)
+    st.settings = comp.TransferSettings(batch_size=6)
     st._diag_sums, st._diag_count, st._rho_var, st._rho_kept = {}, 0, [], []
     st.rho_l, st._weight_diag = 0.0, {}
     st.declared, st._warned = frozenset(), set()  # the target's declared diagnostics

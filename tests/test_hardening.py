@@ -316,7 +316,7 @@ def test_damaged_checkpoints_are_refused_by_resume(cli, run_copy, how, needle):
         ("base.discount=5", "base.discount=5.0 must lie in [0, 1]"),
         ("base.soft_target_tau=2", "base.soft_target_tau=2.0 must lie in (0, 1]"),
         ("target.horizon=0", "target.horizon=0 must be >= 1"),
-        ("base.transfer_batch_size=-1", "base.transfer_batch_size=-1 must be >= 0"),
+        ("transfer.batch_size=-1", "transfer.batch_size=-1 must be >= 0"),
         ("base.policy_lr=inf", "base.policy_lr=inf must be a finite number > 0"),
         ("base.qf_lr=0", "base.qf_lr=0.0 must be > 0"),
         ("base.reward_scale=-inf", "base.reward_scale=-inf must be a finite number > 0"),

@@ -85,7 +85,7 @@ def test_dr_advantages_with_unit_weights_and_identical_rewards(q_hat):
         CopyRelabeler(batch),
         target,
         Family(),
-        TransferSettings(transfer_batch_size=T),
+        TransferSettings(batch_size=T),
         generator=gen,
     )
     critic = MamlCritic(2, bl.n_features(2), T, gamma, q_hat)

@@ -139,7 +139,7 @@ def make_transfer(batch: TransferBatch, target) -> SampleTransfer:
         FixedRelabeler(batch),
         target,
         Family(),
-        TransferSettings(transfer_batch_size=12),
+        TransferSettings(batch_size=12),
         torch.Generator().manual_seed(0),
     )
 

@@ -18,4 +18,5 @@ settings:
       start_value: v
   bases:
     pearl:
-      transfer_window_starts: inside
+      transfer:                # the transfer settings when the base is pearl
+        window_starts: inside

@@ -20,10 +20,11 @@ bases:
     qf_lr: 1.0e-3
     vf_lr: 1.0e-3
     context_lr: 1.0e-3
-    transfer_batch_size: 32
-    dynamics_hidden: [64, 64]
-    dynamics_train_steps: 50
-    dynamics_batch_size: 128
+    transfer:        # pearl's transfer settings
+      batch_size: 32
+      dynamics_hidden: [64, 64]
+      dynamics_train_steps: 50
+      dynamics_batch_size: 128
   mql:               # uncalibrated (docs/results.md, "MQL beside PEARL, IST, HFR and DRaT"):
                      # the cpu preset's widths and learning rate, a shorter adaptation
                      # than the Walker script's 400 steps of 1280
@@ -38,9 +39,10 @@ bases:
     meta_batch: 10
     rollouts_per_task: 10
     num_evals: 5
-    transfer_batch_size: 32
-    dynamics_hidden: [64, 64]
-    dynamics_train_steps: 50
+    transfer:
+      batch_size: 32
+      dynamics_hidden: [64, 64]
+      dynamics_train_steps: 50
 envs:
   point-robot-params:
     run:

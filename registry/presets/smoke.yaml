@@ -23,10 +23,11 @@ bases:
     num_evals: 1
     num_steps_per_eval: 1
     num_exp_traj_eval: 1
-    transfer_batch_size: 8
-    dynamics_hidden: [32, 32]
-    dynamics_train_steps: 5
-    dynamics_batch_size: 32
+    transfer:                     # pearl's transfer settings
+      batch_size: 8
+      dynamics_hidden: [32, 32]
+      dynamics_train_steps: 5
+      dynamics_batch_size: 32
   maml:
     hidden_sizes: [16, 16]
     meta_batch: 3
@@ -35,10 +36,11 @@ bases:
     cg_iters: 3
     max_backtracks: 3
     num_evals: 2
-    transfer_batch_size: 8
-    dynamics_hidden: [32, 32]
-    dynamics_train_steps: 5
-    dynamics_batch_size: 32
+    transfer:
+      batch_size: 8
+      dynamics_hidden: [32, 32]
+      dynamics_train_steps: 5
+      dynamics_batch_size: 32
   mql:
     hidden_sizes: [32, 32]
     context_hidden: 8

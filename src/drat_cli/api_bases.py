@@ -6,6 +6,7 @@ lent and given back by the sample transfer is in `drat_cli.api_transfer`.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
@@ -18,8 +19,10 @@ class Base(Protocol):
     Built as `Base(cfg, family, backend, relabeler, target)` with the whole run config;
     it makes its environments with `backend.make(family, n)` and runs the sample transfer
     through `drat_cli.plugin.SampleTransfer(relabeler, target, family, settings, generator,
-    device)`, giving it its `TaskBuffers` store and its `WindowCritic` (docs/plugins.md,
-    "A base", walks through the example plugin's `sac` base).
+    device)`, `settings` from the run config's `transfer:` section
+    (`TransferSettings.from_config(cfg.transfer)`), giving it its `TaskBuffers` store and
+    its `WindowCritic` (docs/plugins.md, "A base", walks through the example plugin's `sac`
+    base).
     """
 
     Config: ClassVar[type[Any]]  # a dataclass of its `base:` keys, with `name`
@@ -29,6 +32,9 @@ class Base(Protocol):
     # optional: whether a gradient step draws its `base.meta_batch` tasks with replacement;
     # drat's notice when the meta-batch exceeds the train tasks says what that means
     draws_tasks_with_replacement: ClassVar[bool] = True
+    # optional: the `transfer:` keys whose defaults differ on this base, over the sample
+    # transfer's own (TransferSettings); None: the base runs no sample transfer
+    transfer_defaults: ClassVar[Mapping[str, Any] | None] = {}
 
     def initial_collection(self) -> dict[str, float]:
         """Collect the data training starts from (called once, before iteration 0)."""

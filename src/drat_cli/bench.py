@@ -422,7 +422,7 @@ def warm_overhead_agents(
 ) -> dict[str, Any]:
     """PEARL bases of `methods` on `env` (`overhead_config`), each past its initial
     collection and first iteration, so that what is timed next is a steady iteration. The
-    methods share the preset's transfer budget (`transfer_batch_size`), so the rows they
+    methods share the preset's transfer budget (`transfer.batch_size`), so the rows they
     transfer cost both alike."""
     from drat_cli.components import build
 

@@ -77,6 +77,7 @@ def preflight_checks(cfg: DictConfig, family: Any) -> list[str]:
         int(family.action_dim),
         int(family.max_path_length),
         getattr(base_cls, "Config", None),
+        transfer_defaults=api.optional_member(base_cls, api.Base, "transfer_defaults"),
     )
     with_replacement = bool(api.optional_member(base_cls, api.Base, "draws_tasks_with_replacement"))
     notice = preflight.check_meta_batch(cfg, len(family.train_ids), with_replacement)

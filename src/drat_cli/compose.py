@@ -2,7 +2,8 @@
 
 Layers, later wins:
 
-    plugin Config defaults ← env YAML ← base YAML ← the env YAML's `bases.<base>` section
+    plugin Config defaults (and the `transfer:` section's, with the base's own
+    `transfer_defaults`) ← env YAML ← base YAML ← the env YAML's `bases.<base>` section
     ← relabeler YAML ← the env YAML's `relabelers.<relabeler>` section ← target YAML
     ← the method's `settings` (registry/methods/<method>.yaml, its sections for the chosen
     base, relabeler and target) ← --preset (its generic part and its `bases.<base>`
@@ -16,20 +17,25 @@ applied right after drat's preset layer of that name (before its `extends` child
 
 Bases have different keys (PEARL's `net_size` is no MAML key), so a preset gives base keys
 per base, under `bases: <base>:`; a plain `base:` section in a preset applies to every base.
+The sample transfer's settings are one section for every base, `transfer:`; a `transfer:`
+mapping inside a `bases: <base>:` section (of an env YAML, a preset or a method's
+`settings`) gives that base's transfer settings.
 
 The env YAML's `bases.<base>` section holds a family's settings for one base (oyster's
 per-env configs), so it must beat the base's generic YAML; that is why it is applied right
 after it. The result is in struct mode: an unknown key is an error naming the closest key.
 
 Every composed config is range-checked (`drat_cli.ranges`) unless the caller asks it not to
-be; `load_resolved` re-composes a saved config.
+be; `load_resolved` re-composes a saved config. A layer or saved config that still names
+the transfer settings by their old `base:` keys (`base.transfer_batch_size=64`, a
+config.yaml of an older drat) is read with them moved to `transfer:`, and a one-line notice.
 """
 
 from __future__ import annotations
 
 import difflib
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
@@ -42,13 +48,20 @@ from drat_cli.config import (
     _parse_yaml,
     _schema_node,
     _split_section,
+    base_layer,
+    drop_retired_keys,
+    move_transfer_keys,
+    moved_notice,
+    notice,
     plugin_preset_envs,
     plugin_yaml,
     read_named_yaml,
     read_text_file,
+    transfer_node,
 )
 from drat_cli.methods import method_settings
 from drat_cli.ranges import check_ranges
+from drat_cli.transfer.settings import TransferSettings
 
 
 def _keys_of(node: Any, prefix: str = "") -> list[str]:
@@ -174,11 +187,13 @@ def compose(
     schema = OmegaConf.create({"run": OmegaConf.structured(RunConfig)})
     for section in ("env", "base", "relabel", "target"):
         schema[section] = _schema_node(classes[section], chosen[section])
+    schema["transfer"] = transfer_node(classes["base"])
     OmegaConf.set_struct(schema, True)
+    base_keys = frozenset(str(k) for k in schema.base.keys())
     layers: list[tuple[Any, str]] = []  # (layer, where), merged in this order at the end
 
     def apply(layer: Any, where: str) -> None:
-        layers.append((layer, where))
+        layers.append((with_transfer_keys_moved(layer, where, base_keys), where))
 
     env_where, env_data = plugin_yaml("envs", env)
     env_yaml, env_bases = _split_section(env_data or {}, "bases", env_where)
@@ -189,7 +204,7 @@ def compose(
     if base_yaml:
         apply(base_yaml, base_where)
     if base in env_bases:
-        apply({"base": env_bases[base]}, f"{env_where} (bases.{base})")
+        apply(base_layer(env_bases[base]), f"{env_where} (bases.{base})")
     for section, kind in (("relabel", "relabelers"), ("target", "targets")):
         where, layer = plugin_yaml(kind, chosen[section])
         if layer:
@@ -220,7 +235,7 @@ def compose(
                 apply(part, f"{origin} ({label})" if label else origin)
                 if base in per_base:  # this base's own keys (each base has its own schema)
                     dotted = f"{label}.bases.{base}" if label else f"bases.{base}"
-                    apply({"base": per_base[base]}, f"{origin} ({dotted})")
+                    apply(base_layer(per_base[base]), f"{origin} ({dotted})")
     if config_file:
         path = Path(config_file)
         if not path.is_file():
@@ -244,8 +259,25 @@ def compose(
     return cfg
 
 
-def load_resolved(text: str, where: str) -> DictConfig:
-    """Re-compose a saved config (config.yaml or a checkpoint's) against today's schemas."""
+def with_transfer_keys_moved(layer: Any, where: str, base_keys: frozenset[str]) -> Any:
+    """`layer` with the transfer settings it names by their old `base:` keys moved to the
+    `transfer:` section (drat_cli.config.move_transfer_keys), and a notice when it did."""
+    base = layer.get("base") if isinstance(layer, (dict, DictConfig)) else None
+    old = set(TransferSettings.BASE_KEYS) - base_keys
+    if not isinstance(base, (dict, DictConfig)) or not old & {str(k) for k in base}:
+        return layer
+    if isinstance(layer, DictConfig):  # the command-line overrides
+        layer = OmegaConf.to_container(layer)
+    plain = cast(dict[str, Any], dict(layer))
+    plain["base"] = dict(plain["base"])
+    notice(moved_notice(where, move_transfer_keys(plain, base_keys)))
+    return plain
+
+
+def load_resolved(text: str, where: str, quiet: bool = False) -> DictConfig:
+    """Re-compose a saved config (config.yaml or a checkpoint's) against today's schemas.
+    A config of an older drat is read as today's: retired keys dropped, the transfer
+    settings it keeps under `base:` moved to `transfer:` (with a notice, unless `quiet`)."""
     data = _parse_yaml(text, where)
     try:
         names = {s: data[s]["name"] for s in ("env", "base", "relabel", "target")}
@@ -263,20 +295,9 @@ def load_resolved(text: str, where: str) -> DictConfig:
     cfg = compose(
         names["env"], names["base"], names["relabel"], names["target"], check=False, method=method
     )
+    moves = move_transfer_keys(data, frozenset(str(k) for k in cfg.base.keys()))
+    if moves and not quiet:
+        notice(moved_notice(where, moves))
     cfg = _merge(cfg, data, where)
     check_ranges(cfg, where)
     return cfg
-
-
-# keys a built-in plugin no longer has, which saved configs of earlier runs still hold; they
-# never changed a number (td read single steps whatever `horizon` said), so they are dropped
-RETIRED_KEYS = {("target", "td"): ("horizon",)}
-
-
-def drop_retired_keys(data: dict[str, Any]) -> None:
-    """Remove RETIRED_KEYS from a saved config's sections, in place."""
-    for (section, name), keys in RETIRED_KEYS.items():
-        node = data.get(section)
-        if isinstance(node, dict) and node.get("name") == name:
-            for key in keys:
-                node.pop(key, None)

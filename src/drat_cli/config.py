@@ -1,9 +1,12 @@
 """The run config's vocabulary and its YAML files: what every config module builds on.
 
 - `ConfigError`, the error of a config that cannot be composed;
-- `SECTIONS` (run, env, base, relabel, target), the plugin group of each plugin section
-  (`PLUGIN_GROUP_OF`), `RunConfig`, the keys under `run:`, and a plugin's section as its
-  `Config` dataclass gives it (`_schema_node`: composition and `drat check` build from it);
+- `SECTIONS` (run, env, base, relabel, target, transfer), the plugin group of each plugin
+  section (`PLUGIN_GROUP_OF`), `RunConfig`, the keys under `run:`, a plugin's section as
+  its `Config` dataclass gives it (`_schema_node`: composition and `drat check` build from
+  it) and the `transfer:` section with a base's own defaults (`transfer_node`);
+- what older configs still say: retired keys (`RETIRED_KEYS`) and the transfer settings
+  that were `base:` keys (`move_transfer_keys`), with the one-line `notice` a move prints;
 - reading YAML: drat's registry (`registry/` in the repository, shipped as the package
   data of `drat_cli.registry_yaml`), a plugin's own registry files (`drat_registry/` in its
   distribution, `drat_cli.plugin_registry_yaml`) and user files (`--config FILE`), each parsed
@@ -18,6 +21,8 @@ from __future__ import annotations
 
 import copy
 import functools
+import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, fields, is_dataclass
 from importlib import resources
 from pathlib import Path
@@ -27,8 +32,10 @@ import yaml
 from omegaconf import DictConfig, OmegaConf
 
 from drat_cli import discovery
+from drat_cli.transfer.settings import TransferSettings
 
-SECTIONS = ("run", "env", "base", "relabel", "target")
+# `transfer:`: the sample transfer's own settings (drat_cli.transfer.settings), no plugin's
+SECTIONS = ("run", "env", "base", "relabel", "target", "transfer")
 PLUGIN_GROUP_OF = {"env": "envs", "base": "bases", "relabel": "relabelers", "target": "targets"}
 
 
@@ -77,6 +84,24 @@ def _schema_node(cls: type, name: str) -> DictConfig:
     if "name" in [f.name for f in fields(config_cls)]:
         node.name = name
     return node
+
+
+def transfer_node(base_cls: type) -> DictConfig:
+    """The `transfer:` section's schema on the base `base_cls`: TransferSettings, under the
+    base's own `transfer_defaults` (drat_cli.api.Base; `drat check` checks their keys)."""
+    node = OmegaConf.structured(TransferSettings)
+    merged = OmegaConf.merge(node, dict(getattr(base_cls, "transfer_defaults", None) or {}))
+    assert isinstance(merged, DictConfig)
+    return merged
+
+
+def base_layer(section: Mapping[str, Any]) -> dict[str, Any]:
+    """A per-base section (`bases: <base>:` of an env YAML, a preset or a method's
+    `settings`) as a config layer: its keys under `base:`, and its `transfer:` mapping, that
+    base's transfer settings, as the `transfer:` section."""
+    keys = dict(section)
+    transfer = keys.pop("transfer", None)
+    return {"base": keys} if transfer is None else {"base": keys, "transfer": transfer}
 
 
 def registry_root():
@@ -217,3 +242,50 @@ def read_named_yaml(kind: str, what: str, name: str) -> dict[str, Any]:
 
 def to_yaml(cfg: DictConfig) -> str:
     return OmegaConf.to_yaml(cfg, resolve=True)
+
+
+# -- what older configs say ------------------------------------------------------------
+# keys a built-in plugin no longer has, which saved configs of earlier runs still hold; they
+# never changed a number (td read single steps whatever `horizon` said), so they are dropped
+RETIRED_KEYS = {("target", "td"): ("horizon",)}
+
+
+def drop_retired_keys(data: dict[str, Any]) -> None:
+    """Remove RETIRED_KEYS from a saved config's sections, in place."""
+    for (section, name), keys in RETIRED_KEYS.items():
+        node = data.get(section)
+        if isinstance(node, dict) and node.get("name") == name:
+            for key in keys:
+                node.pop(key, None)
+
+
+def move_transfer_keys(data: dict[str, Any], base_keys: Any = ()) -> list[tuple[str, str]]:
+    """Move the transfer settings that older drat kept under `base:` (`base.dynamics_hidden`,
+    `base.transfer_batch_size`, ...: TransferSettings.BASE_KEYS) to the `transfer:` section
+    of the config layer `data`, in place, under their new names; a key the base's own
+    Config declares (`base_keys`) stays its. A value the layer also gives under
+    `transfer:` wins. The moves as (old, new) dotted keys, in the layer's order."""
+    base = data.get("base")
+    if not isinstance(base, dict):
+        return []
+    moved = [k for k in base if k in TransferSettings.BASE_KEYS and k not in base_keys]
+    if not moved:
+        return []
+    transfer = data.get("transfer")
+    transfer = dict(transfer) if isinstance(transfer, dict) else {}
+    for old in moved:
+        transfer.setdefault(TransferSettings.BASE_KEYS[old], base.pop(old))
+    data["transfer"] = transfer
+    return [(f"base.{old}", f"transfer.{TransferSettings.BASE_KEYS[old]}") for old in moved]
+
+
+def moved_notice(where: str, moves: list[tuple[str, str]]) -> str:
+    """The one line that says a layer's transfer settings were read under their new keys."""
+    shown = ", ".join(f"{old} → {new}" for old, new in moves)
+    old = "transfer settings under their old `base:` keys"
+    return f"{where}: {old}, read as `transfer:` keys: {shown}."
+
+
+def notice(message: str) -> None:
+    """A one-line note on stderr (before a command's own output)."""
+    print(f"note: {message}", file=sys.stderr, flush=True)

@@ -586,7 +586,7 @@ def fit_model(
 ) -> tuple[Any, dict[str, float]]:
     """The per-task ensemble fitted as in training: `SampleTransfer.fit_dynamics` on every
     train task's own transitions (newest 10 % held out, early stopping), the base's
-    settings (`base.dynamics_*`)."""
+    settings (`transfer.dynamics_*`)."""
     import torch
 
     from drat_cli.transfer.component import SampleTransfer, TransferSettings
@@ -596,7 +596,7 @@ def fit_model(
         _Transfer(),  # type: ignore[arg-type]
         _NeedsModel(),  # type: ignore[arg-type]
         family,
-        TransferSettings.from_config(cfg.base),
+        TransferSettings.from_config(cfg.transfer),
         gen,
     )
     views = {}

@@ -12,7 +12,13 @@ from __future__ import annotations
 from typing import Any
 
 from drat_cli import discovery
-from drat_cli.config import ConfigError, _split_section, read_named_yaml, registry_names
+from drat_cli.config import (
+    ConfigError,
+    _split_section,
+    base_layer,
+    read_named_yaml,
+    registry_names,
+)
 
 DEFAULT_METHOD = "drat"
 DEFAULT_BASE = "pearl"
@@ -37,7 +43,8 @@ def method_settings(
 ) -> list[tuple[dict[str, Any], str, str]]:
     """The layers a registry method's `settings` gives these plugins: `settings.bases.<base>`,
     `settings.relabelers.<relabeler>`, `settings.targets.<target>` (a method may set keys of
-    the plugins it runs, e.g. `drat-paper` AIR's candidates and pool); (layer, kind, name)."""
+    the plugins it runs, e.g. `drat-paper` AIR's candidates and pool; a base's section may
+    hold a `transfer:` mapping, the transfer settings on that base); (layer, kind, name)."""
     if not method or method not in registry_names("methods"):
         return []
     data = read_named_yaml("methods", "method", method)
@@ -52,7 +59,8 @@ def method_settings(
         if name in per_plugin:
             if not isinstance(per_plugin[name], dict):
                 raise ConfigError(f"{where}: `settings.{kind}.{name}` must be a mapping.")
-            out.append(({section: per_plugin[name]}, kind, name))
+            own = per_plugin[name]
+            out.append((base_layer(own) if section == "base" else {section: own}, kind, name))
     return out
 
 

@@ -27,7 +27,8 @@ What a base is built from (docs/plugins.md, "A base", walks through the example 
 `sac` base, which imports nothing else of drat):
 
 - `SampleTransfer` / `TransferSettings`: DRaT's sample transfer behind four calls, and its
-  settings (read from the base's config section with `TransferSettings.from_config`).
+  settings, the run config's `transfer:` section (`TransferSettings.from_config(cfg.transfer)`;
+  a base with other defaults for them declares its `transfer_defaults`).
 - `TaskBuffers` / `transition_fields`: the one trajectory store a base keeps and hands to
   the transfer component (relabelers read it as an `EpisodeStore`).
 - `WindowCritic`, `WindowValues`, `TransferRows`: the view of its critic a base lends the
@@ -151,7 +152,7 @@ NOTES: dict[str, str] = {
     "SampleTransfer": """How a base uses it (the example plugin's `sac` base does exactly this):
 
 - build it once: `SampleTransfer(relabeler, target, family,
-  TransferSettings.from_config(cfg.base), generator, device)`, `generator` the base's CPU
+  TransferSettings.from_config(cfg.transfer), generator, device)`, `generator` the base's CPU
   `torch.Generator`, `device` its networks' (`resolve_device(cfg.run.device)`);
 - after the initial collection: `initial_collection_done(store)`;
 - every iteration, after collecting: `prepare(store, critic, rng, generator)`, with the

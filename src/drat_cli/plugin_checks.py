@@ -9,7 +9,8 @@ before it writes anything (`run_problems`).
 Three layers, each needing less of the plugin than the next:
 
 - `class_problems`: the `Config` dataclass (a `name` key; a family's has FamilyConfig's
-  keys) and the constructor's signature, from the class alone (config composition uses
+  keys; a base's `transfer_defaults` are `transfer:` keys) and the constructor's
+  signature, from the class alone (config composition uses
   this, so that a bad Config is named before its keys are);
 - `member_problems` (drat_cli.conformance): members, types and signatures of a built
   plugin against its protocol in drat_cli.api;
@@ -22,7 +23,7 @@ Three layers, each needing less of the plugin than the next:
 from __future__ import annotations
 
 import inspect
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields, is_dataclass
 from typing import Any
 
@@ -33,6 +34,7 @@ from drat_cli import api, checkpoint, discovery
 from drat_cli.config import _schema_node
 from drat_cli.conformance import member_problems
 from drat_cli.envs.common import FamilyConfig
+from drat_cli.transfer.settings import default_values
 
 PROTOCOLS: dict[str, type] = {
     "drat.envs": api.TaskFamily,
@@ -90,12 +92,30 @@ def class_problems(group: str, cls: Any) -> list[str]:
                 f"`Config` ({config.__name__}) lacks the keys every family has: "
                 f"{', '.join(missing)}; subclass drat_cli.plugin.FamilyConfig"
             )
+    if group == "drat.bases":
+        problems += transfer_defaults_problems(getattr(cls, "transfer_defaults", None))
     if not isinstance(cls, type):
         return [*problems, f"is a {type(cls).__name__}, not a class"]
     problem = constructor_problem(group, cls)
     if problem:
         problems.append(problem)
     return problems
+
+
+def transfer_defaults_problems(own: Any) -> list[str]:
+    """A base's `transfer_defaults` must be None or a mapping of `transfer:` keys."""
+    if own is None:
+        return []
+    keys = default_values()
+    if not isinstance(own, Mapping):
+        return [f"`transfer_defaults` is a {type(own).__name__}, not a mapping of `transfer:` keys"]
+    unknown = sorted(str(k) for k in own if k not in keys)
+    if unknown:
+        return [
+            f"`transfer_defaults` names {', '.join(unknown)}, which are not `transfer:` keys; "
+            f"the keys: {', '.join(keys)}"
+        ]
+    return []
 
 
 def constructor_problem(group: str, cls: type) -> str | None:

@@ -8,18 +8,22 @@ backward pass) and the replay (every transition a run stores) need, and refuses 
 whose estimate exceeds the memory the machine has available, naming the key that makes
 the difference. The estimate reads the base's keys by their common names (`net_size`,
 `hidden_sizes`, `batch_size`, ...), so it covers pearl, maml and mql, and any plugin base
-that uses those names; it is an order of magnitude, meant to catch sizes that cannot
-fit, never to refuse one that can (docs/running.md).
+that uses those names, and the `transfer:` section's (p_ψ, the transferred rows) where
+the base runs the sample transfer; it is an order of magnitude, meant to catch sizes that
+cannot fit, never to refuse one that can (docs/running.md).
 """
 
 from __future__ import annotations
 
 import math
 import os
+from collections.abc import Mapping
 from dataclasses import fields, is_dataclass
+from types import MappingProxyType
 from typing import Any
 
 from drat_cli.config import ConfigError
+from drat_cli.transfer.settings import default_values
 
 FLOAT = 4  # bytes of a float32
 PARAM_COPIES = 4  # a parameter, its gradient and Adam's two moments
@@ -56,9 +60,13 @@ def _mlp_params(n_in: int, widths: list[int], n_out: int) -> float:
     return float(sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:], strict=True)))
 
 
-def estimate(cfg: Any, obs_dim: int, action_dim: int, horizon: int) -> dict[str, float]:
-    """Bytes by part (`networks`, `batches`, `replay`) a run of `cfg` needs, roughly."""
+def estimate(
+    cfg: Any, obs_dim: int, action_dim: int, horizon: int, transfer: bool = True
+) -> dict[str, float]:
+    """Bytes by part (`networks`, `batches`, `replay`) a run of `cfg` needs, roughly
+    (`transfer`: with the sample transfer's p_ψ and transferred rows, `cfg.transfer`)."""
     base, run, env = cfg.base, cfg.run, cfg.env
+    moved = _get(cfg, "transfer") if transfer else None
     n_train = max(1, int(_get(env, "n_train_tasks", 1)))
     latent = int(_get(base, "latent_dim", 0))
     n_in = obs_dim + action_dim + latent
@@ -76,7 +84,7 @@ def estimate(cfg: Any, obs_dim: int, action_dim: int, horizon: int) -> dict[str,
             params += nets * _mlp_params(n_in, widths, max(obs_dim, 2 * latent, 1))
         widest = max(widest, *widths)
         layers = max(layers, len(widths))
-    dyn = _widths(base, "dynamics_hidden")
+    dyn = _widths(moved, "dynamics_hidden")
     if dyn:  # one member per train task
         params += n_train * _mlp_params(obs_dim + action_dim, dyn, 2 * obs_dim)
     row_floats = 2 * obs_dim + action_dim + ROW_FLOATS_EXTRA
@@ -84,11 +92,11 @@ def estimate(cfg: Any, obs_dim: int, action_dim: int, horizon: int) -> dict[str,
     per_task = (
         int(_get(base, "batch_size", 0))
         + int(_get(base, "embedding_batch_size", 0))
-        + int(_get(base, "transfer_batch_size", 0))
+        + int(_get(moved, "batch_size", 0))
     ) * int(_get(base, "sample_mult", 1))
     per_task += int(_get(base, "rollouts_per_task", 0)) * horizon
     rows = float(meta) * per_task
-    dyn_rows = float(n_train) * int(_get(base, "dynamics_batch_size", 0))
+    dyn_rows = float(n_train) * int(_get(moved, "dynamics_batch_size", 0))
     nets = max(NETS_OF.values())
     batches = rows * row_floats * FLOAT + ACTIVATION_COPIES * FLOAT * (
         rows * widest * max(1, layers) * nets + dyn_rows * max(dyn or [1]) * max(1, len(dyn))
@@ -149,34 +157,39 @@ def check_memory(
     horizon: int,
     base_config: type | None = None,
     available: int | None = None,
+    transfer_defaults: Mapping[str, Any] | None = MappingProxyType({}),
 ) -> None:
     """Refuse (ConfigError) a config whose estimate exceeds the memory available, naming
     the key whose default value would shrink the estimate most (`base_config`: the base's
-    Config dataclass, for its defaults)."""
+    Config dataclass, for its defaults; `transfer_defaults`: the base's own, as
+    `Base.transfer_defaults` declares them, None for a base without the sample transfer)."""
     have = available_memory() if available is None else available
     if have is None:
         return
-    parts = estimate(cfg, obs_dim, action_dim, horizon)
+    transfer = transfer_defaults is not None
+    parts = estimate(cfg, obs_dim, action_dim, horizon, transfer)
     total = sum(parts.values())
     if total <= have:
         return
-    defaults = _defaults(base_config)
+    defaults = [("base", k, v) for k, v in _defaults(base_config).items()]
+    if transfer_defaults is not None:
+        defaults += [("transfer", k, v) for k, v in default_values(transfer_defaults).items()]
     culprit, smallest = None, total
-    for key, default in defaults.items():
-        value = _get(cfg.base, key)
+    for section, key, default in defaults:
+        value = _get(cfg[section], key)
         if value is None or value == default or isinstance(value, (str, bool)):
             continue
         trial = cfg.copy()
-        trial.base[key] = default
-        less = sum(estimate(trial, obs_dim, action_dim, horizon).values())
+        trial[section][key] = default
+        less = sum(estimate(trial, obs_dim, action_dim, horizon, transfer).values())
         if less < smallest:
-            culprit, smallest = key, less
+            culprit, smallest = (section, key, default), less
     part = max(parts, key=lambda k: parts[k])
     if culprit is not None:
-        value = _get(cfg.base, culprit)
+        section, key, default = culprit
         blame = (
-            f"base.{culprit}={value} makes the difference (at its default, "
-            f"{defaults[culprit]!r}, the estimate is {_size(smallest)})"
+            f"{section}.{key}={_get(cfg[section], key)} makes the difference (at its default, "
+            f"{default!r}, the estimate is {_size(smallest)})"
         )
     else:
         blame = f"most of it is the {part}"

@@ -28,6 +28,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from drat_cli import discovery
 from drat_cli.config import PLUGIN_GROUP_OF, SECTIONS, ConfigError, RunConfig
+from drat_cli.transfer.settings import TransferSettings
 
 _COMPARISON = re.compile(r"^\s*(>=|>|<=|<)\s*(\S+)\s*$")
 _INTERVAL = re.compile(r"^\s*([\[(])\s*(\S+)\s*,\s*(\S+)\s*([\])])\s*$")
@@ -106,7 +107,7 @@ def _plain(node: Any) -> Any:
 
 
 def _config_classes(cfg: DictConfig) -> dict[str, type]:
-    out: dict[str, type] = {"run": RunConfig}
+    out: dict[str, type] = {"run": RunConfig, "transfer": TransferSettings}
     for section, group in PLUGIN_GROUP_OF.items():
         try:
             plugin = discovery.load(group, str(cfg[section].name))

@@ -78,13 +78,14 @@ def _os_problem(exc: OSError, path: Path) -> str:
     return f"{exc.strerror or type(exc).__name__}: {exc.filename or path}"
 
 
-def load_checkpoint(path: Path) -> tuple[dict[str, Any], DictConfig]:
+def load_checkpoint(path: Path, quiet: bool = False) -> tuple[dict[str, Any], DictConfig]:
     """A checkpoint with its required entries checked, and the config embedded in it;
-    every way either can be wrong is a CheckpointError."""
+    every way either can be wrong is a CheckpointError. `quiet`: no notice when that config
+    is an older drat's (a resume has said so of the run's config.yaml already)."""
     payload = checkpoint.load(path)
     checkpoint.require_entries(payload, path)
     try:
-        cfg = load_resolved(payload["config"], f"{path} (its embedded config)")
+        cfg = load_resolved(payload["config"], f"{path} (its embedded config)", quiet=quiet)
     except ConfigError as exc:
         raise checkpoint.CheckpointError(str(exc)) from None
     return payload, cfg
@@ -253,7 +254,7 @@ def plan_resume(run_dir: Path, overrides: list[str]) -> ResumePlan:
     payload = None
     done = 0
     if latest.is_file():
-        payload, saved = load_checkpoint(latest)
+        payload, saved = load_checkpoint(latest, quiet=True)
         refuse_other_plugins(run_dir, latest, saved, cfg)
         changed = [c for c in config_changes(saved, cfg) if c[0] not in RESUMABLE_KEYS]
         if changed:

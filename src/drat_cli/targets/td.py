@@ -59,7 +59,7 @@ class TDTarget(UnweightedTarget):
 
     Config: ClassVar[type] = TDConfig
     name = "td"
-    horizon = 1  # single steps: the transfer budget is `transfer_batch_size` transitions
+    horizon = 1  # single steps: the transfer budget is `transfer.batch_size` transitions
     needs_dynamics: bool = False
     needs_critic: bool = False  # the base need not evaluate V, Q or π on transferred windows
     updates_rho_l: bool = False

@@ -28,7 +28,6 @@ indexing from the base's generators); on the CPU every step is what it was befor
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -53,43 +52,8 @@ from drat_cli.targets.estimators import ROW_WEIGHT_MAX, rho_l_update, slot_row_w
 from drat_cli.transfer.batch_check import batch_problems, refusal
 from drat_cli.transfer.diagnostics import WEIGHT_DIAGNOSTICS, diagnostic_floats
 from drat_cli.transfer.dynamics import DynamicsEnsemble
+from drat_cli.transfer.settings import TransferSettings
 from drat_cli.transfer.windows import TransferSet, evaluate_windows, sample_budget_windows
-
-
-@dataclass(frozen=True)
-class TransferSettings:
-    """The transfer's own settings (a base's config carries them: base.transfer_batch_size…)."""
-
-    transfer_batch_size: int = 64  # transferred (valid) rows per meta-batch slot, every target
-    dynamics_hidden: tuple[int, ...] = (128, 128)  # p_ψ's hidden layers
-    dynamics_train_steps: int = 100  # Adam steps per iteration on each task's own buffer (most)
-    dynamics_batch_size: int = 128  # transitions per task per step
-    dynamics_shared: bool = False  # one network conditioned on the task (paper Sec. 6)
-    # early stopping of p_ψ on the held-out split: the held-out NLL is measured every
-    # dynamics_eval_every steps, each member keeps its best parameters, and training stops
-    # after dynamics_patience evaluations without any member improving (0: no early
-    # stopping, dynamics_train_steps steps as before)
-    dynamics_eval_every: int = 10
-    dynamics_patience: int = 3
-    value_error_rows: int = 64  # transferred trajectories the value errors are measured on
-    # where windows start: steps (every step index equally likely) | inside (windows fit
-    # inside their trajectory, before); transfer.windows.sample_budget_windows
-    window_starts: str = "steps"
-
-    @classmethod
-    def from_config(cls, c: Any) -> TransferSettings:
-        """The settings from a base's config section, which carries them under these names."""
-        return cls(
-            transfer_batch_size=int(c.transfer_batch_size),
-            dynamics_hidden=tuple(int(h) for h in c.dynamics_hidden),
-            dynamics_train_steps=int(c.dynamics_train_steps),
-            dynamics_batch_size=int(c.dynamics_batch_size),
-            dynamics_shared=bool(c.dynamics_shared),
-            dynamics_eval_every=int(c.dynamics_eval_every),
-            dynamics_patience=int(c.dynamics_patience),
-            window_starts=str(getattr(c, "transfer_window_starts", "steps")),
-        )
-
 
 # what fit_dynamics logs every iteration (under dynamics/)
 DYNAMICS_METRICS = (
@@ -428,7 +392,7 @@ class SampleTransfer:
         ts = self.transfer_set
         if ts is None or len(ts) == 0:
             return None
-        budget = int(self.settings.transfer_batch_size)
+        budget = int(self.settings.batch_size)
         win, slots, rows = sample_budget_windows(
             ts, slot_tasks, budget, self.horizon, rng, self.settings.window_starts
         )

@@ -51,8 +51,9 @@ HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 # -- 1. the config: every key under `base:`, with its default ---------------------------
 @dataclass
 class SACConfig:
-    """Keys under `base:` for `sac`. The `transfer_batch_size` and `dynamics_*` keys are
-    the sample transfer's (`TransferSettings.from_config` reads them by these names)."""
+    """Keys under `base:` for `sac`. The sample transfer's own settings are the run
+    config's `transfer:` section (`TransferSettings`); this base's defaults for some of
+    them are `SAC.transfer_defaults`."""
 
     name: str = "sac"
     hidden: list[int] = field(default_factory=lambda: [128, 128])  # every network's layers
@@ -68,13 +69,6 @@ class SACConfig:
     alpha: float = 0.2  # entropy temperature (fixed)
     reward_scale: float = 1.0  # the critic learns reward_scale · the family's reward
     replay_buffer_size: int = 100_000  # transitions per task
-    transfer_batch_size: int = 32  # transferred rows per meta-batch slot
-    dynamics_hidden: list[int] = field(default_factory=lambda: [64, 64])
-    dynamics_train_steps: int = 50
-    dynamics_batch_size: int = 64
-    dynamics_shared: bool = False
-    dynamics_eval_every: int = 10
-    dynamics_patience: int = 3
 
     RANGES: ClassVar[dict[str, str]] = {
         **dict.fromkeys(
@@ -85,22 +79,10 @@ class SACConfig:
                 "num_initial_episodes",
                 "num_tasks_sample",
                 "num_evals",
-                "dynamics_hidden",
-                "dynamics_batch_size",
-                "dynamics_eval_every",
             ),
             ">= 1",
         ),
-        **dict.fromkeys(
-            (
-                "num_train_steps_per_itr",
-                "transfer_batch_size",
-                "dynamics_train_steps",
-                "dynamics_patience",
-                "alpha",
-            ),
-            ">= 0",
-        ),
+        **dict.fromkeys(("num_train_steps_per_itr", "alpha"), ">= 0"),
         **dict.fromkeys(("lr", "reward_scale"), "> 0"),
         "discount": "[0, 1]",
         "soft_target_tau": "(0, 1]",
@@ -285,6 +267,13 @@ class SAC:
     Config = SACConfig
     name = "sac"
     draws_tasks_with_replacement = True  # a gradient step's task slots
+    # the `transfer:` keys whose defaults differ here (smaller than PEARL's: a small base)
+    transfer_defaults: ClassVar[dict[str, Any]] = {
+        "batch_size": 32,  # transferred rows per meta-batch slot
+        "dynamics_hidden": [64, 64],
+        "dynamics_train_steps": 50,
+        "dynamics_batch_size": 64,
+    }
 
     def __init__(
         self,
@@ -329,7 +318,7 @@ class SAC:
             relabeler,
             target,
             family,
-            TransferSettings.from_config(c),
+            TransferSettings.from_config(cfg.transfer),
             generator=self.gen,
             device=self.device,
         )

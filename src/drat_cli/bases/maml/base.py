@@ -18,6 +18,7 @@ F × F systems in numpy, whose numbers CPU runs keep) stay on the host.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
@@ -78,21 +79,11 @@ class MamlConfig:
     baseline_reg: float = 1e-5
     normalize_adv: bool = True
     num_evals: int = 10  # episodes per task at evaluation, for adapting and for the returns
-    # DRaT's transfer into the inner step: transferred rows per task, their weight relative
-    # to an own row, and the Q̂ the DR recursion uses (critic_view.py)
-    transfer_batch_size: int = 64
-    # where transferred windows start (transfer.windows.sample_budget_windows): steps (every
-    # step index equally likely to be a transferred row) | inside (windows fit inside their
-    # trajectory: the steps near its ends are under-covered; `drat-paper` keeps it)
-    transfer_window_starts: str = "steps"
+    # how transferred rows join the inner step (the sample transfer's own settings are the
+    # `transfer:` section): their weight relative to an own row, and the Q̂ the DR
+    # recursion uses (critic_view.py)
     transfer_coef: float = 1.0
     q_hat: str = "td"
-    dynamics_hidden: list[int] = field(default_factory=lambda: [128, 128])
-    dynamics_train_steps: int = 100
-    dynamics_batch_size: int = 128
-    dynamics_shared: bool = False
-    dynamics_eval_every: int = 10
-    dynamics_patience: int = 3
 
     RANGES: ClassVar[dict[str, str]] = {
         **dict.fromkeys(
@@ -105,9 +96,6 @@ class MamlConfig:
                 "cg_iters",
                 "max_backtracks",
                 "num_evals",
-                "dynamics_hidden",
-                "dynamics_batch_size",
-                "dynamics_eval_every",
             ),
             ">= 1",
         ),
@@ -127,10 +115,7 @@ class MamlConfig:
                 "init_inner_kl_penalty",
                 "cg_damping",
                 "baseline_reg",
-                "transfer_batch_size",
                 "transfer_coef",
-                "dynamics_train_steps",
-                "dynamics_patience",
             ),
             ">= 0",
         ),
@@ -139,7 +124,6 @@ class MamlConfig:
         "gae_lambda": "[0, 1]",
         "outer": "{ppo, trpo}",
         "q_hat": "{td, value}",
-        "transfer_window_starts": "{steps, inside}",
     }
 
 
@@ -172,6 +156,8 @@ class Maml:
     name = "maml"
     # an iteration's meta-batch is drawn without replacement (at most every train task once)
     draws_tasks_with_replacement: ClassVar[bool] = False
+    # the `transfer:` section at the sample transfer's own defaults (TransferSettings)
+    transfer_defaults: ClassVar[Mapping[str, Any] | None] = {}
 
     def __init__(
         self,
@@ -251,7 +237,7 @@ class Maml:
             relabeler,
             target,
             family,
-            TransferSettings.from_config(c),
+            TransferSettings.from_config(cfg.transfer),
             generator=self.gen,
             device=self.device,
         )

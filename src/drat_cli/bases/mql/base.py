@@ -15,6 +15,7 @@ the simulator, the store and the propensity classifier stay on the host.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -136,6 +137,8 @@ class Mql:
     name = "mql"
     # no meta-batch (no `base.meta_batch`): its batches pool every train task's data
     draws_tasks_with_replacement: ClassVar[bool] = True
+    # no sample transfer (relabeler `none` only): its `transfer:` section is never read
+    transfer_defaults: ClassVar[Mapping[str, Any] | None] = None
 
     def __init__(
         self,

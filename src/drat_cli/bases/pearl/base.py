@@ -12,6 +12,7 @@ test task at once (docs/design.md, "PEARL").
 from __future__ import annotations
 
 import functools
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -71,25 +72,8 @@ class PearlConfig:
     # which SAC losses transferred rows join: "all" (Q with the target's targets, V and the
     # policy on their states, as Generalized Hindsight trains its relabelled copies) or
     # "critic" (the Q loss only, this project's behaviour before the fair baselines of
-    # docs/results.md)
+    # docs/results.md); the sample transfer's own settings are the `transfer:` section
     transfer_losses: str = "all"
-    # DRaT's sample transfer (transfer/, transfer.TransferSettings): transferred transitions
-    # mixed into each task's critic batch, and the per-task dynamics ensemble p_ψ (used by
-    # the dr and drae targets)
-    transfer_batch_size: int = 64  # transferred transitions per task batch
-    # where transferred windows start (transfer.windows.sample_budget_windows): steps (every
-    # step index equally likely to be a transferred row) | inside (windows fit inside their
-    # trajectory: the steps near its ends are under-covered; `drat-paper` keeps it)
-    transfer_window_starts: str = "steps"
-    dynamics_hidden: list[int] = field(default_factory=lambda: [128, 128])
-    dynamics_train_steps: int = 100  # Adam steps per iteration on each task's own buffer
-    dynamics_batch_size: int = 128  # transitions per task per step
-    dynamics_shared: bool = False  # one network conditioned on the task (paper Sec. 6)
-    # early stopping of p_ψ on each task's newest 10 % (held out): the held-out NLL every
-    # dynamics_eval_every steps, each member keeps its best parameters, stop after
-    # dynamics_patience evaluations without improvement (0: dynamics_train_steps steps)
-    dynamics_eval_every: int = 10
-    dynamics_patience: int = 3
 
     # valid values, checked by drat_cli.ranges.check_ranges before anything is built
     RANGES: ClassVar[dict[str, str]] = {
@@ -106,9 +90,6 @@ class PearlConfig:
                 "num_tasks_sample",
                 "num_evals",
                 "num_steps_per_eval",
-                "dynamics_hidden",
-                "dynamics_batch_size",
-                "dynamics_eval_every",
             ),
             ">= 1",
         ),
@@ -119,9 +100,6 @@ class PearlConfig:
                 "num_extra_rl_steps_posterior",
                 "num_train_steps_per_itr",
                 "num_exp_traj_eval",
-                "transfer_batch_size",
-                "dynamics_train_steps",
-                "dynamics_patience",
                 "kl_lambda",
                 "policy_mean_reg_weight",
                 "policy_std_reg_weight",
@@ -134,7 +112,6 @@ class PearlConfig:
         "replay_buffer_size": ">= horizon",
         "critic_reward": "{family, dense}",
         "transfer_losses": "{all, critic}",
-        "transfer_window_starts": "{steps, inside}",
     }
 
 
@@ -148,6 +125,8 @@ class Pearl:
     Config: ClassVar[type] = PearlConfig
     name = "pearl"
     draws_tasks_with_replacement: ClassVar[bool] = True  # a step's tasks, as oyster draws them
+    # the `transfer:` section at the sample transfer's own defaults (TransferSettings)
+    transfer_defaults: ClassVar[Mapping[str, Any] | None] = {}
 
     def __init__(
         self,
@@ -222,7 +201,7 @@ class Pearl:
             relabeler,
             target,
             family,
-            TransferSettings.from_config(c),
+            TransferSettings.from_config(cfg.transfer),
             generator=self.gen,
             device=self.device,
         )

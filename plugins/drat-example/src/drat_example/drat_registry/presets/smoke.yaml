@@ -12,7 +12,8 @@ envs:
         num_tasks_sample: 2
         num_train_steps_per_itr: 5
         num_evals: 1
-        transfer_batch_size: 8
-        dynamics_hidden: [32, 32]
-        dynamics_train_steps: 5
-        dynamics_batch_size: 32
+        transfer:
+          batch_size: 8
+          dynamics_hidden: [32, 32]
+          dynamics_train_steps: 5
+          dynamics_batch_size: 32
