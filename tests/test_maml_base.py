@@ -213,6 +213,39 @@ def test_relabelers_that_need_a_q_critic_or_hindsight_are_refused(cli, tmp_path,
     assert not (tmp_path / "r").exists()
 
 
+class ThirdPartyRelabeler(CopyRelabeler):
+    """A plugin's TRANSFER relabeler, not one of the built-ins the maml base names."""
+
+    name = "third-party"
+
+
+class ScoresWithQ(ThirdPartyRelabeler):
+    needs_q_critic = True  # like HFR: select scores trajectories with a Q critic
+
+
+def test_maml_refuses_relabelers_by_what_they_need_not_by_name():
+    """A relabeler declaring `needs_q_critic` is refused with the same error HFR gets; one
+    that declares nothing (the protocol's default, False) is built on."""
+    from drat_cli import discovery
+    from drat_cli.bases.maml.base import Maml
+    from drat_cli.relabel.hfr import HFRRelabel, HFRRelabelConfig
+    from drat_cli.targets.td import TDTarget
+
+    cfg = compose("point-robot", "maml", "none", "td", preset="smoke")
+    family = discovery.load("envs", "point-robot")(cfg.env)
+    backend = discovery.load("backends", family.backends[0])()
+    refusals = []
+    hfr = HFRRelabel(HFRRelabelConfig(move=False))  # TRANSFER mode: refused for its need
+    for relabeler in (ScoresWithQ(None), hfr):
+        with pytest.raises(ValueError) as err:
+            Maml(cfg, family, backend, relabeler, TDTarget())
+        refusals.append(" ".join(str(err.value).split()).replace(relabeler.name, "NAME"))
+    assert refusals[0] == refusals[1]
+    assert "cannot run on the maml base" in refusals[0] and "none, return, air" in refusals[0]
+    base = Maml(cfg, family, backend, ThirdPartyRelabeler(None), TDTarget())
+    assert base.transferring
+
+
 def test_methods_choose_their_base():
     assert resolve_run_plugins("point-robot", None, None, None, "maml") == (
         "maml",

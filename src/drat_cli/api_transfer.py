@@ -156,12 +156,18 @@ class Relabeler(Protocol):
 
     Relabelers read trajectories from the one store (the base's replay buffers) by episode
     and never write it (MOVE asks the transfer component to); what they keep themselves is
-    small (HFR's decisions), and goes into `state_dict`.
+    small (HFR's decisions), and goes into `state_dict`. What a relabeler needs of a base
+    it declares (`mode`, `needs_q_critic`); a base refuses one it cannot serve by these,
+    never by its name.
     """
 
     Config: ClassVar[type[Any]]  # a dataclass of its `relabel:` keys, with `name`
     name: str  # the relabeler's registered name
     mode: TransferMode  # what the transfer component does with `select`'s result (required)
+    # optional: whether `select` scores trajectories with the base's Q critic and context
+    # encoder (`CriticView.utility`, `start_obs`, `own_context`: HFR); a base that has
+    # neither (maml) refuses such a relabeler when the run is built
+    needs_q_critic: ClassVar[bool] = False
 
     def check_family(self, family: TaskFamily) -> None:
         """Raise ValueError when the family cannot be relabelled this way (HTR needs goals);

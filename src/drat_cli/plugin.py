@@ -68,7 +68,7 @@ from drat_cli.api import (
     WindowCritic,
     WindowValues,
 )
-from drat_cli.bases import evaluation_tasks
+from drat_cli.bases.common import evaluation_tasks
 from drat_cli.buffers import TaskBuffers, transition_fields
 from drat_cli.device import randn_like_on, resolve_device, to_device
 from drat_cli.envs.common import FamilyConfig, TaskFamilyBase, XYGoalRewards

@@ -130,7 +130,9 @@ def config_of(cfg: Any, config_cls: type) -> Any:
 
 class RelabelerDefaults:
     """The optional members of the Relabeler protocol, as no-ops: nothing to check about the
-    family, no batch transform, no state."""
+    family, no batch transform, no state, no need of a Q critic."""
+
+    needs_q_critic: ClassVar[bool] = False  # select reads no Q critic (HFR's says True)
 
     def check_family(self, family: TaskFamily) -> None:
         del family

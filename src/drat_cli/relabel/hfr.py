@@ -103,6 +103,7 @@ class HFRRelabel(StoreRelabeler):
     Config = HFRRelabelConfig
     name = "hfr"
     mode = TransferMode.MOVE  # the default; an instance's follows its relabel.move
+    needs_q_critic = True  # the task posterior scores trajectories with Q under inferred z
 
     def __init__(self, cfg: Any = None) -> None:
         super().__init__(cfg)

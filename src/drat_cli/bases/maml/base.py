@@ -34,7 +34,15 @@ from drat_cli.api import (
     TransferRows,
     ValueTarget,
 )
-from drat_cli.bases import evaluation_tasks
+from drat_cli.bases.common import (
+    evaluation_generator,
+    evaluation_result,
+    evaluation_tasks,
+    load_streams_state,
+    random_streams,
+    refuse_relabeler,
+    streams_state,
+)
 from drat_cli.bases.maml import baseline as bl
 from drat_cli.bases.maml.critic_view import Q_HATS, MamlCritic
 from drat_cli.bases.maml.losses import Samples, adapt
@@ -45,8 +53,7 @@ from drat_cli.buffers import TaskBuffers, transition_fields
 from drat_cli.device import resolve_device
 from drat_cli.transfer import SampleTransfer, TransferSettings
 
-VALID_RELABELERS = ("none", "return", "air")
-REFUSED_RELABELERS = ("hfr", "htr")
+VALID_RELABELERS = ("none", "return", "air")  # the built-ins check_relabeler lets through
 
 
 @dataclass
@@ -130,23 +137,22 @@ class MamlConfig:
 DISPLAY = ("maml/return_pre", "maml/return_post", "loss/outer")
 
 
-def refuse_relabeler(relabeler: Relabeler) -> None:
-    """MAML transfers only by TRANSFER relabelers that need no Q critic nor hindsight goals."""
-    mode = TransferMode(relabeler.mode)
-    if relabeler.name in REFUSED_RELABELERS or mode not in (
-        TransferMode.NONE,
-        TransferMode.TRANSFER,
-    ):
-        raise ValueError(
-            f"relabeler {relabeler.name!r} cannot run on the maml base: MAML's inner step "
-            "takes transferred trajectories from the meta-batch's own pre-update episodes, "
-            "weighted by its linear baselines, and it has neither the Q critic and context "
-            "encoder that HFR scores trajectories with nor the hindsight meta-batch slots HTR "
-            "rewrites (mode "
-            f"{mode.value!r}). Valid relabelers for --base maml: {', '.join(VALID_RELABELERS)} "
-            "(with any value target: td, is, dr, drae, drae-mb); use --method maml or "
-            "--method maml-drat."
-        )
+def check_relabeler(relabeler: Relabeler) -> None:
+    """MAML transfers only by TRANSFER relabelers that need no Q critic (nor hindsight
+    slots, a HINDSIGHT relabeler's)."""
+    refuse_relabeler(
+        relabeler,
+        "maml",
+        (TransferMode.NONE, TransferMode.TRANSFER),
+        q_critic=False,
+        why="MAML's inner step takes transferred trajectories from the meta-batch's own "
+        "pre-update episodes, weighted by its linear baselines, and it has neither the Q "
+        "critic and context encoder that HFR scores trajectories with nor the hindsight "
+        "meta-batch slots HTR rewrites",
+        valid=VALID_RELABELERS,
+        advice=" (with any value target: td, is, dr, drae, drae-mb); use --method maml or "
+        "--method maml-drat.",
+    )
 
 
 class Maml:
@@ -168,7 +174,7 @@ class Maml:
         target: ValueTarget,
     ) -> None:
         c = cfg.base
-        refuse_relabeler(relabeler)
+        check_relabeler(relabeler)
         if str(c.outer) not in OUTERS:
             raise ValueError(
                 f"base.outer={c.outer!r} is not valid; valid values: {', '.join(OUTERS)}."
@@ -181,10 +187,7 @@ class Maml:
         self.num_evals = int(c.num_evals)
         self.horizon = int(family.max_path_length)
         self.device = resolve_device(str(cfg.run.device))
-        seed = int(cfg.run.seed)
-        torch.manual_seed(seed)
-        self.rng = np.random.default_rng(seed)
-        self.gen = torch.Generator().manual_seed(seed)
+        self.rng, self.gen = random_streams(int(cfg.run.seed))
         self.spec = PolicySpec(
             family.obs_dim, family.action_dim, tuple(int(h) for h in c.hidden_sizes)
         )
@@ -427,7 +430,7 @@ class Maml:
         c, fam = self.c, self.family
         task_ids = evaluation_tasks(fam, split, rng)
         n_ep = self.num_evals if episodes is None else int(episodes)
-        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        gen = evaluation_generator(rng)
         if self.eval_env is None or self.eval_env.n < len(task_ids) * n_ep:
             self.eval_env = self.eval_backend.make(fam, len(task_ids) * n_ep)
         n_stages = int(c.inner_steps) + 1
@@ -439,18 +442,12 @@ class Maml:
             if stage < n_stages - 1:
                 samples, _ = self.process(roll)
                 params = adapt(self.spec, params, [samples], float(c.inner_lr), True)[-1].detach()
-        per_task = stage_returns[-1]
         returns = {"pre": float(stage_returns[0].mean())}
         returns.update({f"step{i}": float(stage_returns[i].mean()) for i in range(1, n_stages)})
-        return {
-            "split": split,
-            "task_ids": [int(t) for t in task_ids],
-            "per_task": [float(x) for x in per_task],
-            "mean": float(per_task.mean()),
-            "std": float(per_task.std()),
-            "pre_per_task": [float(x) for x in stage_returns[0]],
-            "returns": returns,
-        }
+        pre = [float(x) for x in stage_returns[0]]
+        return evaluation_result(
+            split, task_ids, stage_returns[-1], pre_per_task=pre, returns=returns
+        )
 
     # -- state ------------------------------------------------------------------------
     def env_steps(self) -> int:
@@ -466,8 +463,7 @@ class Maml:
                 {
                     "outer": self.outer.state_dict(),
                     "baselines": self.critic.coef.clone(),
-                    "rng": self.rng.bit_generator.state,
-                    "gen": self.gen.get_state(),
+                    **streams_state(self.rng, self.gen),
                     "transfer": self.transfer.state_dict(),
                     # the store is refilled every iteration and not saved; its episode ids
                     # go on from here on resume, as the relabeler's state expects (AIR)
@@ -484,8 +480,7 @@ class Maml:
             return
         self.outer.load_state_dict(state["outer"])
         self.critic.coef = state["baselines"].to(self.device).clone()
-        self.rng.bit_generator.state = state["rng"]
-        self.gen.set_state(state["gen"])
+        load_streams_state(state, self.rng, self.gen)
         self.transfer.load_state_dict(state["transfer"])
         self.store.n_episodes = int(state.get("store_episodes", 0))  # older checkpoints: 0
 

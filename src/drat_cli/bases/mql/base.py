@@ -23,7 +23,15 @@ import numpy as np
 import torch
 
 from drat_cli.api import Backend, Base, Relabeler, TaskFamily, TransferMode, ValueTarget
-from drat_cli.bases import evaluation_tasks
+from drat_cli.bases.common import (
+    evaluation_generator,
+    evaluation_result,
+    evaluation_tasks,
+    load_streams_state,
+    random_streams,
+    refuse_relabeler,
+    streams_state,
+)
 from drat_cli.bases.mql import history as hist
 from drat_cli.bases.mql.adapt import BETA_FEATURES, AdaptSettings, adapt
 from drat_cli.bases.mql.networks import Actor, Nets
@@ -117,17 +125,19 @@ class MqlConfig:
 DISPLAY = ("loss/critic", "loss/actor", "mql/return_explore")
 
 
-def refuse_relabeler(relabeler: Relabeler) -> None:
+def check_relabeler(relabeler: Relabeler) -> None:
     """MQL meta-trains on each task's own data; its only transfer is the adaptation's."""
-    mode = TransferMode(relabeler.mode)
-    if mode is not TransferMode.NONE:
-        raise ValueError(
-            f"relabeler {relabeler.name!r} cannot run on the mql base: MQL meta-trains plain "
-            "multi-task TD3 on every train task's own data and reuses other tasks' data only "
-            "when it adapts, under its own propensity weights, so there is nothing for a "
-            f"relabeler to do (mode {mode.value!r}). Valid relabelers for --base mql: "
-            f"{', '.join(VALID_RELABELERS)}; use --method mql or --relabel none."
-        )
+    refuse_relabeler(
+        relabeler,
+        "mql",
+        (TransferMode.NONE,),
+        q_critic=False,
+        why="MQL meta-trains plain multi-task TD3 on every train task's own data and reuses "
+        "other tasks' data only when it adapts, under its own propensity weights, so there "
+        "is nothing for a relabeler to do",
+        valid=VALID_RELABELERS,
+        advice="; use --method mql or --relabel none.",
+    )
 
 
 class Mql:
@@ -149,7 +159,7 @@ class Mql:
         target: ValueTarget,
     ) -> None:
         c = cfg.base
-        refuse_relabeler(relabeler)
+        check_relabeler(relabeler)
         if str(c.beta_features) not in BETA_FEATURES:
             raise ValueError(
                 f"base.beta_features={c.beta_features!r} is not valid; valid values: "
@@ -161,10 +171,7 @@ class Mql:
         self.horizon = int(family.max_path_length)
         self.H = int(c.history_length)
         self.device = resolve_device(str(cfg.run.device))
-        seed = int(cfg.run.seed)
-        torch.manual_seed(seed)
-        self.rng = np.random.default_rng(seed)
-        self.gen = torch.Generator().manual_seed(seed)
+        self.rng, self.gen = random_streams(int(cfg.run.seed))
         hidden = [int(h) for h in c.hidden_sizes]
         nets = Nets.build(family.obs_dim, family.action_dim, hidden, int(c.context_hidden))
         self.nets = nets.to(self.device)  # initialised on the CPU from the seed, then moved
@@ -301,23 +308,19 @@ class Mql:
         fam = self.family
         task_ids = evaluation_tasks(fam, split, rng)
         n_ep = self.num_evals if episodes is None else int(episodes)
-        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        result: dict[str, Any] = {"split": split, "task_ids": [int(t) for t in task_ids]}
+        gen = evaluation_generator(rng)
         if split == "train" and not bool(self.c.adapt_train_split):
             per_task = self.mean_returns(self.nets.actor, task_ids, n_ep, rng)
-        else:
-            per_task, pre, infos = self.adapted_returns(task_ids, n_ep, rng, gen)
-            result["pre_per_task"] = [float(x) for x in pre]
-            result["returns"] = {"pre": float(pre.mean())}
-            result["adaptation"] = {k: float(np.mean([i[k] for i in infos])) for k in infos[0]}
-        result.update(
-            {
-                "per_task": [float(x) for x in per_task],
-                "mean": float(per_task.mean()),
-                "std": float(per_task.std()),
-            }
+            return evaluation_result(split, task_ids, per_task)
+        per_task, pre, infos = self.adapted_returns(task_ids, n_ep, rng, gen)
+        return evaluation_result(
+            split,
+            task_ids,
+            per_task,
+            pre_per_task=[float(x) for x in pre],
+            returns={"pre": float(pre.mean())},
+            adaptation={k: float(np.mean([i[k] for i in infos])) for k in infos[0]},
         )
-        return result
 
     def adapted_returns(
         self, task_ids: np.ndarray, n_ep: int, rng: np.random.Generator, gen: torch.Generator
@@ -353,8 +356,7 @@ class Mql:
             state.update(
                 {
                     "optim": self.td3.state_dict(),
-                    "rng": self.rng.bit_generator.state,
-                    "gen": self.gen.get_state(),
+                    **streams_state(self.rng, self.gen),
                 }
             )
         return state
@@ -366,8 +368,7 @@ class Mql:
         if weights_only:
             return
         self.td3.load_state_dict(state["optim"])
-        self.rng.bit_generator.state = state["rng"]
-        self.gen.set_state(state["gen"])
+        load_streams_state(state, self.rng, self.gen)
 
 
 # mypy checks this built-in against the protocol in drat_cli.api (`make lint` fails on a drift)

@@ -20,7 +20,14 @@ import numpy as np
 import torch
 
 from drat_cli.api import Backend, Base, Relabeler, TaskFamily, ValueTarget
-from drat_cli.bases import evaluation_tasks
+from drat_cli.bases.common import (
+    evaluation_generator,
+    evaluation_result,
+    evaluation_tasks,
+    load_streams_state,
+    random_streams,
+    streams_state,
+)
 from drat_cli.bases.pearl.agent import PearlAgent
 from drat_cli.bases.pearl.critic_view import PearlCritic
 from drat_cli.bases.pearl.learner import PearlLearner
@@ -146,10 +153,7 @@ class Pearl:
         self.c = c
         self.family = family
         self.num_evals = int(c.num_evals)
-        seed = int(cfg.run.seed)
-        torch.manual_seed(seed)
-        self.rng = np.random.default_rng(seed)
-        self.gen = torch.Generator().manual_seed(seed)
+        self.rng, self.gen = random_streams(int(cfg.run.seed))
         self.device = resolve_device(str(cfg.run.device))
         self.agent = PearlAgent(
             obs_dim=family.obs_dim,
@@ -327,7 +331,7 @@ class Pearl:
         fam = self.family
         task_ids = evaluation_tasks(fam, split, rng)
         repeats = self.num_evals if episodes is None else int(episodes)
-        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        gen = evaluation_generator(rng)
         phases = [Phase(int(c.num_steps_per_eval), ONLINE, to_encoder=False)]
         finals = np.zeros((repeats, len(task_ids)))
         curves: list[np.ndarray] = []
@@ -349,19 +353,12 @@ class Pearl:
                 for i, rets in enumerate(trace.returns):
                     finals[r, start + i] = rets[-1]
                     curves.append(np.asarray(rets))
-        per_task = finals.mean(axis=0)
         width = max(len(x) for x in curves)
         padded = np.full((len(curves), width), np.nan)
         for i, x in enumerate(curves):
             padded[i, : len(x)] = x
-        return {
-            "split": split,
-            "task_ids": [int(t) for t in task_ids],
-            "per_task": [float(x) for x in per_task],
-            "mean": float(per_task.mean()),
-            "std": float(per_task.std()),
-            "online": [float(x) for x in np.nanmean(padded, axis=0)],
-        }
+        online = [float(x) for x in np.nanmean(padded, axis=0)]
+        return evaluation_result(split, task_ids, finals.mean(axis=0), online=online)
 
     # -- state ------------------------------------------------------------------------
     def env_steps(self) -> int:
@@ -379,8 +376,7 @@ class Pearl:
                     "optim": self.learner.state_dict(),
                     "replay": self.replay.state_dict(),
                     "encoder_buffer": self.encoder_buffer.state_dict(),
-                    "rng": self.rng.bit_generator.state,
-                    "gen": self.gen.get_state(),
+                    **streams_state(self.rng, self.gen),
                     "transfer": self.transfer.state_dict(),
                 }
             )
@@ -394,8 +390,7 @@ class Pearl:
         self.learner.load_state_dict(state["optim"])
         self.replay.load_state_dict(state["replay"])
         self.encoder_buffer.load_state_dict(state["encoder_buffer"])
-        self.rng.bit_generator.state = state["rng"]
-        self.gen.set_state(state["gen"])
+        load_streams_state(state, self.rng, self.gen)
         self.transfer.load_state_dict(state["transfer"])
 
 
