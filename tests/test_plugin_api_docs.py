@@ -59,6 +59,11 @@ def test_the_public_module_covers_what_a_base_needs():
         "to_device",
         "randn_like_on",
         "evaluation_tasks",
+        "evaluation_generator",
+        "evaluation_result",
+        "random_streams",
+        "streams_state",
+        "load_streams_state",
     ):
         assert name in plugin.__all__, name
         assert hasattr(plugin, name), name

@@ -33,7 +33,10 @@ What a base is built from (docs/plugins.md, "A base", walks through the example 
   the transfer component (relabelers read it as an `EpisodeStore`).
 - `WindowCritic`, `WindowValues`, `TransferRows`: the view of its critic a base lends the
   transfer component and the critic rows it gets back.
-- `evaluation_tasks`: the tasks an evaluation of a split runs on.
+- `random_streams`, `streams_state`, `load_streams_state`: a base's two random streams
+  from `run.seed`, and their state in a checkpoint (what the built-in bases use).
+- `evaluation_tasks`, `evaluation_generator`, `evaluation_result`: the tasks an evaluation
+  of a split runs on, the generator it samples from, and the dict `evaluate` returns.
 - `resolve_device`, `to_device`, `randn_like_on`: `run.device` and reproducible draws.
 
 The reference section of docs/plugins.md is generated from the docstrings of every name
@@ -68,7 +71,14 @@ from drat_cli.api import (
     WindowCritic,
     WindowValues,
 )
-from drat_cli.bases.common import evaluation_tasks
+from drat_cli.bases.common import (
+    evaluation_generator,
+    evaluation_result,
+    evaluation_tasks,
+    load_streams_state,
+    random_streams,
+    streams_state,
+)
 from drat_cli.buffers import TaskBuffers, transition_fields
 from drat_cli.device import randn_like_on, resolve_device, to_device
 from drat_cli.envs.common import FamilyConfig, TaskFamilyBase, XYGoalRewards
@@ -121,7 +131,12 @@ __all__ = [
     "TransferSettings",
     "TaskBuffers",
     "transition_fields",
+    "random_streams",
+    "streams_state",
+    "load_streams_state",
     "evaluation_tasks",
+    "evaluation_generator",
+    "evaluation_result",
     "dense_rewards",
     "reward_matrix",
     "step_rewards",

@@ -37,9 +37,14 @@ from drat_cli.plugin import (
     TransferSettings,
     ValueTarget,
     WindowValues,
+    evaluation_generator,
+    evaluation_result,
     evaluation_tasks,
+    load_streams_state,
     randn_like_on,
+    random_streams,
     resolve_device,
+    streams_state,
     to_device,
     transition_fields,
 )
@@ -291,11 +296,9 @@ class SAC:
             )
         self.c, self.family = c, family
         self.num_evals = int(c.num_evals)
-        # every random number comes from these two streams (and they go into the checkpoint)
-        seed = int(cfg.run.seed)
-        torch.manual_seed(seed)  # the networks' initialisation
-        self.rng = np.random.default_rng(seed)
-        self.gen = torch.Generator().manual_seed(seed)
+        # every random number comes from these two streams (and they go into the checkpoint);
+        # torch's global seed, set with them, initialises the networks
+        self.rng, self.gen = random_streams(int(cfg.run.seed))
         self.device = resolve_device(str(cfg.run.device))
         hidden = tuple(int(h) for h in c.hidden)
         self.nets = Networks(family.obs_dim, family.action_dim, hidden).to(self.device)
@@ -473,19 +476,12 @@ class SAC:
         from `rng` (never from the training streams)."""
         task_ids = evaluation_tasks(self.family, split, rng)
         repeats = self.num_evals if episodes is None else int(episodes)
-        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        gen = evaluation_generator(rng)
         returns = np.zeros((repeats, len(task_ids)))
         for r in range(repeats):
             paths = self.episodes(task_ids, True, rng, gen)
             returns[r] = [float(p["reward"].sum()) for p in paths]
-        per_task = returns.mean(axis=0)
-        return {
-            "split": split,
-            "task_ids": [int(t) for t in task_ids],
-            "per_task": [float(x) for x in per_task],
-            "mean": float(per_task.mean()),
-            "std": float(per_task.std()),
-        }
+        return evaluation_result(split, task_ids, returns.mean(axis=0))
 
     # -- state ----------------------------------------------------------------------------
     def env_steps(self) -> int:
@@ -503,8 +499,7 @@ class SAC:
                 {
                     "optim": {k: o.state_dict() for k, o in self.optim.items()},
                     "store": self.store.state_dict(),
-                    "rng": self.rng.bit_generator.state,
-                    "gen": self.gen.get_state(),
+                    **streams_state(self.rng, self.gen),
                     "transfer": self.transfer.state_dict(),
                 }
             )
@@ -518,6 +513,5 @@ class SAC:
         for k, o in self.optim.items():
             o.load_state_dict(state["optim"][k])
         self.store.load_state_dict(state["store"])
-        self.rng.bit_generator.state = state["rng"]
-        self.gen.set_state(state["gen"])
+        load_streams_state(state, self.rng, self.gen)
         self.transfer.load_state_dict(state["transfer"])
