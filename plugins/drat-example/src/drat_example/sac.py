@@ -37,9 +37,14 @@ from drat_cli.plugin import (
     TransferSettings,
     ValueTarget,
     WindowValues,
+    evaluation_generator,
+    evaluation_result,
     evaluation_tasks,
+    load_streams_state,
     randn_like_on,
+    random_streams,
     resolve_device,
+    streams_state,
     to_device,
     transition_fields,
 )
@@ -51,8 +56,9 @@ HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 # -- 1. the config: every key under `base:`, with its default ---------------------------
 @dataclass
 class SACConfig:
-    """Keys under `base:` for `sac`. The `transfer_batch_size` and `dynamics_*` keys are
-    the sample transfer's (`TransferSettings.from_config` reads them by these names)."""
+    """Keys under `base:` for `sac`. The sample transfer's own settings are the run
+    config's `transfer:` section (`TransferSettings`); this base's defaults for some of
+    them are `SAC.transfer_defaults`."""
 
     name: str = "sac"
     hidden: list[int] = field(default_factory=lambda: [128, 128])  # every network's layers
@@ -68,13 +74,6 @@ class SACConfig:
     alpha: float = 0.2  # entropy temperature (fixed)
     reward_scale: float = 1.0  # the critic learns reward_scale · the family's reward
     replay_buffer_size: int = 100_000  # transitions per task
-    transfer_batch_size: int = 32  # transferred rows per meta-batch slot
-    dynamics_hidden: list[int] = field(default_factory=lambda: [64, 64])
-    dynamics_train_steps: int = 50
-    dynamics_batch_size: int = 64
-    dynamics_shared: bool = False
-    dynamics_eval_every: int = 10
-    dynamics_patience: int = 3
 
     RANGES: ClassVar[dict[str, str]] = {
         **dict.fromkeys(
@@ -85,22 +84,10 @@ class SACConfig:
                 "num_initial_episodes",
                 "num_tasks_sample",
                 "num_evals",
-                "dynamics_hidden",
-                "dynamics_batch_size",
-                "dynamics_eval_every",
             ),
             ">= 1",
         ),
-        **dict.fromkeys(
-            (
-                "num_train_steps_per_itr",
-                "transfer_batch_size",
-                "dynamics_train_steps",
-                "dynamics_patience",
-                "alpha",
-            ),
-            ">= 0",
-        ),
+        **dict.fromkeys(("num_train_steps_per_itr", "alpha"), ">= 0"),
         **dict.fromkeys(("lr", "reward_scale"), "> 0"),
         "discount": "[0, 1]",
         "soft_target_tau": "(0, 1]",
@@ -285,6 +272,13 @@ class SAC:
     Config = SACConfig
     name = "sac"
     draws_tasks_with_replacement = True  # a gradient step's task slots
+    # the `transfer:` keys whose defaults differ here (smaller than PEARL's: a small base)
+    transfer_defaults: ClassVar[dict[str, Any]] = {
+        "batch_size": 32,  # transferred rows per meta-batch slot
+        "dynamics_hidden": [64, 64],
+        "dynamics_train_steps": 50,
+        "dynamics_batch_size": 64,
+    }
 
     def __init__(
         self,
@@ -302,11 +296,9 @@ class SAC:
             )
         self.c, self.family = c, family
         self.num_evals = int(c.num_evals)
-        # every random number comes from these two streams (and they go into the checkpoint)
-        seed = int(cfg.run.seed)
-        torch.manual_seed(seed)  # the networks' initialisation
-        self.rng = np.random.default_rng(seed)
-        self.gen = torch.Generator().manual_seed(seed)
+        # every random number comes from these two streams (and they go into the checkpoint);
+        # torch's global seed, set with them, initialises the networks
+        self.rng, self.gen = random_streams(int(cfg.run.seed))
         self.device = resolve_device(str(cfg.run.device))
         hidden = tuple(int(h) for h in c.hidden)
         self.nets = Networks(family.obs_dim, family.action_dim, hidden).to(self.device)
@@ -329,7 +321,7 @@ class SAC:
             relabeler,
             target,
             family,
-            TransferSettings.from_config(c),
+            TransferSettings.from_config(cfg.transfer),
             generator=self.gen,
             device=self.device,
         )
@@ -484,19 +476,12 @@ class SAC:
         from `rng` (never from the training streams)."""
         task_ids = evaluation_tasks(self.family, split, rng)
         repeats = self.num_evals if episodes is None else int(episodes)
-        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        gen = evaluation_generator(rng)
         returns = np.zeros((repeats, len(task_ids)))
         for r in range(repeats):
             paths = self.episodes(task_ids, True, rng, gen)
             returns[r] = [float(p["reward"].sum()) for p in paths]
-        per_task = returns.mean(axis=0)
-        return {
-            "split": split,
-            "task_ids": [int(t) for t in task_ids],
-            "per_task": [float(x) for x in per_task],
-            "mean": float(per_task.mean()),
-            "std": float(per_task.std()),
-        }
+        return evaluation_result(split, task_ids, returns.mean(axis=0))
 
     # -- state ----------------------------------------------------------------------------
     def env_steps(self) -> int:
@@ -514,8 +499,7 @@ class SAC:
                 {
                     "optim": {k: o.state_dict() for k, o in self.optim.items()},
                     "store": self.store.state_dict(),
-                    "rng": self.rng.bit_generator.state,
-                    "gen": self.gen.get_state(),
+                    **streams_state(self.rng, self.gen),
                     "transfer": self.transfer.state_dict(),
                 }
             )
@@ -529,6 +513,5 @@ class SAC:
         for k, o in self.optim.items():
             o.load_state_dict(state["optim"][k])
         self.store.load_state_dict(state["store"])
-        self.rng.bit_generator.state = state["rng"]
-        self.gen.set_state(state["gen"])
+        load_streams_state(state, self.rng, self.gen)
         self.transfer.load_state_dict(state["transfer"])

@@ -18,6 +18,7 @@ F × F systems in numpy, whose numbers CPU runs keep) stay on the host.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
@@ -33,7 +34,15 @@ from drat_cli.api import (
     TransferRows,
     ValueTarget,
 )
-from drat_cli.bases import evaluation_tasks
+from drat_cli.bases.common import (
+    evaluation_generator,
+    evaluation_result,
+    evaluation_tasks,
+    load_streams_state,
+    random_streams,
+    refuse_relabeler,
+    streams_state,
+)
 from drat_cli.bases.maml import baseline as bl
 from drat_cli.bases.maml.critic_view import Q_HATS, MamlCritic
 from drat_cli.bases.maml.losses import Samples, adapt
@@ -44,8 +53,7 @@ from drat_cli.buffers import TaskBuffers, transition_fields
 from drat_cli.device import resolve_device
 from drat_cli.transfer import SampleTransfer, TransferSettings
 
-VALID_RELABELERS = ("none", "return", "air")
-REFUSED_RELABELERS = ("hfr", "htr")
+VALID_RELABELERS = ("none", "return", "air")  # the built-ins check_relabeler lets through
 
 
 @dataclass
@@ -78,21 +86,11 @@ class MamlConfig:
     baseline_reg: float = 1e-5
     normalize_adv: bool = True
     num_evals: int = 10  # episodes per task at evaluation, for adapting and for the returns
-    # DRaT's transfer into the inner step: transferred rows per task, their weight relative
-    # to an own row, and the Q̂ the DR recursion uses (critic_view.py)
-    transfer_batch_size: int = 64
-    # where transferred windows start (transfer.windows.sample_budget_windows): steps (every
-    # step index equally likely to be a transferred row) | inside (windows fit inside their
-    # trajectory: the steps near its ends are under-covered; `drat-paper` keeps it)
-    transfer_window_starts: str = "steps"
+    # how transferred rows join the inner step (the sample transfer's own settings are the
+    # `transfer:` section): their weight relative to an own row, and the Q̂ the DR
+    # recursion uses (critic_view.py)
     transfer_coef: float = 1.0
     q_hat: str = "td"
-    dynamics_hidden: list[int] = field(default_factory=lambda: [128, 128])
-    dynamics_train_steps: int = 100
-    dynamics_batch_size: int = 128
-    dynamics_shared: bool = False
-    dynamics_eval_every: int = 10
-    dynamics_patience: int = 3
 
     RANGES: ClassVar[dict[str, str]] = {
         **dict.fromkeys(
@@ -105,9 +103,6 @@ class MamlConfig:
                 "cg_iters",
                 "max_backtracks",
                 "num_evals",
-                "dynamics_hidden",
-                "dynamics_batch_size",
-                "dynamics_eval_every",
             ),
             ">= 1",
         ),
@@ -127,10 +122,7 @@ class MamlConfig:
                 "init_inner_kl_penalty",
                 "cg_damping",
                 "baseline_reg",
-                "transfer_batch_size",
                 "transfer_coef",
-                "dynamics_train_steps",
-                "dynamics_patience",
             ),
             ">= 0",
         ),
@@ -139,30 +131,28 @@ class MamlConfig:
         "gae_lambda": "[0, 1]",
         "outer": "{ppo, trpo}",
         "q_hat": "{td, value}",
-        "transfer_window_starts": "{steps, inside}",
     }
 
 
 DISPLAY = ("maml/return_pre", "maml/return_post", "loss/outer")
 
 
-def refuse_relabeler(relabeler: Relabeler) -> None:
-    """MAML transfers only by TRANSFER relabelers that need no Q critic nor hindsight goals."""
-    mode = TransferMode(relabeler.mode)
-    if relabeler.name in REFUSED_RELABELERS or mode not in (
-        TransferMode.NONE,
-        TransferMode.TRANSFER,
-    ):
-        raise ValueError(
-            f"relabeler {relabeler.name!r} cannot run on the maml base: MAML's inner step "
-            "takes transferred trajectories from the meta-batch's own pre-update episodes, "
-            "weighted by its linear baselines, and it has neither the Q critic and context "
-            "encoder that HFR scores trajectories with nor the hindsight meta-batch slots HTR "
-            "rewrites (mode "
-            f"{mode.value!r}). Valid relabelers for --base maml: {', '.join(VALID_RELABELERS)} "
-            "(with any value target: td, is, dr, drae, drae-mb); use --method maml or "
-            "--method maml-drat."
-        )
+def check_relabeler(relabeler: Relabeler) -> None:
+    """MAML transfers only by TRANSFER relabelers that need no Q critic (nor hindsight
+    slots, a HINDSIGHT relabeler's)."""
+    refuse_relabeler(
+        relabeler,
+        "maml",
+        (TransferMode.NONE, TransferMode.TRANSFER),
+        q_critic=False,
+        why="MAML's inner step takes transferred trajectories from the meta-batch's own "
+        "pre-update episodes, weighted by its linear baselines, and it has neither the Q "
+        "critic and context encoder that HFR scores trajectories with nor the hindsight "
+        "meta-batch slots HTR rewrites",
+        valid=VALID_RELABELERS,
+        advice=" (with any value target: td, is, dr, drae, drae-mb); use --method maml or "
+        "--method maml-drat.",
+    )
 
 
 class Maml:
@@ -172,6 +162,8 @@ class Maml:
     name = "maml"
     # an iteration's meta-batch is drawn without replacement (at most every train task once)
     draws_tasks_with_replacement: ClassVar[bool] = False
+    # the `transfer:` section at the sample transfer's own defaults (TransferSettings)
+    transfer_defaults: ClassVar[Mapping[str, Any] | None] = {}
 
     def __init__(
         self,
@@ -182,7 +174,7 @@ class Maml:
         target: ValueTarget,
     ) -> None:
         c = cfg.base
-        refuse_relabeler(relabeler)
+        check_relabeler(relabeler)
         if str(c.outer) not in OUTERS:
             raise ValueError(
                 f"base.outer={c.outer!r} is not valid; valid values: {', '.join(OUTERS)}."
@@ -195,10 +187,7 @@ class Maml:
         self.num_evals = int(c.num_evals)
         self.horizon = int(family.max_path_length)
         self.device = resolve_device(str(cfg.run.device))
-        seed = int(cfg.run.seed)
-        torch.manual_seed(seed)
-        self.rng = np.random.default_rng(seed)
-        self.gen = torch.Generator().manual_seed(seed)
+        self.rng, self.gen = random_streams(int(cfg.run.seed))
         self.spec = PolicySpec(
             family.obs_dim, family.action_dim, tuple(int(h) for h in c.hidden_sizes)
         )
@@ -251,7 +240,7 @@ class Maml:
             relabeler,
             target,
             family,
-            TransferSettings.from_config(c),
+            TransferSettings.from_config(cfg.transfer),
             generator=self.gen,
             device=self.device,
         )
@@ -441,7 +430,7 @@ class Maml:
         c, fam = self.c, self.family
         task_ids = evaluation_tasks(fam, split, rng)
         n_ep = self.num_evals if episodes is None else int(episodes)
-        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        gen = evaluation_generator(rng)
         if self.eval_env is None or self.eval_env.n < len(task_ids) * n_ep:
             self.eval_env = self.eval_backend.make(fam, len(task_ids) * n_ep)
         n_stages = int(c.inner_steps) + 1
@@ -453,18 +442,12 @@ class Maml:
             if stage < n_stages - 1:
                 samples, _ = self.process(roll)
                 params = adapt(self.spec, params, [samples], float(c.inner_lr), True)[-1].detach()
-        per_task = stage_returns[-1]
         returns = {"pre": float(stage_returns[0].mean())}
         returns.update({f"step{i}": float(stage_returns[i].mean()) for i in range(1, n_stages)})
-        return {
-            "split": split,
-            "task_ids": [int(t) for t in task_ids],
-            "per_task": [float(x) for x in per_task],
-            "mean": float(per_task.mean()),
-            "std": float(per_task.std()),
-            "pre_per_task": [float(x) for x in stage_returns[0]],
-            "returns": returns,
-        }
+        pre = [float(x) for x in stage_returns[0]]
+        return evaluation_result(
+            split, task_ids, stage_returns[-1], pre_per_task=pre, returns=returns
+        )
 
     # -- state ------------------------------------------------------------------------
     def env_steps(self) -> int:
@@ -480,8 +463,7 @@ class Maml:
                 {
                     "outer": self.outer.state_dict(),
                     "baselines": self.critic.coef.clone(),
-                    "rng": self.rng.bit_generator.state,
-                    "gen": self.gen.get_state(),
+                    **streams_state(self.rng, self.gen),
                     "transfer": self.transfer.state_dict(),
                     # the store is refilled every iteration and not saved; its episode ids
                     # go on from here on resume, as the relabeler's state expects (AIR)
@@ -498,8 +480,7 @@ class Maml:
             return
         self.outer.load_state_dict(state["outer"])
         self.critic.coef = state["baselines"].to(self.device).clone()
-        self.rng.bit_generator.state = state["rng"]
-        self.gen.set_state(state["gen"])
+        load_streams_state(state, self.rng, self.gen)
         self.transfer.load_state_dict(state["transfer"])
         self.store.n_episodes = int(state.get("store_episodes", 0))  # older checkpoints: 0
 

@@ -12,6 +12,7 @@ test task at once (docs/design.md, "PEARL").
 from __future__ import annotations
 
 import functools
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -19,7 +20,14 @@ import numpy as np
 import torch
 
 from drat_cli.api import Backend, Base, Relabeler, TaskFamily, ValueTarget
-from drat_cli.bases import evaluation_tasks
+from drat_cli.bases.common import (
+    evaluation_generator,
+    evaluation_result,
+    evaluation_tasks,
+    load_streams_state,
+    random_streams,
+    streams_state,
+)
 from drat_cli.bases.pearl.agent import PearlAgent
 from drat_cli.bases.pearl.critic_view import PearlCritic
 from drat_cli.bases.pearl.learner import PearlLearner
@@ -71,25 +79,8 @@ class PearlConfig:
     # which SAC losses transferred rows join: "all" (Q with the target's targets, V and the
     # policy on their states, as Generalized Hindsight trains its relabelled copies) or
     # "critic" (the Q loss only, this project's behaviour before the fair baselines of
-    # docs/results.md)
+    # docs/results.md); the sample transfer's own settings are the `transfer:` section
     transfer_losses: str = "all"
-    # DRaT's sample transfer (transfer/, transfer.TransferSettings): transferred transitions
-    # mixed into each task's critic batch, and the per-task dynamics ensemble p_ψ (used by
-    # the dr and drae targets)
-    transfer_batch_size: int = 64  # transferred transitions per task batch
-    # where transferred windows start (transfer.windows.sample_budget_windows): steps (every
-    # step index equally likely to be a transferred row) | inside (windows fit inside their
-    # trajectory: the steps near its ends are under-covered; `drat-paper` keeps it)
-    transfer_window_starts: str = "steps"
-    dynamics_hidden: list[int] = field(default_factory=lambda: [128, 128])
-    dynamics_train_steps: int = 100  # Adam steps per iteration on each task's own buffer
-    dynamics_batch_size: int = 128  # transitions per task per step
-    dynamics_shared: bool = False  # one network conditioned on the task (paper Sec. 6)
-    # early stopping of p_ψ on each task's newest 10 % (held out): the held-out NLL every
-    # dynamics_eval_every steps, each member keeps its best parameters, stop after
-    # dynamics_patience evaluations without improvement (0: dynamics_train_steps steps)
-    dynamics_eval_every: int = 10
-    dynamics_patience: int = 3
 
     # valid values, checked by drat_cli.ranges.check_ranges before anything is built
     RANGES: ClassVar[dict[str, str]] = {
@@ -106,9 +97,6 @@ class PearlConfig:
                 "num_tasks_sample",
                 "num_evals",
                 "num_steps_per_eval",
-                "dynamics_hidden",
-                "dynamics_batch_size",
-                "dynamics_eval_every",
             ),
             ">= 1",
         ),
@@ -119,9 +107,6 @@ class PearlConfig:
                 "num_extra_rl_steps_posterior",
                 "num_train_steps_per_itr",
                 "num_exp_traj_eval",
-                "transfer_batch_size",
-                "dynamics_train_steps",
-                "dynamics_patience",
                 "kl_lambda",
                 "policy_mean_reg_weight",
                 "policy_std_reg_weight",
@@ -134,7 +119,6 @@ class PearlConfig:
         "replay_buffer_size": ">= horizon",
         "critic_reward": "{family, dense}",
         "transfer_losses": "{all, critic}",
-        "transfer_window_starts": "{steps, inside}",
     }
 
 
@@ -148,6 +132,8 @@ class Pearl:
     Config: ClassVar[type] = PearlConfig
     name = "pearl"
     draws_tasks_with_replacement: ClassVar[bool] = True  # a step's tasks, as oyster draws them
+    # the `transfer:` section at the sample transfer's own defaults (TransferSettings)
+    transfer_defaults: ClassVar[Mapping[str, Any] | None] = {}
 
     def __init__(
         self,
@@ -167,10 +153,7 @@ class Pearl:
         self.c = c
         self.family = family
         self.num_evals = int(c.num_evals)
-        seed = int(cfg.run.seed)
-        torch.manual_seed(seed)
-        self.rng = np.random.default_rng(seed)
-        self.gen = torch.Generator().manual_seed(seed)
+        self.rng, self.gen = random_streams(int(cfg.run.seed))
         self.device = resolve_device(str(cfg.run.device))
         self.agent = PearlAgent(
             obs_dim=family.obs_dim,
@@ -222,7 +205,7 @@ class Pearl:
             relabeler,
             target,
             family,
-            TransferSettings.from_config(c),
+            TransferSettings.from_config(cfg.transfer),
             generator=self.gen,
             device=self.device,
         )
@@ -348,7 +331,7 @@ class Pearl:
         fam = self.family
         task_ids = evaluation_tasks(fam, split, rng)
         repeats = self.num_evals if episodes is None else int(episodes)
-        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        gen = evaluation_generator(rng)
         phases = [Phase(int(c.num_steps_per_eval), ONLINE, to_encoder=False)]
         finals = np.zeros((repeats, len(task_ids)))
         curves: list[np.ndarray] = []
@@ -370,19 +353,12 @@ class Pearl:
                 for i, rets in enumerate(trace.returns):
                     finals[r, start + i] = rets[-1]
                     curves.append(np.asarray(rets))
-        per_task = finals.mean(axis=0)
         width = max(len(x) for x in curves)
         padded = np.full((len(curves), width), np.nan)
         for i, x in enumerate(curves):
             padded[i, : len(x)] = x
-        return {
-            "split": split,
-            "task_ids": [int(t) for t in task_ids],
-            "per_task": [float(x) for x in per_task],
-            "mean": float(per_task.mean()),
-            "std": float(per_task.std()),
-            "online": [float(x) for x in np.nanmean(padded, axis=0)],
-        }
+        online = [float(x) for x in np.nanmean(padded, axis=0)]
+        return evaluation_result(split, task_ids, finals.mean(axis=0), online=online)
 
     # -- state ------------------------------------------------------------------------
     def env_steps(self) -> int:
@@ -400,8 +376,7 @@ class Pearl:
                     "optim": self.learner.state_dict(),
                     "replay": self.replay.state_dict(),
                     "encoder_buffer": self.encoder_buffer.state_dict(),
-                    "rng": self.rng.bit_generator.state,
-                    "gen": self.gen.get_state(),
+                    **streams_state(self.rng, self.gen),
                     "transfer": self.transfer.state_dict(),
                 }
             )
@@ -415,8 +390,7 @@ class Pearl:
         self.learner.load_state_dict(state["optim"])
         self.replay.load_state_dict(state["replay"])
         self.encoder_buffer.load_state_dict(state["encoder_buffer"])
-        self.rng.bit_generator.state = state["rng"]
-        self.gen.set_state(state["gen"])
+        load_streams_state(state, self.rng, self.gen)
         self.transfer.load_state_dict(state["transfer"])
 
 
