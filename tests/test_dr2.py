@@ -265,7 +265,7 @@ def test_dr2_refuses_windows_without_the_model_fields_and_bad_traces():
     bare = TransferWindows(**{**w.__dict__, "reward_model_next": None})
     with pytest.raises(ValueError, match="reward_model_next"):
         DR2Target().targets(bare, GAMMA, 0.0)
-    with pytest.raises(ValueError, match=r"trace='tree' is not valid; valid values: is, retrace"):
+    with pytest.raises(ValueError, match=r"target.trace='tree' must be one of is, retrace"):
         DR2Target(DR2Config(trace="tree"))
     t = DR2Target()
     assert t.needs_model_next and t.needs_dynamics and not t.updates_rho_l  # rho_l: zero

@@ -162,7 +162,7 @@ def test_model_rmse_bandwidth_is_the_held_out_rmse_of_the_target_task(mode):
 def test_model_rmse_is_refused_with_kernels_it_is_not_the_width_of():
     with pytest.raises(ValueError, match=r"kernel='paper'.*bandwidth=spread"):
         DRAETarget(replace(DRAEConfig(), bandwidth="model_rmse"))
-    with pytest.raises(ValueError, match=r"bandwidth='wide' is not valid; valid values: spread"):
+    with pytest.raises(ValueError, match=r"bandwidth='wide' must be one of spread, model_rmse"):
         DRAETarget(replace(DRAEConfig(), bandwidth="wide"))
 
 
@@ -258,9 +258,7 @@ def test_weighting_loss_bootstraps_with_unit_weights_and_returns_w_d_as_row_weig
     torch.testing.assert_close(loss.row_weights, torch.where(w.valid, w.w_d, 0.0))
     # the logged w_d is the weights' own, not the ones the bootstrap used
     assert loss.diagnostics["w_d_mean"] == pytest.approx(float(w.w_d[w.valid].mean()))
-    with pytest.raises(
-        ValueError, match=r"weighting='both' is not valid; valid values: target, loss"
-    ):
+    with pytest.raises(ValueError, match=r"target.weighting='both' must be one of target, loss"):
         make(weighting="both")
 
 

@@ -359,6 +359,51 @@ def test_a_plugin_config_gets_the_same_range_checks():
     assert ranges["n_train_tasks"] == ">= 1" and ranges["log_scale_limit"] == ">= 0"
 
 
+def _outside(spec: str):
+    """A value outside `spec` (a choice, a comparison or an interval of numbers), or None
+    where its bound is named (`>= horizon`)."""
+    import re
+
+    if spec.startswith("{"):
+        return "bogus"
+    m = re.match(r"^(>=|>|<=|<)\s*(\S+)$", spec)
+    if m:
+        op, raw = m.groups()
+        if not re.match(r"^-?[\d.]+$", raw):
+            return None
+        return float(raw) - 1 if op.startswith(">") else float(raw) + 1
+    hi = spec.strip("[]()").split(",")[1]
+    return float(hi) + 1
+
+
+@pytest.mark.parametrize("group", ["drat.relabelers", "drat.targets"])
+def test_relabelers_and_targets_built_directly_check_their_ranges(group):
+    """A built-in built from Python (`Target(cfg)`, no composed config) refuses every value
+    outside its Config's RANGES, naming the key, the value and the range."""
+    from dataclasses import replace
+
+    from drat_cli.ranges import declared_ranges
+
+    checked = 0
+    for name in discovery.names(group):
+        if not discovery.is_builtin(discovery.entry_point(group, name)):
+            continue
+        cls = discovery.load(group, name)
+        for key, spec in declared_ranges(cls.Config).items():
+            bad = _outside(spec)
+            if bad is None:
+                continue
+            default = getattr(cls.Config(), key)
+            bad = [bad] if isinstance(default, list) else bad
+            with pytest.raises(ValueError) as err:
+                cls(replace(cls.Config(), **{key: bad}))
+            section = "relabel" if group == "drat.relabelers" else "target"
+            text = str(err.value)
+            assert f"{section}.{key}={bad!r}" in text and spec.strip("{}") in text, text
+            checked += 1
+    assert checked > 10
+
+
 # -- 5. a run that died before its first checkpoint ----------------------------------------
 def test_a_run_that_died_before_its_first_checkpoint_restarts_in_place(
     cli, crash, tmp_path, trained

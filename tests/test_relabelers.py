@@ -632,7 +632,7 @@ def test_air_advantage_is_the_scaled_discounted_return_minus_the_start_value():
 
 
 def test_air_refuses_an_unknown_tie_break():
-    with pytest.raises(ValueError, match="tie_break must be one of return, advantage"):
+    with pytest.raises(ValueError, match="tie_break='random' must be one of return, advantage"):
         AIRRelabel(AIRRelabel.Config(tie_break="random"))
 
 

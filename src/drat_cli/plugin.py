@@ -22,6 +22,8 @@ Building blocks a plugin may subclass or call:
   relabelling helpers the built-in relabelers use.
 - `PreparedWindows`: a value target's view of `TransferWindows` with masks applied.
 - `UnweightedTarget`: a value target's members when it has no dynamics weight and no state.
+- `check_config`: a plugin config against the `RANGES` its `Config` declares, for a
+  relabeler or value target built directly (`Target(cfg)`), not from a composed config.
 
 What a base is built from (docs/plugins.md, "A base", walks through the example plugin's
 `sac` base, which imports nothing else of drat):
@@ -83,6 +85,7 @@ from drat_cli.buffers import TaskBuffers, transition_fields
 from drat_cli.device import randn_like_on, resolve_device, to_device
 from drat_cli.envs.common import FamilyConfig, TaskFamilyBase, XYGoalRewards
 from drat_cli.envs.mujoco_family import MujocoFamilyConfig, MujocoTaskFamily
+from drat_cli.ranges import check_config
 from drat_cli.relabel.episodes import (
     RelabelerDefaults,
     dense_rewards,
@@ -111,6 +114,7 @@ __all__ = [
     "MujocoTaskFamily",
     "PreparedWindows",
     "UnweightedTarget",
+    "check_config",
     "Relabeler",
     "RelabelerDefaults",
     "StepOut",

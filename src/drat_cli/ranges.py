@@ -15,13 +15,19 @@ dataclass and every dataclass it derives from:
 A numeric value must also be finite; a list is checked element by element and `None`
 (an optional key left unset) is not checked. NaN is refused for every float key, declared
 or not.
+
+A plugin built directly from Python (`Target(cfg)`, `Target()` in tests), not from a
+composed config, checks its config with the same rules in its constructor
+(`check_config`, public as `drat_cli.plugin.check_config`): the ranges live in `RANGES`
+only, never in a hand-written check beside them.
 """
 
 from __future__ import annotations
 
 import math
 import re
-from dataclasses import is_dataclass
+from collections.abc import Mapping
+from dataclasses import fields, is_dataclass
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
@@ -119,6 +125,33 @@ def _config_classes(cfg: DictConfig) -> dict[str, type]:
     return out
 
 
+def section_problems(
+    section: str, values: Mapping[str, Any], ranges: Mapping[str, str], context: dict[str, Any]
+) -> list[str]:
+    """`section.key=value problem` for each of `values` outside its range in `ranges` (and
+    each NaN float, declared or not)."""
+    problems = []
+    for key, value in values.items():
+        if key in ranges:
+            problem = range_problem(value, ranges[key], context)
+        elif isinstance(value, float) and math.isnan(value):
+            problem = "must be a number, not nan"
+        else:
+            problem = None
+        if problem:
+            problems.append(f"{section}.{key}={value!r} {problem}")
+    return problems
+
+
+def _message(problems: list[str], where: str = "") -> str:
+    origin = f" in {where}" if where else ""
+    return (
+        f"invalid config value{'s' if len(problems) > 1 else ''}{origin}: "
+        + "; ".join(problems)
+        + "."
+    )
+
+
 def check_ranges(cfg: DictConfig, where: str = "") -> None:
     """Refuse a config any of whose values lies outside its declared range (all at once)."""
     classes = _config_classes(cfg)
@@ -127,22 +160,30 @@ def check_ranges(cfg: DictConfig, where: str = "") -> None:
     context = {"horizon": horizon if isinstance(horizon, int) else None}
     problems = []
     for section in SECTIONS:
-        values = _plain(cfg[section])
         ranges = declared_ranges(classes[section]) if section in classes else {}
-        for key, value in values.items():
-            full = f"{section}.{key}"
-            if key in ranges:
-                problem = range_problem(value, ranges[key], context)
-            elif isinstance(value, float) and math.isnan(value):
-                problem = "must be a number, not nan"
-            else:
-                problem = None
-            if problem:
-                problems.append(f"{full}={value!r} {problem}")
+        problems += section_problems(section, _plain(cfg[section]), ranges, context)
     if problems:
-        origin = f" in {where}" if where else ""
-        raise ConfigError(
-            f"invalid config value{'s' if len(problems) > 1 else ''}{origin}: "
-            + "; ".join(problems)
-            + "."
-        )
+        raise ConfigError(_message(problems, where))
+
+
+def _config_values(cfg: Any, ranges: Mapping[str, str]) -> dict[str, Any]:
+    if isinstance(cfg, DictConfig):
+        return dict(_plain(cfg))
+    if is_dataclass(cfg) and not isinstance(cfg, type):
+        return {f.name: _plain(getattr(cfg, f.name)) for f in fields(cfg)}
+    if isinstance(cfg, Mapping):
+        return {str(k): _plain(v) for k, v in cfg.items()}
+    return {k: _plain(getattr(cfg, k)) for k in ranges if hasattr(cfg, k)}
+
+
+def check_config(cfg: Any, config_cls: type, section: str, horizon: int | None = None) -> None:
+    """Raise ValueError when a value of the plugin config `cfg` (its `Config` dataclass, or
+    a DictConfig or mapping with its keys) lies outside the `RANGES` that `config_cls`
+    declares: the check a composed config gets (`check_ranges`), for a plugin built
+    directly. `section` names the config section in the message (`target`, `relabel`,
+    `base`); a range bound by `horizon` is checked only when `horizon` is given."""
+    ranges = declared_ranges(config_cls)
+    values = _config_values(cfg, ranges)
+    problems = section_problems(section, values, ranges, {"horizon": horizon})
+    if problems:
+        raise ValueError(_message(problems))

@@ -93,11 +93,6 @@ class AIRRelabelConfig:
     }
 
 
-TIE_BREAKS = ("return", "advantage")
-CANDIDATES = ("all", "per_task")
-START_VALUES = ("q", "v")
-
-
 def percentile_scores(candidate_returns: np.ndarray, cache_returns: np.ndarray) -> np.ndarray:
     """`[N, K]` twice the mid-percentile rank count of each candidate in the cache per task:
     2·#(cache < R) + #(cache == R), exact integers so that ties compare exactly."""
@@ -165,23 +160,6 @@ class AIRRelabel(StoreRelabeler):
 
     def __init__(self, cfg: Any = None) -> None:
         super().__init__(cfg)
-        if int(self.cfg.candidates_per_task) < 1:
-            raise ValueError(
-                f"relabel.candidates_per_task must be at least 1 "
-                f"(got {self.cfg.candidates_per_task})."
-            )
-        for key, allowed in (
-            ("tie_break", TIE_BREAKS),
-            ("candidates", CANDIDATES),
-            ("start_value", START_VALUES),
-        ):
-            if str(getattr(self.cfg, key)) not in allowed:
-                raise ValueError(
-                    f"relabel.{key} must be one of {', '.join(allowed)} "
-                    f"(got {getattr(self.cfg, key)!r})."
-                )
-        if int(self.cfg.pool_size) < 0:
-            raise ValueError(f"relabel.pool_size must be at least 0 (got {self.cfg.pool_size}).")
         self.pool_size = int(self.cfg.pool_size)
         self.min_return = None if self.cfg.min_return is None else float(self.cfg.min_return)
         self.seen = 0  # id of the first trajectory not yet a candidate (candidates: all)

@@ -31,6 +31,7 @@ from drat_cli.api import (
     TransferBatch,
     TransferMode,
 )
+from drat_cli.ranges import check_config
 
 # The buffer fields a trajectory needs to be transferred.
 TRAJ_FIELDS: tuple[str, ...] = (
@@ -159,8 +160,7 @@ class StoreRelabeler(RelabelerDefaults):
 
     def __init__(self, cfg: Any = None) -> None:
         self.cfg = config_of(cfg, self.Config)
-        if int(self.cfg.cache_size) < 1:
-            raise ValueError(f"relabel.cache_size must be at least 1 (got {self.cfg.cache_size}).")
+        check_config(self.cfg, self.Config, "relabel")  # its RANGES, as a composed config's
         self.window = int(self.cfg.cache_size)
 
     def recent(self, store: EpisodeStore, family: TaskFamily) -> Episodes:

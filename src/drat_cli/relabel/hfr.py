@@ -108,14 +108,9 @@ class HFRRelabel(StoreRelabeler):
     def __init__(self, cfg: Any = None) -> None:
         super().__init__(cfg)
         c = self.cfg
-        if not isinstance(c.move, bool):
+        if not isinstance(c.move, bool):  # a type: RANGES reads "False" (a string) as valid
             raise ValueError(f"relabel.move must be true or false (got {c.move!r}).")
         self.mode = TransferMode.MOVE if c.move else TransferMode.TRANSFER
-        if not 0.0 <= float(c.original_prob) <= 1.0:
-            raise ValueError(f"relabel.original_prob must lie in [0, 1] (got {c.original_prob}).")
-        for key in ("utility_batch_size", "log_z_samples", "utility_chunk_size"):
-            if int(getattr(c, key)) < 1:
-                raise ValueError(f"relabel.{key} must be at least 1 (got {getattr(c, key)}).")
         # decisions about the window's episodes, at slot `id % cache_size`: the episode id
         # decided there (-1: none yet), its task, the decision (KEPT or a task) and its
         # rewards under the decided task

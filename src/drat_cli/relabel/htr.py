@@ -33,8 +33,6 @@ from drat_cli.api import (
 )
 from drat_cli.relabel.episodes import StoreRelabeler, transfer_batch
 
-GOAL_FROM = ("final", "random")
-
 
 @dataclass
 class HTRRelabelConfig:
@@ -85,15 +83,6 @@ class HTRRelabel(StoreRelabeler):
 
     def __init__(self, cfg: Any = None) -> None:
         super().__init__(cfg)
-        c = self.cfg
-        if str(c.goal_from) not in GOAL_FROM:
-            raise ValueError(
-                f"relabel.goal_from={c.goal_from!r} is not valid; valid: {', '.join(GOAL_FROM)}."
-            )
-        if int(c.pool_size) < 1:
-            raise ValueError(f"relabel.pool_size must be at least 1 (got {c.pool_size}).")
-        if not 0.0 <= float(c.relabel_prob) <= 1.0:
-            raise ValueError(f"relabel.relabel_prob must lie in [0, 1] (got {c.relabel_prob}).")
         self.pool: dict[str, torch.Tensor] | None = None  # this iteration's, from `select`
 
     def check_family(self, family: TaskFamily) -> None:

@@ -9,7 +9,7 @@ so it runs on any family; there it ranks by return under the target task.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
@@ -62,11 +62,6 @@ class ReturnRelabel(StoreRelabeler):
     Config = ReturnRelabelConfig
     name = "return"
     mode = TransferMode.TRANSFER
-
-    def __init__(self, cfg: Any = None) -> None:
-        super().__init__(cfg)
-        if int(self.cfg.top_k) < 1:
-            raise ValueError(f"relabel.top_k must be at least 1 (got {self.cfg.top_k}).")
 
     def select(
         self,

@@ -44,8 +44,6 @@ from drat_cli.api import TransferWindows, ValueTarget
 from drat_cli.targets.drae import DRAEConfig, RecursiveTarget
 from drat_cli.targets.estimators import PreparedWindows, dr2_values
 
-TRACES = ("is", "retrace")
-
 
 @dataclass
 class DR2Config(DRAEConfig):
@@ -97,11 +95,6 @@ class DR2Target(RecursiveTarget):
     def __init__(self, cfg: Any = None) -> None:
         super().__init__(cfg)
         self.trace: str = str(getattr(self.cfg, "trace", "is"))
-        if self.trace not in TRACES:
-            raise ValueError(
-                f"target {self.name}: trace={self.trace!r} is not valid; valid values: "
-                f"{', '.join(TRACES)}"
-            )
 
     def _prepare(self, windows: TransferWindows) -> PreparedWindows:
         return PreparedModelWindows(windows, float(self.cfg.max_log_rho_pi), self.name)

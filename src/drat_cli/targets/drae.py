@@ -39,8 +39,8 @@ from typing import Any, ClassVar
 import torch
 
 from drat_cli.api import DynamicsModel, TargetOutput, TransferWindows, ValueTarget
+from drat_cli.ranges import check_config
 from drat_cli.targets.estimators import (
-    LOG_RATIO_MODES,
     RHO_VAR_EPS,
     PreparedWindows,
     dr_values,
@@ -52,7 +52,6 @@ from drat_cli.targets.estimators import (
     rho_var,
 )
 from drat_cli.targets.kernels import (
-    KERNELS,
     between_task_log_weight,
     between_task_spread,
     masked_quantiles,
@@ -62,9 +61,6 @@ from drat_cli.targets.kernels import (
 )
 
 WEIGHT_KINDS = ("drae", "direct", "none")
-RHO_L_MODES = ("mean", "clipped_mean", "zero")
-WEIGHTINGS = ("target", "loss")
-BANDWIDTHS = ("spread", "model_rmse")
 # w_d quantiles over the valid transferred steps, logged as target/w_d_q05 … target/w_d_q95
 W_D_QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
 # transitions per batched all-tasks prediction: K × this × d floats held at once at most
@@ -195,17 +191,16 @@ class RecursiveTarget:
 
     def __init__(self, cfg: Any = None) -> None:
         self.cfg = cfg if cfg is not None else self.Config()
+        check_config(self.cfg, self.Config, "target")  # its RANGES, as a composed config's
         self.name: str = str(self.cfg.name)
-        mode = str(self.cfg.log_ratio)
-        if mode not in LOG_RATIO_MODES:
-            raise ValueError(f"target {self.name}: log_ratio must be one of {LOG_RATIO_MODES}")
-        if self.weight_kind not in WEIGHT_KINDS:
+        if self.weight_kind not in WEIGHT_KINDS:  # a subclass's, not a config key
             raise ValueError(f"target {self.name}: dynamics weight must be one of {WEIGHT_KINDS}")
         self.horizon: int = int(self.cfg.horizon)
-        self.kernel: str = self._choice("kernel", "paper", KERNELS)
-        self.rho_l_mode: str = self._choice("rho_l", "clipped_mean", RHO_L_MODES)
-        self.weighting: str = self._choice("weighting", "target", WEIGHTINGS)
-        self.bandwidth: str = self._choice("bandwidth", "spread", BANDWIDTHS)
+        # keys a subclass's Config may lack (dr has no kernel): these defaults stand in
+        self.kernel: str = str(getattr(self.cfg, "kernel", "paper"))
+        self.rho_l_mode: str = str(getattr(self.cfg, "rho_l", "clipped_mean"))
+        self.weighting: str = str(getattr(self.cfg, "weighting", "target"))
+        self.bandwidth: str = str(getattr(self.cfg, "bandwidth", "spread"))
         if self.bandwidth == "model_rmse" and self.kernel != "between-task":
             raise ValueError(
                 f"target {self.name}: bandwidth=model_rmse is the between-task kernel's width; "
@@ -217,16 +212,6 @@ class RecursiveTarget:
         )
         self.needs_classifier: bool = drae and self.kernel == "classifier"
         self.updates_rho_l: bool = drae and self.rho_l_mode != "zero"
-
-    def _choice(self, key: str, default: str, valid: tuple[str, ...]) -> str:
-        """The config's `key` (`default` where the config has none), one of `valid`."""
-        value = str(getattr(self.cfg, key, default))
-        if value not in valid:
-            raise ValueError(
-                f"target {self.name}: {key}={value!r} is not valid; valid values: "
-                f"{', '.join(valid)}"
-            )
-        return value
 
     # ------------------------------------------------------------ weights
     @torch.no_grad()

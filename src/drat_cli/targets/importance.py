@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 import torch
 
 from drat_cli.api import ValueTarget
-from drat_cli.targets.drae import WEIGHT_KINDS, RecursiveTarget
+from drat_cli.targets.drae import RecursiveTarget
 from drat_cli.targets.estimators import PreparedWindows, is_values
 
 
@@ -56,10 +56,7 @@ class ISTarget(RecursiveTarget):
 
     def __init__(self, cfg: Any = None) -> None:
         cfg = cfg if cfg is not None else ISConfig()
-        kind = str(cfg.dynamics_weight)
-        if kind not in WEIGHT_KINDS:
-            raise ValueError(f"target is: dynamics_weight must be one of {WEIGHT_KINDS}")
-        self.weight_kind = kind
+        self.weight_kind = str(cfg.dynamics_weight)  # checked with the rest of its RANGES
         super().__init__(cfg)
 
     def _estimate(self, p: PreparedWindows, gamma: float) -> torch.Tensor:

@@ -36,8 +36,7 @@ import math
 
 import torch
 
-KERNELS = ("paper", "between-task", "smoothed-ratio", "one", "classifier")
-LOG_RATIO_MODES = ("joint", "per_dim")
+from drat_cli.targets.estimators import LOG_RATIO_MODES
 
 
 def _reduce(per_dim_log_w: torch.Tensor, log_ratio: str) -> torch.Tensor:

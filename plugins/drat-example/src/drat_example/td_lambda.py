@@ -21,7 +21,13 @@ from typing import Any, ClassVar
 
 import torch
 
-from drat_cli.plugin import PreparedWindows, TargetOutput, TransferWindows, UnweightedTarget
+from drat_cli.plugin import (
+    PreparedWindows,
+    TargetOutput,
+    TransferWindows,
+    UnweightedTarget,
+    check_config,
+)
 
 
 @dataclass
@@ -50,11 +56,11 @@ class TDLambda(UnweightedTarget):
 
     def __init__(self, cfg: Any = None) -> None:
         self.cfg = cfg if cfg is not None else TDLambdaConfig()
+        # a composed config is checked against RANGES already; this is for TDLambda(cfg)
+        check_config(self.cfg, TDLambdaConfig, "target")
         self.name = str(self.cfg.name)
         self.horizon = int(self.cfg.horizon)
         self.lam = float(self.cfg.lam)
-        if not 0.0 <= self.lam <= 1.0:
-            raise ValueError(f"target {self.name}: lam must lie in [0, 1] (got {self.lam}).")
 
     @torch.no_grad()
     def targets(self, windows: TransferWindows, gamma: float, rho_l: float = 0.0) -> TargetOutput:

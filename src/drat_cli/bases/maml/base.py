@@ -44,13 +44,14 @@ from drat_cli.bases.common import (
     streams_state,
 )
 from drat_cli.bases.maml import baseline as bl
-from drat_cli.bases.maml.critic_view import Q_HATS, MamlCritic
+from drat_cli.bases.maml.critic_view import MamlCritic
 from drat_cli.bases.maml.losses import Samples, adapt
-from drat_cli.bases.maml.outer import OUTERS, PPOOuter, TRPOOuter
+from drat_cli.bases.maml.outer import PPOOuter, TRPOOuter
 from drat_cli.bases.maml.policy import PolicySpec
 from drat_cli.bases.maml.sampler import Rollouts, collect
 from drat_cli.buffers import TaskBuffers, transition_fields
 from drat_cli.device import resolve_device
+from drat_cli.ranges import check_config
 from drat_cli.transfer import SampleTransfer, TransferSettings
 
 VALID_RELABELERS = ("none", "return", "air")  # the built-ins check_relabeler lets through
@@ -175,14 +176,7 @@ class Maml:
     ) -> None:
         c = cfg.base
         check_relabeler(relabeler)
-        if str(c.outer) not in OUTERS:
-            raise ValueError(
-                f"base.outer={c.outer!r} is not valid; valid values: {', '.join(OUTERS)}."
-            )
-        if str(c.q_hat) not in Q_HATS:
-            raise ValueError(
-                f"base.q_hat={c.q_hat!r} is not valid; valid values: {', '.join(Q_HATS)}."
-            )
+        check_config(c, self.Config, "base", horizon=int(family.max_path_length))
         self.cfg, self.c, self.family = cfg, c, family
         self.num_evals = int(c.num_evals)
         self.horizon = int(family.max_path_length)

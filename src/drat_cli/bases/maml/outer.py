@@ -25,8 +25,6 @@ import torch
 from drat_cli.bases.maml.losses import Samples, adapt, clipped_surrogate, mean_kl, surrogate
 from drat_cli.bases.maml.policy import PolicySpec
 
-OUTERS = ("ppo", "trpo")
-
 
 class PPOOuter:
     def __init__(

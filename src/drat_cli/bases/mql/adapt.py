@@ -27,8 +27,6 @@ from drat_cli.bases.mql.td3 import TD3
 from drat_cli.buffers import TaskBuffers
 from drat_cli.device import to_device
 
-BETA_FEATURES = ("meta", "adapted")
-
 
 @dataclass(frozen=True)
 class AdaptSettings:

@@ -33,13 +33,14 @@ from drat_cli.bases.common import (
     streams_state,
 )
 from drat_cli.bases.mql import history as hist
-from drat_cli.bases.mql.adapt import BETA_FEATURES, AdaptSettings, adapt
+from drat_cli.bases.mql.adapt import AdaptSettings, adapt
 from drat_cli.bases.mql.networks import Actor, Nets
 from drat_cli.bases.mql.propensity import require_sklearn
 from drat_cli.bases.mql.sampler import Rollout, rollout
 from drat_cli.bases.mql.td3 import TD3
 from drat_cli.buffers import TaskBuffers
 from drat_cli.device import resolve_device, to_device
+from drat_cli.ranges import check_config
 
 VALID_RELABELERS = ("none",)
 
@@ -160,11 +161,7 @@ class Mql:
     ) -> None:
         c = cfg.base
         check_relabeler(relabeler)
-        if str(c.beta_features) not in BETA_FEATURES:
-            raise ValueError(
-                f"base.beta_features={c.beta_features!r} is not valid; valid values: "
-                f"{', '.join(BETA_FEATURES)}."
-            )
+        check_config(c, self.Config, "base", horizon=int(family.max_path_length))
         require_sklearn()  # refused before anything is written, not at the first evaluation
         self.cfg, self.c, self.family = cfg, c, family
         self.num_evals = int(c.num_evals)

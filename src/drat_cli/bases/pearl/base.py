@@ -34,6 +34,7 @@ from drat_cli.bases.pearl.learner import PearlLearner
 from drat_cli.bases.pearl.rollout import ONLINE, POSTERIOR, PRIOR, Phase, run_phases
 from drat_cli.buffers import EpisodeSubset, TaskBuffers, transition_fields
 from drat_cli.device import resolve_device, to_device
+from drat_cli.ranges import check_config
 from drat_cli.transfer import SampleTransfer, TransferSettings
 from drat_cli.truth_check import true_value_check
 
@@ -122,7 +123,6 @@ class PearlConfig:
     }
 
 
-CRITIC_REWARDS = ("family", "dense")
 DISPLAY = ("loss/qf", "loss/vf", "loss/policy", "loss/kl")  # beside the returns, live
 
 
@@ -145,11 +145,7 @@ class Pearl:
     ) -> None:
         self.cfg = cfg
         c = cfg.base
-        if c.critic_reward not in CRITIC_REWARDS:
-            raise ValueError(
-                f"base.critic_reward={c.critic_reward!r} is not valid; "
-                f"valid values: {', '.join(CRITIC_REWARDS)}."
-            )
+        check_config(c, self.Config, "base", horizon=int(family.max_path_length))
         self.c = c
         self.family = family
         self.num_evals = int(c.num_evals)
