@@ -262,6 +262,14 @@ class DynamicsModel(Protocol):
 
     obs_dim: int
     n_tasks: int  # K, the tasks (members) `predict_all_tasks` returns
+    # optional: p_ψ's held-out RMSE of its predicted mean `[K, d]`, per task and dimension,
+    # measured by the transfer component after every fit for a target that
+    # `needs_heldout_rmse` (`bandwidth: model_rmse`); None: not measured
+    heldout_rmse: torch.Tensor | None = None
+    # optional: the task classifiers the transfer component fits every iteration for a
+    # target that `needs_classifier` (`kernel: classifier`): their `log_ratio(source_task,
+    # target_task, obs, act, next_obs)` is log w_d `[...]`; None: not fitted
+    classifier: Any = None
 
     def log_prob(
         self, task_ids: Any, obs: Any, act: Any, next_obs: Any, per_dim: bool = False
@@ -303,6 +311,10 @@ class ValueTarget(Protocol):
     # classifier`) each iteration and hands it to `dynamics_weights` as the dynamics
     # model's `classifier`
     needs_classifier: bool = False
+    # optional: whether the transfer component measures p_ψ's held-out RMSE after each fit
+    # (`bandwidth: model_rmse`) and hands it to `dynamics_weights` as the dynamics model's
+    # `heldout_rmse`
+    needs_heldout_rmse: bool = False
 
     def dynamics_weights(
         self,

@@ -32,6 +32,7 @@ import yaml
 from omegaconf import DictConfig, OmegaConf
 
 from drat_cli import discovery
+from drat_cli.api import Base, optional_member
 from drat_cli.transfer.settings import TransferSettings
 
 # `transfer:`: the sample transfer's own settings (drat_cli.transfer.settings), no plugin's
@@ -90,7 +91,8 @@ def transfer_node(base_cls: type) -> DictConfig:
     """The `transfer:` section's schema on the base `base_cls`: TransferSettings, under the
     base's own `transfer_defaults` (drat_cli.api.Base; `drat check` checks their keys)."""
     node = OmegaConf.structured(TransferSettings)
-    merged = OmegaConf.merge(node, dict(getattr(base_cls, "transfer_defaults", None) or {}))
+    defaults = optional_member(base_cls, Base, "transfer_defaults")
+    merged = OmegaConf.merge(node, dict(defaults or {}))
     assert isinstance(merged, DictConfig)
     return merged
 

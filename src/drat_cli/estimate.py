@@ -564,15 +564,15 @@ class _Transfer:
 class _NeedsModel:
     """The value target a transfer component needs to fit p_ψ (it computes no target). It
     asks for what any kernel may read off the fitted model: p_ψ's held-out RMSE
-    (`bandwidth: model_rmse`) and the task classifiers (`kernel: classifier`, with drae's
-    default classifier settings)."""
+    (`needs_heldout_rmse`, for `bandwidth: model_rmse`) and the task classifiers (`kernel:
+    classifier`, with drae's default classifier settings)."""
 
     name = "estimate"
     horizon = 1
     needs_dynamics = True
     needs_model_next = False
     needs_classifier = True
-    bandwidth = "model_rmse"
+    needs_heldout_rmse = True
     metrics: tuple[str, ...] = ()
 
     def __init__(self) -> None:
@@ -1131,7 +1131,7 @@ def run_level(
                 err, diag, rv = target_errors(
                     target, rows, truth, gamma, scale, w_d, log_pi, critic, rho_l
                 )
-                if bool(getattr(target, "updates_rho_l", False)) and rv is not None:
+                if bool(target.updates_rho_l) and rv is not None:
                     mode = str(optional_member(target, ValueTarget, "rho_l_mode"))
                     new = rho_l_update([rv[0]], [rv[1]], clip=mode != "mean")
                     if new is not None:  # Alg. 1 line 13, then line 10 with the new ρ_l

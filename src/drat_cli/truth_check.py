@@ -39,7 +39,7 @@ def true_value_check(base: Any, iteration: int) -> dict[str, float]:
     from drat_cli.truth import settable_kind
 
     family = base.family
-    ts = getattr(base.transfer, "transfer_set", None)
+    ts = base.transfer.transfer_set
     if settable_kind(family) is None or ts is None or len(ts) == 0:
         return {}
     import torch

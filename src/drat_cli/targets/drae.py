@@ -38,7 +38,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from drat_cli.api import DynamicsModel, TargetOutput, TransferWindows, ValueTarget
+from drat_cli.api import DynamicsModel, TargetOutput, TransferWindows, ValueTarget, optional_member
 from drat_cli.ranges import check_config
 from drat_cli.targets.estimators import (
     RHO_VAR_EPS,
@@ -211,6 +211,7 @@ class RecursiveTarget:
             self.weight_kind != "none" and not (drae and self.kernel == "one")
         )
         self.needs_classifier: bool = drae and self.kernel == "classifier"
+        self.needs_heldout_rmse: bool = self.bandwidth == "model_rmse"
         self.updates_rho_l: bool = drae and self.rho_l_mode != "zero"
 
     # ------------------------------------------------------------ weights
@@ -361,7 +362,7 @@ class RecursiveTarget:
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """`kernel: classifier`: log w_d from the task classifiers the transfer component
         fitted this iteration (targets/classifier.py), clipped like every kernel's."""
-        clf = getattr(dynamics, "classifier", None)
+        clf = optional_member(dynamics, DynamicsModel, "classifier")
         if clf is None:
             raise ValueError(
                 f"target {self.name}: kernel=classifier needs the task classifier the transfer "
@@ -477,7 +478,7 @@ def _rho_max(cfg: Any) -> float | None:
 def _heldout_rmse(dynamics: DynamicsModel) -> torch.Tensor:
     """p_ψ's held-out RMSE of the predicted mean per task and dimension `[K, d]`
     (`bandwidth: model_rmse`; the transfer component measures it after every fit)."""
-    rmse = getattr(dynamics, "heldout_rmse", None)
+    rmse = optional_member(dynamics, DynamicsModel, "heldout_rmse")
     if rmse is None:
         raise ValueError(
             "bandwidth=model_rmse needs p_ψ's held-out RMSE (dynamics.heldout_rmse), which "

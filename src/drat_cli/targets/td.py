@@ -65,6 +65,7 @@ class TDTarget(UnweightedTarget):
     updates_rho_l: bool = False
     rho_l_mode: str = "clipped_mean"  # never read: ρ_l does not follow this target
     needs_classifier: bool = False
+    needs_heldout_rmse: bool = False
     needs_model_next: bool = False
     metrics: tuple[str, ...] = ("target_mean", "target_std")
     plots: ClassVar[dict[str, str]] = {}

@@ -126,7 +126,7 @@ class SampleTransfer:
                 device=self.device,
             )
         # `bandwidth: model_rmse`: p_ψ's held-out RMSE is measured after every fit
-        self.measure_rmse = getattr(target, "bandwidth", "spread") == "model_rmse"
+        self.measure_rmse = bool(optional_member(target, ValueTarget, "needs_heldout_rmse"))
         self.reward_model_scored = False  # whether r̂_j scored ŝ'_j (model_rewards)
         self.rho_l = 0.0
         self.first_movable = 0  # MOVE: episodes with smaller ids (the initial data) stay home
