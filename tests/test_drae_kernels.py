@@ -272,3 +272,41 @@ def test_model_next_obs_is_each_rows_target_task_prediction_and_padding_keeps_s_
                 assert torch.allclose(got[m, t], want[t], atol=1e-6)
             else:
                 assert torch.equal(got[m, t], nxt[m, t])
+
+
+@pytest.mark.parametrize(
+    "name, overrides",
+    [
+        ("dr", {}),
+        ("is", {"dynamics_weight": "drae"}),
+        ("is", {"dynamics_weight": "direct"}),
+        ("is", {"dynamics_weight": "none"}),
+        ("drae", {"kernel": "paper"}),
+        ("drae", {"kernel": "between-task"}),
+        ("drae", {"kernel": "between-task", "bandwidth": "model_rmse"}),
+        ("drae", {"kernel": "smoothed-ratio"}),
+        ("drae", {"kernel": "one"}),
+        ("drae", {"kernel": "classifier"}),
+        ("drae-mb", {}),
+        ("dr2", {}),
+        ("td", {}),
+    ],
+)
+def test_every_weight_diagnostic_a_built_in_reports_is_in_its_metrics(name, overrides):
+    """What `dynamics_weights` returns is declared in the target's own `metrics` (the
+    transfer component warns about any other key)."""
+    from drat_cli import discovery
+    from drat_cli.targets.classifier import TransitionClassifier
+
+    cls = discovery.load("targets", name)
+    t = cls(replace(cls.Config(), **overrides))
+    dyn = ensemble()
+    dyn.heldout_rmse = torch.ones(K, D)
+    src, tgt, obs, act, nxt, valid = transfer_set()
+    clf = TransitionClassifier(K, D, A, hidden=(8,), noise=0.1)
+    g = torch.Generator().manual_seed(0)
+    flat = [x.reshape(-1, x.shape[-1]) for x in (obs, act, nxt)]
+    clf.fit(*([x] * K for x in flat), g, steps=2)
+    dyn.classifier = clf
+    _, diag = t.dynamics_weights(src, tgt, obs, act, nxt, dyn, 0.2, valid=valid)
+    assert set(diag) <= set(t.metrics), set(diag) - set(t.metrics)

@@ -303,7 +303,9 @@ class ValueTarget(Protocol):
     needs_dynamics: bool  # whether dynamics_weights needs a fitted p_ψ
     updates_rho_l: bool  # whether ρ_l follows the mean ρ_var (DRaE's weights, Alg. 1 l. 13)
     needs_model_next: bool  # whether windows need V̄ at p_ψ^j's predicted next state (drae-mb)
-    metrics: tuple[str, ...]  # diagnostics it reports (keys of `targets`' diagnostics)
+    # diagnostics it reports: the keys of the diagnostics `targets` and `dynamics_weights`
+    # return (each logged as target/KEY)
+    metrics: tuple[str, ...]
     plots: ClassVar[dict[str, str]]  # diagnostics worth a sweep panel: key -> title
     # optional: how ρ_l follows ρ_var when `updates_rho_l`, "mean" or "clipped_mean"
     rho_l_mode: str = "clipped_mean"

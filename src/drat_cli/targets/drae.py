@@ -68,7 +68,7 @@ KERNEL_CHUNK_ELEMENTS = 1 << 22
 
 # what `targets` reports for every batch of windows (the transfer component averages them
 # over an iteration and adds the weights' diagnostics; logged under `target/`)
-DIAGNOSTICS = (
+TARGET_DIAGNOSTICS = (
     "rho_pi_mean",
     "rho_pi_std",
     "rho_pi_frac_clipped",
@@ -86,6 +86,20 @@ DIAGNOSTICS = (
     "target_frac_at_bound",
     "rho_var_count",
 )
+# what `dynamics_weights` may report once per transfer set, by weight kind and kernel: σ
+# (paper), τ (between-task, smoothed-ratio), the clip fractions and mean log ratio
+# (`_clip_diag`), the guard's fraction (direct) and w_d's quantiles (`_quantile_diag`)
+WEIGHT_DIAGNOSTICS = (
+    "sigma",
+    "tau_mean",
+    "log_ratio_mean",
+    "w_d_frac_clipped_low",
+    "w_d_frac_clipped_high",
+    "w_d_frac_guarded",
+    *(f"w_d_q{round(q * 100):02d}" for q in W_D_QUANTILES),
+)
+# every diagnostic a recursive target reports: its `metrics`
+DIAGNOSTICS = TARGET_DIAGNOSTICS + WEIGHT_DIAGNOSTICS
 
 
 @dataclass
@@ -181,7 +195,7 @@ class RecursiveTarget:
     weight_kind: str = "drae"
     needs_critic: bool = True
     needs_model_next: bool = False
-    metrics: tuple[str, ...] = DIAGNOSTICS
+    metrics: tuple[str, ...] = DIAGNOSTICS  # those of `targets` and of `dynamics_weights`
     plots: ClassVar[dict[str, str]] = {
         "rho_pi_mean": "mean ρπ of transferred transitions",
         "w_d_mean": "mean dynamics weight w_d",

@@ -50,7 +50,7 @@ from drat_cli.device import to_device
 from drat_cli.targets.classifier import TransitionClassifier
 from drat_cli.targets.estimators import ROW_WEIGHT_MAX, rho_l_update, slot_row_weights
 from drat_cli.transfer.batch_check import batch_problems, refusal
-from drat_cli.transfer.diagnostics import WEIGHT_DIAGNOSTICS, diagnostic_floats
+from drat_cli.transfer.diagnostics import diagnostic_floats
 from drat_cli.transfer.dynamics import DynamicsEnsemble
 from drat_cli.transfer.settings import TransferSettings
 from drat_cli.transfer.windows import TransferSet, evaluate_windows, sample_budget_windows
@@ -132,8 +132,9 @@ class SampleTransfer:
         self.first_movable = 0  # MOVE: episodes with smaller ids (the initial data) stay home
         self.transfer_set: TransferSet | None = None
         self._weight_diag: dict[str, float] = {}
-        # the target's declared diagnostics, and the undeclared ones already warned about
-        self.declared = frozenset(target.metrics) | WEIGHT_DIAGNOSTICS
+        # the target's declared diagnostics (of `targets` and `dynamics_weights`), and the
+        # undeclared ones already warned about
+        self.declared = frozenset(target.metrics)
         self._warned: set[str] = set()
         self._diag_sums: dict[str, float] = {}
         self._diag_count = 0

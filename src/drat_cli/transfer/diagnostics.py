@@ -4,7 +4,8 @@ A diagnostic is a Python number, a numpy scalar, or a 0-d (one-element) tensor o
 each becomes a float. NaN is allowed (a quantity undefined this iteration); ±inf and any
 other type are refused with an error naming the plugin and the key, since they would be
 written as text (`tensor(8.)`) that plots cannot read. A key the target does not declare
-in `metrics` is written all the same, with a one-time warning (docs/plugins.md).
+in `metrics` (the keys of both `targets`' and `dynamics_weights`' diagnostics) is written
+all the same, with a one-time warning (docs/plugins.md).
 """
 
 from __future__ import annotations
@@ -17,24 +18,6 @@ from typing import Any
 import numpy as np
 
 from drat_cli import discovery
-
-# what the built-in targets' `dynamics_weights` report besides their `metrics`
-WEIGHT_DIAGNOSTICS = frozenset(
-    {
-        "sigma",
-        "tau_mean",
-        "log_ratio_mean",
-        "w_d_frac_clipped_low",
-        "w_d_frac_clipped_high",
-        "w_d_frac_guarded",
-        "w_d_q05",
-        "w_d_q25",
-        "w_d_q50",
-        "w_d_q75",
-        "w_d_q95",
-        "reward_model_scored",
-    }
-)
 
 
 def as_float(value: Any) -> float | None:
