@@ -545,42 +545,6 @@ class OracleDynamics:
         return self.std
 
 
-class _Store:
-    """The one call `SampleTransfer.fit_dynamics` makes of the replay buffers."""
-
-    def __init__(self, views: dict[int, dict[str, np.ndarray]]) -> None:
-        self.views = views
-
-    def task_view(self, task: int, names: Sequence[str]) -> dict[str, np.ndarray]:
-        return {k: self.views[int(task)][k] for k in names}
-
-
-class _Transfer:
-    """The relabeler a transfer component needs to fit p_ψ (it selects nothing)."""
-
-    mode = "transfer"
-
-
-class _NeedsModel:
-    """The value target a transfer component needs to fit p_ψ (it computes no target). It
-    asks for what any kernel may read off the fitted model: p_ψ's held-out RMSE
-    (`needs_heldout_rmse`, for `bandwidth: model_rmse`) and the task classifiers (`kernel:
-    classifier`, with drae's default classifier settings)."""
-
-    name = "estimate"
-    horizon = 1
-    needs_dynamics = True
-    needs_model_next = False
-    needs_classifier = True
-    needs_heldout_rmse = True
-    metrics: tuple[str, ...] = ()
-
-    def __init__(self) -> None:
-        from drat_cli.targets.drae import DRAEConfig
-
-        self.cfg = DRAEConfig()
-
-
 def fit_model(
     cfg: Any, family: Any, data: Collected, seed: int, normaliser_only: bool = False
 ) -> tuple[Any, dict[str, float]]:
@@ -589,18 +553,23 @@ def fit_model(
     settings (`transfer.dynamics_*`)."""
     import torch
 
+    from drat_cli.buffers import TaskBuffers
+    from drat_cli.relabel.returns import ReturnRelabel
+    from drat_cli.targets.drae import DRAETarget
     from drat_cli.transfer.component import SampleTransfer, TransferSettings
 
+    # the component fits p_ψ for a TRANSFER relabeler (this one is never asked to select)
+    # and a target that needs a model; drae's, asking besides for what any kernel may read
+    # off the fitted model: p_ψ's held-out RMSE (`bandwidth: model_rmse`) and the task
+    # classifiers (`kernel: classifier`, with drae's default classifier settings)
+    target = DRAETarget()
+    target.needs_heldout_rmse = target.needs_classifier = True
     gen = torch.Generator().manual_seed(int(seed))
-    st = SampleTransfer(
-        _Transfer(),  # type: ignore[arg-type]
-        _NeedsModel(),  # type: ignore[arg-type]
-        family,
-        TransferSettings.from_config(cfg.transfer),
-        gen,
-    )
+    settings = TransferSettings.from_config(cfg.transfer)
+    st = SampleTransfer(ReturnRelabel(), target, family, settings, gen)
     views = {}
-    for k in np.asarray(family.train_ids).tolist():
+    train = np.asarray(family.train_ids, dtype=np.int64)
+    for k in train.tolist():
         rows = data.task == k
         v = data.valid[rows]
         views[int(k)] = {
@@ -613,8 +582,16 @@ def fit_model(
         keys = ("obs", "action", "next_obs")
         st.dynamics.update_normalizer(*([v[k] for v in views.values()] for k in keys))
         return st.dynamics, {}
-    out = st.fit_dynamics(_Store(views), gen)  # type: ignore[arg-type]
-    out.update(st.fit_classifier(_Store(views), gen))  # type: ignore[arg-type]
+    # every train task's transitions in a store, as the replay buffers hold them
+    od, ad = int(family.obs_dim), int(family.action_dim)
+    fields = {"obs": ((od,), torch.float32), "action": ((ad,), torch.float32)}
+    fields["next_obs"] = fields["obs"]
+    size = max([1, *(len(v["obs"]) for v in views.values())])
+    store = TaskBuffers(len(family.tasks), fields, size, index_episodes=False, tasks=train)
+    for k, v in views.items():
+        store.add_path(k, v)
+    out = st.fit_dynamics(store, gen)
+    out.update(st.fit_classifier(store, gen))
     return st.dynamics, out
 
 
