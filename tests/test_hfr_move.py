@@ -249,7 +249,7 @@ def hfr_setup(move: bool, seed: int = 0):
 
 def test_hfr_moves_its_decisions_into_the_new_tasks_buffers():
     family, store, enc, rel, transfer, rng = hfr_setup(move=True)
-    assert rel.mode is TransferMode.MOVE and transfer.metrics == ("transfer/trajectories",)
+    assert rel.mode is TransferMode.MOVE and transfer.dynamics is None
     before = {e: (t, enc.episodes[t].copy()) for t in enc.episodes for e in enc.episodes[t]}
     ids = store.recent_episodes(100)
     old = store.episodes(ids, family.max_path_length)
@@ -261,6 +261,7 @@ def test_hfr_moves_its_decisions_into_the_new_tasks_buffers():
     initial = ids < 4
     moved = ~initial & (decision != old.source)
     assert out["transfer/trajectories"] == moved.sum() > 5
+    assert set(out) == {"transfer/trajectories"}  # no p_ψ, no transferred rows: nothing else
     assert (decision[initial] != old.source[initial]).any()  # decided, but never moved
     np.testing.assert_array_equal(new.source, np.where(moved, decision, old.source))
     for m in np.flatnonzero(moved):

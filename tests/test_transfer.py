@@ -402,7 +402,6 @@ def test_fit_dynamics_reports_both_nlls_and_honours_patience(patience):
         torch.Generator().manual_seed(0),
     )
     assert transfer.dynamics is not None
-    assert {"dynamics/nll_train", "dynamics/steps"} <= set(transfer.metrics)
     store = dynamics_store()
     out = transfer.fit_dynamics(store, torch.Generator().manual_seed(1))
     assert {f"dynamics/{k}" for k in component.DYNAMICS_METRICS} <= set(out)

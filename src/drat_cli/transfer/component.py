@@ -141,20 +141,6 @@ class SampleTransfer:
         self._rho_var: list[torch.Tensor] = []  # this iteration's ρ_var terms and masks
         self._rho_kept: list[torch.Tensor] = []
 
-    @property
-    def metrics(self) -> tuple[str, ...]:
-        """Progress keys this component can report (the live display and plots read them)."""
-        keys = ["transfer/trajectories"]
-        if self.mode is TransferMode.MOVE:
-            return tuple(keys)  # trajectories moved this iteration; no transferred rows
-        if self.dynamics is not None:
-            keys += [f"dynamics/{k}" for k in DYNAMICS_METRICS]
-        keys += [f"target/{k}" for k in self.target.metrics]
-        if self.mode is TransferMode.TRANSFER:
-            keys += ["diag/value_error_v", "diag/value_error_dr"]
-            keys += ["diag/value_bias_v", "diag/value_bias_dr"]
-        return tuple(keys)
-
     def initial_collection_done(self, store: TaskBuffers) -> None:
         """The base's initial collection is in `store`: in MOVE mode its episodes never move."""
         self.first_movable = int(store.n_episodes)
