@@ -110,7 +110,7 @@ def test_eval_and_resume_refuse_nonfinite_weights_and_eval_json_is_valid(cli, ru
 
 
 def test_eval_json_never_holds_bare_nan():
-    from drat_cli.cli import json_safe
+    from drat_cli.json_safe import json_safe
 
     doc = json_safe({"mean": float("nan"), "per_task": [1.0, float("inf")], "n": 2})
     assert json.dumps(doc, allow_nan=False) == '{"mean": null, "per_task": [1.0, null], "n": 2}'

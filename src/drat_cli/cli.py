@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import json
-import math
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -14,6 +13,7 @@ from rich.console import Console
 from rich.table import Table
 
 from drat_cli import __version__
+from drat_cli.json_safe import json_safe
 
 console = Console()
 err_console = Console(stderr=True)
@@ -329,17 +329,6 @@ def eval_cmd(checkpoint, split, episodes, seed, backend, device):
         )
         return
     console.print(f"wrote {out}")
-
-
-def json_safe(value):
-    """NaN and ±inf become null: eval.json is always valid JSON."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    return value
 
 
 # -- list / config / envs ------------------------------------------------------------

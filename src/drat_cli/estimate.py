@@ -41,6 +41,7 @@ import numpy as np
 
 from drat_cli import discovery
 from drat_cli.config import ConfigError
+from drat_cli.truth_policy import CheckpointPolicy, state_from_obs
 
 DEFAULT_ETAS = (0.0, 0.1, 0.3)
 DEFAULT_MISMATCH = (0.0, 1.0, 2.0, 3.0)
@@ -239,36 +240,6 @@ def compose_level(s: EstimateSettings, level: float | None, spec: TargetSpec) ->
     return compose(s.env, "pearl", "none", spec.name, preset=s.preset, overrides=overrides)
 
 
-class CheckpointPolicy:
-    """A PEARL run's policy π(a | s, z_k), one latent per task (z_k ~ q(z | task k's
-    context from the run's encoder buffers), drawn once): the tanh-squashed Gaussian, its
-    log-probability of the pre-squash action as PEARL stores it."""
-
-    uses_obs = True
-    deterministic = False
-
-    def __init__(self, agent: Any, z: Any, seed: int) -> None:
-        import torch
-
-        self.agent, self.z = agent, z  # z: [n_tasks, latent], indexed by task id
-        self.gen = torch.Generator().manual_seed(int(seed))
-
-    def draw(
-        self, task_ids: np.ndarray, obs: np.ndarray, rng: np.random.Generator
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        import torch
-
-        with torch.no_grad():
-            dev = self.agent.vf.last.weight.device
-            o = torch.as_tensor(obs, dtype=torch.float32).to(dev)
-            z = self.z[torch.as_tensor(task_ids)].to(dev)
-            a, pre, lp = (x.cpu() for x in self.agent.act(o, z, False, self.gen))
-        return a.double().numpy(), pre.double().numpy(), lp.double().numpy().reshape(-1)
-
-    def sample(self, task_ids: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -> Any:
-        return self.draw(task_ids, obs, rng)[0]
-
-
 @dataclass
 class LoadedRun:
     cfg: Any
@@ -374,18 +345,6 @@ def _observe(sim: Any, family: Any, state: np.ndarray) -> np.ndarray:
     if sim.kind == "analytic":
         return np.asarray(family.observe(state))
     return np.asarray(family.observe(state, sim.env.extra))
-
-
-def state_from_obs(family: Any, obs: np.ndarray, like_state: np.ndarray) -> np.ndarray:
-    """The family state of observations `obs[..., obs_dim]` (a model's prediction), taking
-    what the observation leaves out from `like_state` (hopper and walker: the x position,
-    which neither dynamics nor rewards depend on; the current state's x is used)."""
-    obs = np.asarray(obs, dtype=np.float64)
-    if int(family.obs_dim) == int(family.state_dim):
-        return obs.copy()
-    if int(family.obs_dim) == int(family.state_dim) - 1:
-        return np.concatenate([np.asarray(like_state)[..., :1], obs], axis=-1)
-    raise ConfigError(f"env {family.name!r}: its observations do not determine its state.")
 
 
 @dataclass
@@ -1343,7 +1302,7 @@ def figure(result: dict[str, Any], path: Path) -> None:
 
 
 def write_outputs(result: dict[str, Any], out: Path) -> dict[str, Path]:
-    from drat_cli.cli import json_safe
+    from drat_cli.json_safe import json_safe
 
     out.mkdir(parents=True, exist_ok=True)
     paths = {"json": out / "estimate.json", "md": out / "estimate.md", "png": out / "estimate.png"}

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from drat_cli import stats as rl_stats
+from drat_cli.json_safe import json_safe  # NaN (a CI of one seed) as null
 from drat_cli.logging import read_progress
 
 
@@ -197,17 +198,6 @@ def add_statistics(rows: list[dict], stats: dict[str, Any]) -> None:
             }
 
 
-def _json_ready(value: Any) -> Any:
-    """NaN (a CI of one seed) as null: summary.json stays valid JSON."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _json_ready(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
-    return value
-
-
 def summary_tables(
     data: dict, references: dict[str, dict[str, float]], reps: int = rl_stats.BOOTSTRAP_REPS
 ) -> tuple[list[dict], dict[str, Any]]:
@@ -229,7 +219,7 @@ def write_summary(
     """summary.json (the rows, NaN as null) and summary.md (the score tables, a line on the
     unfinished runs left out, then the statistics' tables) in `sweep_dir`; the paths
     written."""
-    (sweep_dir / "summary.json").write_text(json.dumps(_json_ready(rows), indent=2) + "\n")
+    (sweep_dir / "summary.json").write_text(json.dumps(json_safe(rows), indent=2) + "\n")
     note = ""
     if left_out:
         note = f"\nLeft out, unfinished (iterations done / planned): {'; '.join(left_out)}.\n"

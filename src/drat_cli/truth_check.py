@@ -45,9 +45,9 @@ def true_value_check(base: Any, iteration: int) -> dict[str, float]:
     import torch
 
     from drat_cli.device import to_device
-    from drat_cli.estimate import CheckpointPolicy, state_from_obs
     from drat_cli.transfer.windows import evaluate_windows
     from drat_cli.truth import RolloutSpec, SettableSim, mc_values
+    from drat_cli.truth_policy import CheckpointPolicy, state_from_obs
 
     seed = int(base.cfg.run.seed)
     rng = np.random.default_rng([seed, int(iteration), 17])
