@@ -290,3 +290,26 @@ def test_a_sweep_rerun_keeps_the_earlier_log(cli, tmp_path, monkeypatch):
     cli("sweep", *grid, "--sweep-dir", sweep)
     text = log.read_text()
     assert text.startswith(first) and "started again at" in text[len(first) :]
+
+
+def test_an_interrupt_just_after_latest_is_renamed_names_it(cli, tmp_path, monkeypatch):
+    """A signal that lands after the atomic rename that completes latest.pt, before the loop
+    records it, still names the checkpoint on disk (the SIGTERM test's race, made certain)."""
+    from drat_cli import train
+
+    real = train.checkpoint.save
+    calls = []
+
+    def save_then_interrupt(path, payload):
+        real(path, payload)
+        if path.name == "latest.pt":
+            calls.append(payload["iteration"])
+            if len(calls) == 2:
+                raise KeyboardInterrupt
+
+    monkeypatch.setattr(train.checkpoint, "save", save_then_interrupt)
+    run = tmp_path / "run"
+    text = one_line(cli("train", *SMOKE, "--run-dir", run, "run.iterations=5", expect=130).output)
+    saved = torch.load(run / "checkpoints" / "latest.pt", weights_only=True)["iteration"]
+    assert calls == [0, 1] and saved == 1
+    assert "interrupted (SIGINT) at iteration 1" in text and "(iteration 1)" in text, text

@@ -122,6 +122,15 @@ def last_good(run_dir: Path, saved: int) -> str:
     return f"the last good checkpoint is {run_dir / CHECKPOINTS / LATEST} (iteration {saved})"
 
 
+def file_identity(path: Path) -> tuple[int, int] | None:
+    """(inode, mtime) of `path`, None when absent: an atomic save replaces both."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return st.st_ino, st.st_mtime_ns
+
+
 def is_disk_full(exc: BaseException) -> bool:
     return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
 
@@ -407,6 +416,9 @@ def run_loop(
     )
     row: dict[str, Any] = {}
     it, saved = start, start - 1  # the iteration running, the last one checkpointed
+    # (iteration, latest.pt's identity before) while latest.pt is written: a signal that
+    # lands after the atomic rename but before `saved = it` still names the new checkpoint
+    pending: tuple[int, tuple[int, int] | None] | None = None
     writing = run_dir / "progress.csv"
     try:
         with (
@@ -461,12 +473,16 @@ def run_loop(
                     checkpoint.save(writing, checkpoint_payload(cfg, comps, it, buffers=False))
                 inject_fault("after-snapshot", it)
                 writing = ckpt_dir / LATEST
+                pending = (it, file_identity(writing))
                 checkpoint.save(writing, state)
                 saved = it
+                pending = None
                 inject_fault("after-checkpoint", it)
                 live.update(row)
     except (KeyboardInterrupt, _Terminated) as exc:
         sig = signal.SIGINT if isinstance(exc, KeyboardInterrupt) else signal.SIGTERM
+        if pending is not None and file_identity(ckpt_dir / LATEST) != pending[1]:
+            saved = pending[0]  # interrupted after the rename that completed the save
         raise InterruptedRun(
             f"interrupted ({sig.name}) at iteration {it}; {last_good(run_dir, saved)}. Resume with "
             f"`drat train --resume {run_dir}` (exit code {INTERRUPT_EXITS[sig]}).",
