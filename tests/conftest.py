@@ -29,6 +29,14 @@ def pytest_collection_modifyitems(items):
 
 
 @pytest.fixture(autouse=True)
+def _fresh_notices():
+    """drat's one-line notices print once per process; each test starts with none said."""
+    from drat_cli import config
+
+    config._NOTICED.clear()
+
+
+@pytest.fixture(autouse=True)
 def _no_run_plots(request, monkeypatch):
     """Drawing a run's PNGs takes longer than a whole smoke run of point-robot; tests
     that do not look at them (all but those marked `plots`) skip drawing, in this process

@@ -150,3 +150,13 @@ def test_settings_read_a_plugin_section_by_the_old_names():
 @pytest.mark.parametrize("key", sorted(TransferSettings.RANGES))
 def test_every_transfer_key_has_a_field(key):
     assert key in {f.name for f in fields(TransferSettings)}
+
+
+def test_a_notice_is_said_once_per_process(capsys):
+    """drat estimate reads a checkpoint's embedded config twice; its notice prints once."""
+    from drat_cli.config import notice
+
+    notice("the same thing")
+    notice("the same thing")
+    notice("another thing")
+    assert capsys.readouterr().err == "note: the same thing\nnote: another thing\n"

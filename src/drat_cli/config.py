@@ -288,6 +288,14 @@ def moved_notice(where: str, moves: list[tuple[str, str]]) -> str:
     return f"{where}: {old}, read as `transfer:` keys: {shown}."
 
 
+_NOTICED: set[str] = set()
+
+
 def notice(message: str) -> None:
-    """A one-line note on stderr (before a command's own output)."""
+    """A one-line note on stderr (before a command's own output), once per process: a
+    command that reads the same saved config twice (drat estimate reads a checkpoint's)
+    says it once."""
+    if message in _NOTICED:
+        return
+    _NOTICED.add(message)
     print(f"note: {message}", file=sys.stderr, flush=True)
