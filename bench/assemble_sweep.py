@@ -20,18 +20,9 @@ import os
 import sys
 from pathlib import Path
 
+from drat_cli.scores import planned_iterations
 from drat_cli.sweep import seed_list
 from drat_cli.sweep_run import iterations_done
-
-
-def planned_iterations(run_dir: Path) -> int | None:
-    """The iterations the run's saved config asks for (None when it has no config)."""
-    from omegaconf import OmegaConf
-
-    path = run_dir / "config.yaml"
-    if not path.is_file():
-        return None
-    return int(OmegaConf.load(path).run.iterations)
 
 
 def finished(run_dir: Path) -> bool:
