@@ -73,6 +73,13 @@ envs:
         num_steps_posterior: 600
         embedding_batch_size: 256
         num_steps_per_eval: 500
+      mql:           # by point-robot-params' rule (at most PEARL's 3,750 env steps per
+                     # iteration: 40 episodes of T = 50, 200 TD3 steps per 1,000 env steps)
+                     # and the family's discount for T = 50 (registry/envs/ sets 0.96 for pearl)
+        num_initial_steps: 250
+        num_tasks_sample: 40
+        num_train_steps: 400
+        discount: 0.96
   hopper-params:
     # identical dense reward, dynamics that differ (the paper's second claim, docs/results.md):
     # about 10 minutes a run with --jobs 2 on 2 cores (PEARL, seed 0, the run that set this
