@@ -9,7 +9,6 @@ import pytest
 import torch
 from torch.distributions import Normal, TanhTransform, TransformedDistribution, kl_divergence
 
-from drat_cli.bases.pearl import learner as learner_module
 from drat_cli.bases.pearl.agent import PearlAgent
 from drat_cli.bases.pearl.learner import PearlLearner
 from drat_cli.bases.pearl.networks import (
@@ -253,9 +252,9 @@ def test_deterministic_action_is_tanh_of_mean():
     assert np.isfinite(logp.detach().numpy()).all()
 
 
-def test_gradient_norms_are_read_after_backward_and_change_nothing():
-    """grad/* metrics equal the norms of the gradients the optimisers then apply, and a run
-    with them is the same as one without (they are read, never clipped)."""
+def test_gradient_norms_are_the_norms_of_the_gradients_each_optimiser_applies():
+    """grad/* metrics are the 2-norms of the gradients each group's Adam step used (left in
+    the parameters' .grad), one per group."""
     T, b = 2, 4
     torch.manual_seed(1)
     data = (
@@ -266,39 +265,16 @@ def test_gradient_norms_are_read_after_backward_and_change_nothing():
         torch.zeros(T, b, dtype=torch.bool),
     )
     context = torch.randn(T, 5, 6)
-
-    def run(measure: bool):
-        torch.manual_seed(0)
-        agent = small_agent()
-        learner = PearlLearner(
-            agent,
-            policy_lr=1e-3,
-            qf_lr=1e-3,
-            vf_lr=1e-3,
-            context_lr=1e-3,
-            discount=0.9,
-            reward_scale=1.0,
-            kl_lambda=0.1,
-            soft_target_tau=0.01,
-            policy_mean_reg_weight=1e-3,
-            policy_std_reg_weight=1e-3,
-        )
-        if not measure:
-            learner_module.grad_norm = lambda params: torch.zeros(())
-        gen = torch.Generator().manual_seed(2)
-        try:
-            out = learner.update(*data, learner.infer_latents(context, gen), gen)
-        finally:
-            learner_module.grad_norm = real
-        return out, [p.detach().clone() for p in agent.parameters()]
-
-    real = learner_module.grad_norm
-    with_norms, params_a = run(True)
-    without, params_b = run(False)
-    for a, b_ in zip(params_a, params_b, strict=True):
-        assert torch.equal(a, b_)
-    assert with_norms["loss/qf"] == without["loss/qf"]
-    assert with_norms["grad/qf_norm"] > 0 and with_norms["grad/policy_norm"] > 0
+    agent = small_agent()
+    learner = hand_check_learner(agent, qf_lr=1e-3, context_lr=1e-3)
+    gen = torch.Generator().manual_seed(2)
+    out = learner.update(*data, learner.infer_latents(context, gen), gen)
+    groups = {"qf": agent.qf, "context": agent.encoder, "vf": agent.vf, "policy": agent.policy}
+    for name, module in groups.items():
+        grads = [p.grad.flatten() for p in module.parameters()]
+        expected = torch.linalg.vector_norm(torch.cat(grads))
+        assert out[f"grad/{name}_norm"].item() == pytest.approx(expected.item(), rel=1e-6)
+        assert expected > 0
 
 
 @pytest.mark.parametrize("losses", ["all", "critic"])

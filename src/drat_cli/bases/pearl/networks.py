@@ -82,12 +82,20 @@ class TwinQ(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: [N, in] → [2, N] (Q1 and Q2)."""
+        return self.forward_saving(x)[0]
+
+    def forward_saving(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """(Q1 and Q2 [2, N], each layer's input): x, then the ReLU outputs [2, N, H] (the
+        first a view of one [N, 2H] product), which bases/pearl/backprop.py's backward reads.
+        The width-1 output layer is an elementwise product and a sum, which at these sizes
+        is several times faster than a GEMM with one output column."""
         n = x.shape[0]
         h = F.relu(torch.addmm(self.b0, x, self.w0), inplace=True)  # [N, 2*H0]
-        h = h.view(n, 2, -1).transpose(0, 1)  # [2, N, H0]
+        acts = [x, h.view(n, 2, -1).transpose(0, 1)]  # [2, N, H0]
         for w, b in zip(self.ws, self.bs, strict=True):
-            h = F.relu(torch.baddbmm(b, h, w), inplace=True)
-        return torch.baddbmm(self.b_out, h, self.w_out).squeeze(-1)
+            acts.append(F.relu(torch.baddbmm(b, acts[-1], w), inplace=True))
+        q = (acts[-1] * self.w_out.transpose(1, 2)).sum(-1) + self.b_out.view(2, 1)
+        return q, acts
 
 
 class TanhGaussianPolicy(nn.Module):
