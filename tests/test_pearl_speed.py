@@ -55,13 +55,16 @@ SIZES = {"cpu": (9, (64, 64, 64), 1024), "paper": (9, (300, 300, 300), 1024)}
 
 @pytest.mark.parametrize("preset", sorted(SIZES))
 def test_fused_twin_q_matches_separate_networks_in_outputs_and_gradients(preset):
+    """In float64: the width-1 output layer is an elementwise product and a sum, whose
+    weight gradient sums the 1024 rows in another order than a GEMM, which in float32
+    alone differs by ~1e-6 of the norm; in float64 any gap is a formula's."""
     in_dim, hidden, rows = SIZES[preset]
     torch.manual_seed(4)
-    twin = TwinQ(in_dim, hidden)
-    nets = separate_copies(twin, in_dim, hidden)
-    x = torch.randn(rows, in_dim, requires_grad=True)
+    twin = TwinQ(in_dim, hidden).double()
+    nets = [net.double() for net in separate_copies(twin, in_dim, hidden)]
+    x = torch.randn(rows, in_dim, requires_grad=True, dtype=torch.float64)
     x_ref = x.detach().clone().requires_grad_(True)
-    g_out = torch.randn(2, rows)
+    g_out = torch.randn(2, rows, dtype=torch.float64)
     out = twin(x)
     ref = torch.stack([net(x_ref).squeeze(-1) for net in nets])
     assert_rel_close(out, ref)
