@@ -1,6 +1,7 @@
 """A `cpu`-preset training iteration of this checkout against an older checkout, alternating.
 
     git worktree add /tmp/base REV
+    ln -s /tmp/base/registry /tmp/base/src/drat_cli/registry_yaml   # see below
     .venv/bin/python bench/iteration_ab.py /tmp/base/src [--env ENV] [--methods pearl air drat]
 
 For each method, two worker processes build the same run (`--preset cpu`, seed 0), one
@@ -11,6 +12,10 @@ first, so that both meet the same machine noise, and prints seconds per iteratio
 over rounds, wall clock and the worker's CPU time) and the median per-round old/new ratio.
 An iteration is everything the method does: collection, the transfer component, the
 gradient steps, ρ_l.
+
+The link: the editable install maps the package `drat_cli.registry_yaml` to this
+checkout's registry/, so without one of its own the baseline would read this checkout's
+YAML, whose keys it may not know.
 """
 
 from __future__ import annotations
@@ -27,10 +32,16 @@ import numpy as np
 WORKER = r"""
 import json, sys, time
 import torch
-from drat_cli.compose import compose
-from drat_cli.methods import method_plugins
+import os
+import drat_cli
 from drat_cli.perf import tune_allocator
-from drat_cli.components import build
+if os.path.exists(os.path.join(os.path.dirname(drat_cli.__file__), "compose.py")):
+    from drat_cli.compose import compose
+    from drat_cli.methods import method_plugins
+    from drat_cli.components import build
+else:  # a checkout from before config.py was split (issue 28), such as f42454a
+    from drat_cli.config import compose, method_plugins
+    from drat_cli.train import build
 env, method, threads = sys.argv[1], sys.argv[2], int(sys.argv[3])
 tune_allocator()
 torch.set_num_threads(threads)
@@ -53,6 +64,8 @@ for line in sys.stdin:
 def start(src: Path | None, env: str, method: str, threads: int) -> subprocess.Popen:
     environ = dict(os.environ)
     if src is not None:
+        if not (src / "drat_cli" / "registry_yaml").exists():
+            sys.exit(f"{src}/drat_cli/registry_yaml is missing: link the baseline's registry/ there")
         environ["PYTHONPATH"] = str(src)
     proc = subprocess.Popen(
         [sys.executable, "-c", WORKER, env, method, str(threads)],
