@@ -103,6 +103,7 @@ def test_run_scores_by_hand():
     (row,) = summarise({"e": {"m": [rows, other]}})
     assert row["seeds"] == 2 and row["final_mean"] == -1.0 and row["final_std"] == 1.0
     assert row["last_mean"] == -3.0 and row["first_std"] == 1.0
+    assert row["per_run"]["final"] == [-2.0, 0.0] and row["per_run"]["first"] == [-10.0, -8.0]
 
 
 def test_off_scale_picks_the_diverging_method_only():

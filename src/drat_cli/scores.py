@@ -98,8 +98,11 @@ SCORES = ("first", "final", "last", "auc")
 
 
 def summarise(data: dict) -> list[dict]:
-    """run_scores per env and method, as mean and std over seeds; methods that log the
-    pre-update return also get `pre_<score>_mean` / `_std` (the return before adapting)."""
+    """run_scores per env and method, as mean and std over seeds, and each run's own
+    scores (`per_run`: score → one value per finished run, in the sweep's seed order), so
+    that statistics over several sweeps can be formed later without their run folders;
+    methods that log the pre-update return also get `pre_<score>_mean` / `_std` (the
+    return before adapting)."""
     import numpy as np
 
     rows = []
@@ -117,6 +120,7 @@ def summarise(data: dict) -> list[dict]:
                     vals = [x[key] for x in found]
                     row[f"{prefix}{key}_mean"] = float(np.mean(vals))
                     row[f"{prefix}{key}_std"] = float(np.std(vals))
+            row["per_run"] = {key: [x[key] for x in scores] for key in SCORES}
             rows.append(row)
     return rows
 
