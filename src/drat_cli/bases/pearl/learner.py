@@ -126,6 +126,7 @@ class PearlLearner:
             mean, var, z, passed = posterior_forward(self.agent.encoder, context, generator)
         return TaskLatents(mean, var, z, passed)
 
+    @torch.no_grad()
     def update(
         self,
         obs: torch.Tensor,
@@ -144,22 +145,6 @@ class PearlLearner:
         """
         if latents.passed is None:
             raise ValueError("update needs latents from PearlLearner.infer_latents")
-        with torch.no_grad():
-            return self._update(  # the forward pass that `latents.passed` holds
-                obs, action, reward, next_obs, terminal, latents, generator, transfer
-            )
-
-    def _update(
-        self,
-        obs: torch.Tensor,
-        action: torch.Tensor,
-        reward: torch.Tensor,
-        next_obs: torch.Tensor,
-        terminal: torch.Tensor,
-        latents: TaskLatents,
-        generator: torch.Generator,
-        transfer: TransferRows | None,
-    ) -> dict[str, torch.Tensor]:
         agent = self.agent
         mean, var, z = latents.mean, latents.var, latents.z
         n_tasks, b = obs.shape[:2]
@@ -211,7 +196,6 @@ class PearlLearner:
         if transfer is not None and has_transfer:
             per_slot = per_slot.index_add(0, transfer.slot, g_first[n_own:])
         g_z = torch.mm(per_slot, agent.qf.w0[self._z_columns].t())
-        assert latents.passed is not None  # checked by `update`
         context_grads = posterior_backward(
             agent.encoder, latents.passed, mean, var, g_z, self.kl_lambda
         )
