@@ -65,7 +65,7 @@ def start(src: Path | None, env: str, method: str, threads: int) -> subprocess.P
     environ = dict(os.environ)
     if src is not None:
         if not (src / "drat_cli" / "registry_yaml").exists():
-            sys.exit(f"{src}/drat_cli/registry_yaml is missing: link the baseline's registry/ there")
+            sys.exit(f"{src}/drat_cli/registry_yaml is missing: link the baseline's registry/")
         environ["PYTHONPATH"] = str(src)
     proc = subprocess.Popen(
         [sys.executable, "-c", WORKER, env, method, str(threads)],
