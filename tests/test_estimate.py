@@ -401,3 +401,16 @@ def test_the_fitted_model_carries_what_every_kernel_reads(cli, tmp_path):
     data = json.loads((tmp_path / "estimate.json").read_text())
     rows = [r for lv in data["levels"] for r in lv["results"]]
     assert len(rows) == 2 and all(math.isfinite(r["rmse"]) for r in rows), res.output
+
+
+def test_config_overrides_reach_the_fitted_model_and_bad_keys_are_refused(tmp_path):
+    """`--set KEY=VALUE` (EstimateSettings.overrides) changes the composed run config the
+    dynamics model is fitted from; an unknown key is refused before any rollout."""
+    from drat_cli.estimate import TargetSpec, compose_level
+
+    s = small(tmp_path, overrides=["transfer.dynamics_train_steps=7"])
+    cfg = compose_level(s, 3.0, TargetSpec("td"))
+    assert cfg.transfer.dynamics_train_steps == 7
+    assert compose_level(small(tmp_path), 3.0, TargetSpec("td")).transfer.dynamics_train_steps != 7
+    with pytest.raises(ConfigError, match="transfer.dynamics_train_stepz"):
+        plan(small(tmp_path, overrides=["transfer.dynamics_train_stepz=7"]))

@@ -801,6 +801,14 @@ def _floats(text: str, what: str) -> list[float]:
     default=None,
     help="where estimate.{md,json,png} go [estimates/ENV-sSEED]",
 )
+@click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="a config override as `drat train` takes them, e.g. transfer.dynamics_train_steps=500 "
+    "(repeat for several)",
+)
 @click.option("--quiet", is_flag=True, help="no progress display")
 @friendly_errors
 def estimate_cmd(
@@ -820,6 +828,7 @@ def estimate_cmd(
     threads,
     workers,
     out_dir,
+    overrides,
     quiet,
 ):
     """Judge value targets against the simulator's truth, without training.
@@ -849,6 +858,7 @@ def estimate_cmd(
         k_max=k_max,
         threads=threads,
         workers=workers,
+        overrides=list(overrides),
     )
     p = plan(settings)
     result = _with_progress(lambda report: run_estimate(p, report), quiet)

@@ -1202,6 +1202,7 @@ def run_estimate(p: Plan, report: Reporter) -> dict[str, Any]:
         "targets": [sp.label for sp in p.specs],
         "seed": s.seed,
         "preset": s.preset,
+        "overrides": list(s.overrides),
         "pairs": s.pairs,
         "etas": [float(e) for e in s.etas] if run is None else [None],
         "checkpoint": None if s.checkpoint is None else str(s.checkpoint),
