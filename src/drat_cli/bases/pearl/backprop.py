@@ -17,14 +17,12 @@ in the parameters' own layout.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 from torch.nn import functional as F
 
 from drat_cli.bases.pearl.networks import (
-    LOG_2PI,
     LOG_STD_MAX,
     LOG_STD_MIN,
     MIN_FACTOR_VARIANCE,
@@ -32,6 +30,7 @@ from drat_cli.bases.pearl.networks import (
     ContextEncoder,
     TanhGaussianPolicy,
     TwinQ,
+    tanh_gaussian_log_prob,
 )
 
 Layer = tuple[torch.Tensor, torch.Tensor]  # (weight [out, in], bias [out])
@@ -63,12 +62,10 @@ def mlp_forward(x: torch.Tensor, layers: list[Layer]) -> tuple[torch.Tensor, lis
 
 
 def mlp_backward(
-    g: torch.Tensor,
-    acts: list[torch.Tensor],
-    layers: list[Layer],
-    need_input: bool = False,
-) -> tuple[list[torch.Tensor], torch.Tensor | None]:
-    """g = ∂L/∂(last pre-activation) → ([∂W0, ∂b0, ∂W1, …], ∂L/∂input or None)."""
+    g: torch.Tensor, acts: list[torch.Tensor], layers: list[Layer]
+) -> list[torch.Tensor]:
+    """g = ∂L/∂(last pre-activation) → [∂W0, ∂b0, ∂W1, …] (no layer's input needs its
+    gradient: every network's input here is data or a detached latent)."""
     grads: list[torch.Tensor] = []
     for i in range(len(layers) - 1, -1, -1):
         w, _ = layers[i]
@@ -76,9 +73,7 @@ def mlp_backward(
         grads[:0] = [gw, gb]
         if i > 0:
             g = _relu_backward(torch.mm(g, w), acts[i], 0)
-        elif need_input:
-            return grads, torch.mm(g, w)
-    return grads, None
+    return grads
 
 
 # -- twin Q -----------------------------------------------------------------------------
@@ -171,8 +166,7 @@ def posterior_backward(
     g_sigma_sq = (-g_prec * prec * prec).masked_fill_(passed.clipped, 0.0)
     g_raw = g_sigma_sq * torch.sigmoid(passed.raw)
     g = torch.cat([g_weighted * prec, g_raw], dim=-1)
-    grads, _ = mlp_backward(g.reshape(-1, g.shape[-1]), passed.acts, mlp_layers(encoder.net))
-    return grads
+    return mlp_backward(g.reshape(-1, g.shape[-1]), passed.acts, mlp_layers(encoder.net))
 
 
 # -- the tanh-Gaussian policy ------------------------------------------------------------
@@ -194,19 +188,13 @@ def policy_forward(
     policy: TanhGaussianPolicy, x: torch.Tensor, generator: torch.Generator
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, PolicyPass]:
     """`TanhGaussianPolicy.forward`: (action, pre_tanh, log_prob, mean, log_std, pass)."""
-    *hidden, (w_mean, b_mean), (w_std, b_std) = policy_layers(policy)
-    acts = [x]
-    for w, b in hidden:
-        x = torch.addmm(b, x, w.t()).relu_()
-        acts.append(x)
-    mean = torch.addmm(b_mean, x, w_mean.t())
-    raw = torch.addmm(b_std, x, w_std.t())
+    *trunk, (w_std, b_std) = policy_layers(policy)
+    mean, acts = mlp_forward(x, trunk)  # acts[-1]: the trunk's last ReLU output, both heads' input
+    raw = torch.addmm(b_std, acts[-1], w_std.t())
     log_std = raw.clamp(LOG_STD_MIN, LOG_STD_MAX)
     eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype).to(mean.device)
     pre_tanh = mean + log_std.exp() * eps
-    gauss = -0.5 * eps * eps - log_std - 0.5 * LOG_2PI
-    log_det = 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
-    log_prob = (gauss - log_det).sum(-1)
+    log_prob = tanh_gaussian_log_prob(pre_tanh, mean, log_std, eps=eps)
     action = torch.tanh(pre_tanh)
     return action, pre_tanh, log_prob, mean, log_std, PolicyPass(acts, raw, eps)
 
@@ -238,8 +226,7 @@ def policy_backward(
     gw_std, gb_std = linear_grads(g_log_std, h)
     g_h = torch.addmm(torch.mm(g_mean, w_mean), g_log_std, w_std)
     g_h = _relu_backward(g_h, h, 0)
-    grads, _ = mlp_backward(g_h, passed.acts[:-1], hidden)
-    return [*grads, gw_mean, gb_mean, gw_std, gb_std]
+    return [*mlp_backward(g_h, passed.acts[:-1], hidden), gw_mean, gb_mean, gw_std, gb_std]
 
 
 def policy_params(policy: TanhGaussianPolicy) -> list[torch.Tensor]:

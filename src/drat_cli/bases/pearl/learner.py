@@ -108,7 +108,6 @@ class PearlLearner:
             assert listed == {id(p) for p in params}, name
         # per group, once its optimiser has state: (exp_avgs, exp_avg_sqs, steps), see _step
         self._adam_state: dict[str, tuple[list[torch.Tensor], ...]] = {}
-        self._vf_params: list[torch.Tensor] = list(self._params["vf"])
         self._vf_layers = mlp_layers(agent.vf)
         self._target_layers = mlp_layers(agent.target_vf)
         self._target_params: list[torch.Tensor] = [
@@ -215,7 +214,7 @@ class PearlLearner:
         policy_loss = policy_loss + self.mean_reg * (pi_mean * pi_mean).mean()
         policy_loss = policy_loss + self.std_reg * (pi_log_std * pi_log_std).mean()
 
-        vf_grads, _ = mlp_backward((v_err * (2.0 / n_pi)).unsqueeze(-1), v_acts, self._vf_layers)
+        vf_grads = mlp_backward((v_err * (2.0 / n_pi)).unsqueeze(-1), v_acts, self._vf_layers)
         # ∂(−mean Q_min)/∂Q_k: −1/n on the rows where Q_k is the minimum
         g_q_pi = torch.zeros_like(q_pi).scatter_(0, q_argmin.unsqueeze(0), -1.0 / n_pi)
         _, g_first_pi = twin_q_backward(agent.qf, g_q_pi, q_pi_acts, weights=False)
@@ -232,7 +231,7 @@ class PearlLearner:
             g_log_std_extra=pi_log_std * (2.0 * self.std_reg / (n_pi * n_a)),
         )
         vf_norm = self._step("vf", vf_grads)
-        torch._foreach_lerp_(self._target_params, self._vf_params, self.tau)
+        torch._foreach_lerp_(self._target_params, self._params["vf"], self.tau)
         policy_norm = self._step("policy", policy_grads)
 
         return {
