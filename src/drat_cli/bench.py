@@ -97,6 +97,16 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def seconds_per_step(base: Any, steps: int, device: torch.device) -> float:
+    """Wall seconds per `base.gradient_step()`, over `steps` back-to-back steps."""
+    synchronize(device)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        base.gradient_step()
+    synchronize(device)
+    return (time.perf_counter() - t0) / steps
+
+
 def gemm_rate(gemms: list[Gemm], repeats: int = 3, device: str | torch.device = "cpu") -> float:
     """FLOP/s of executing these GEMM shapes back to back."""
     dev = torch.device(device)
@@ -156,12 +166,7 @@ def bench_updates(
         base.gradient_step()
     step_times, rates = [], []
     for _ in range(rounds):
-        synchronize(dev)
-        t0 = time.perf_counter()
-        for _ in range(steps_per_round):
-            base.gradient_step()
-        synchronize(dev)
-        step_times.append((time.perf_counter() - t0) / steps_per_round)
+        step_times.append(seconds_per_step(base, steps_per_round, dev))
         rates.append(gemm_rate(gemms, device=dev))
     step = statistics.median(step_times)
     rate = statistics.median(rates)
@@ -262,12 +267,7 @@ def bench_preset_updates(
                 base.gradient_step()
             steps, own, square = [], [], []
             for _ in range(rounds):
-                synchronize(dev)
-                t0 = time.perf_counter()
-                for _ in range(steps_per_round):
-                    base.gradient_step()
-                synchronize(dev)
-                steps.append((time.perf_counter() - t0) / steps_per_round)
+                steps.append(seconds_per_step(base, steps_per_round, dev))
                 own.append(gemm_rate(gemms, device=dev))
                 square.append(square_gemm_rate(device=dev))
             step, own_rate, square_rate = (statistics.median(x) for x in (steps, own, square))
