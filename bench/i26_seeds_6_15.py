@@ -1,0 +1,85 @@
+"""Issue 26's comparison on ten fresh seeds: the recorded seeds 6–10 beside new runs on 11–15.
+
+    .venv/bin/python bench/i26_seeds_6_15.py
+
+Seeds 6–10 chose nothing, and neither do seeds 11–15: they add five more seeds to the same
+comparison, with the same settings, to narrow the CIs that five seeds left wide (DRaT
+against AIR on the sparse family). The runs of seeds 6–10 are no longer on disk. Their
+per-seed raw AUC and last-3 scores are the ones docs/results.md records
+(bench/mql_beside_i26.py's RECORDED, rounded as recorded). The new runs' scores come from
+sweeps/i26b-{sparse,hopper}-all/summary.json (`per_run`, in seed order), and each
+family's references from the sweep's references.json. For each family the script runs
+`drat plot`'s rliable statistics (drat_cli.stats: 2000 replications, bootstrap seed 0)
+twice: on seeds 11–15 alone (a replication of the recorded table) and on all ten seeds.
+It prints the IQMs with their CIs and every probability of improvement, and writes them
+to docs/results/issue26-seeds6-15.json.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from mql_beside_i26 import RECORDED
+
+from drat_cli import stats
+
+SWEEPS = {
+    "point-robot-goal-params-sparse": Path("sweeps/i26b-sparse-all"),
+    "hopper-params": Path("sweeps/i26b-hopper-all"),
+}
+OUT = Path("docs/results/issue26-seeds6-15.json")
+SCORED = ("auc", "last")
+
+
+def new_scores(sweep: Path, env: str) -> dict[str, dict[str, list[float]]]:
+    """method → score → the new runs' values, in seed order."""
+    rows = json.loads((sweep / "summary.json").read_text())
+    return {
+        r["method"]: {k: [float(x) for x in r["per_run"][k]] for k in SCORED}
+        for r in rows
+        if r["env"] == env and r["method"] in RECORDED[env]
+    }
+
+
+def report(label: str, scores: dict[str, dict[str, list[float]]], refs: dict) -> dict[str, Any]:
+    out = stats.family_statistics(scores, refs)
+    seeds = {m: len(v["auc"]) for m, v in scores.items()}
+    print(f"## {label} ({'normalised' if out['normalised'] else 'raw'} scores; seeds {seeds})")
+    result: dict[str, Any] = {"normalised": out["normalised"], "seeds": seeds}
+    for score, s in out["scores"].items():
+        result[score] = {"iqm": s["iqm"], "improvement": s["improvement"]}
+        for m, r in s["iqm"].items():
+            print(f"  {score} IQM {m}: {r['iqm']:.3f} [{r['ci_low']:.3f}, {r['ci_high']:.3f}]")
+        for p in s["improvement"]:
+            ci = f"[{p['ci_low']:.2f}, {p['ci_high']:.2f}]"
+            print(f"  {score} P({p['x']} > {p['y']}) = {p['p']:.2f} {ci}")
+    return result
+
+
+def main() -> None:
+    result: dict[str, Any] = {}
+    for env, sweep in SWEEPS.items():
+        if not (sweep / "summary.json").is_file():
+            print(f"# {env}: {sweep}/summary.json is missing (run drat plot {sweep}); skipped")
+            continue
+        refs = json.loads((sweep / "references.json").read_text()).get(env, {})
+        new = new_scores(sweep, env)
+        pooled = {
+            m: {k: [*RECORDED[env][m][k], *new[m][k]] for k in SCORED}
+            for m in RECORDED[env]
+            if m in new
+        }
+        print(f"# {env}")
+        result[env] = {
+            "new_per_run": new,
+            "seeds_11_15": report("seeds 11-15", new, refs),
+            "seeds_6_15": report("seeds 6-15", pooled, refs),
+        }
+    OUT.write_text(json.dumps(result, indent=1, default=float) + "\n")
+    print(f"wrote {OUT}")
+
+
+if __name__ == "__main__":
+    main()
