@@ -13,6 +13,11 @@ family's references from the sweep's references.json. For each family the script
 twice: on seeds 11–15 alone (a replication of the recorded table) and on all ten seeds.
 It prints the IQMs with their CIs and every probability of improvement, and writes them
 to docs/results/issue26-seeds6-15.json.
+
+One extra arm joins the statistics of seeds 11–15 where its sweep exists: on hopper-params,
+`drat` with the longer dynamics fit that `drat estimate` chose on seeds 0–2
+(`transfer.dynamics_train_steps=500`, sweeps/i26b-hopper-dratfit-all), labelled
+`drat-fit500`. It has no runs on seeds 6–10, so it is not in the pooled statistics.
 """
 
 from __future__ import annotations
@@ -29,17 +34,22 @@ SWEEPS = {
     "point-robot-goal-params-sparse": Path("sweeps/i26b-sparse-all"),
     "hopper-params": Path("sweeps/i26b-hopper-all"),
 }
+EXTRA = {"hopper-params": ("drat-fit500", Path("sweeps/i26b-hopper-dratfit-all"), "drat")}
 OUT = Path("docs/results/issue26-seeds6-15.json")
 SCORED = ("auc", "last")
 
 
-def new_scores(sweep: Path, env: str) -> dict[str, dict[str, list[float]]]:
-    """method → score → the new runs' values, in seed order."""
+def new_scores(
+    sweep: Path, env: str, methods: set[str] | None = None
+) -> dict[str, dict[str, list[float]]]:
+    """method → score → the sweep's runs' values, in seed order (only `methods`, by default
+    those recorded for seeds 6–10)."""
     rows = json.loads((sweep / "summary.json").read_text())
+    keep = set(RECORDED[env]) if methods is None else methods
     return {
         r["method"]: {k: [float(x) for x in r["per_run"][k]] for k in SCORED}
         for r in rows
-        if r["env"] == env and r["method"] in RECORDED[env]
+        if r["env"] == env and r["method"] in keep
     }
 
 
@@ -72,9 +82,13 @@ def main() -> None:
             if m in new
         }
         print(f"# {env}")
+        arms = dict(new)
+        if env in EXTRA and (EXTRA[env][1] / "summary.json").is_file():
+            label, extra_sweep, method = EXTRA[env]
+            arms[label] = new_scores(extra_sweep, env, {method})[method]
         result[env] = {
-            "new_per_run": new,
-            "seeds_11_15": report("seeds 11-15", new, refs),
+            "new_per_run": arms,
+            "seeds_11_15": report("seeds 11-15", arms, refs),
             "seeds_6_15": report("seeds 6-15", pooled, refs),
         }
     OUT.write_text(json.dumps(result, indent=1, default=float) + "\n")
