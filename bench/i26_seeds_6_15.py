@@ -18,6 +18,8 @@ One extra arm joins the statistics of seeds 11–15 where its sweep exists: on h
 `drat` with the longer dynamics fit that `drat estimate` chose on seeds 0–2
 (`transfer.dynamics_train_steps=500`, sweeps/i26b-hopper-dratfit-all), labelled
 `drat-fit500`. It has no runs on seeds 6–10, so it is not in the pooled statistics.
+MQL joins both on hopper-params where sweeps/i26b-hopper-mql-all exists (its seeds 6–10
+as docs/results.md records them).
 """
 
 from __future__ import annotations
@@ -34,6 +36,12 @@ SWEEPS = {
     "point-robot-goal-params-sparse": Path("sweeps/i26b-sparse-all"),
     "hopper-params": Path("sweeps/i26b-hopper-all"),
 }
+# MQL's runs on hopper-params, seeds 6-10 (docs/results.md, "MQL on the same seeds") and
+# 11-15 (their own sweep); on the sparse family MQL learns nothing and was not re-run
+MQL_RECORDED = {
+    "hopper-params": {"auc": [229, 196, 215, 263, 211], "last": [316, 228, 283, 294, 285]}
+}
+MQL_SWEEPS = {"hopper-params": Path("sweeps/i26b-hopper-mql-all")}
 EXTRA = {"hopper-params": ("drat-fit500", Path("sweeps/i26b-hopper-dratfit-all"), "drat")}
 OUT = Path("docs/results/issue26-seeds6-15.json")
 SCORED = ("auc", "last")
@@ -76,10 +84,13 @@ def main() -> None:
             continue
         refs = json.loads((sweep / "references.json").read_text()).get(env, {})
         new = new_scores(sweep, env)
+        recorded = dict(RECORDED[env])
+        mql_sweep = MQL_SWEEPS.get(env)
+        if mql_sweep is not None and (mql_sweep / "summary.json").is_file():
+            new.update(new_scores(mql_sweep, env, {"mql"}))
+            recorded["mql"] = MQL_RECORDED[env]
         pooled = {
-            m: {k: [*RECORDED[env][m][k], *new[m][k]] for k in SCORED}
-            for m in RECORDED[env]
-            if m in new
+            m: {k: [*recorded[m][k], *new[m][k]] for k in SCORED} for m in recorded if m in new
         }
         print(f"# {env}")
         arms = dict(new)
