@@ -28,7 +28,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from mql_beside_i26 import RECORDED
+from mql_beside_i26 import RECORDED, print_score
 
 from drat_cli import stats
 
@@ -67,12 +67,7 @@ def report(label: str, scores: dict[str, dict[str, list[float]]], refs: dict) ->
     print(f"## {label} ({'normalised' if out['normalised'] else 'raw'} scores; seeds {seeds})")
     result: dict[str, Any] = {"normalised": out["normalised"], "seeds": seeds}
     for score, s in out["scores"].items():
-        result[score] = {"iqm": s["iqm"], "improvement": s["improvement"]}
-        for m, r in s["iqm"].items():
-            print(f"  {score} IQM {m}: {r['iqm']:.3f} [{r['ci_low']:.3f}, {r['ci_high']:.3f}]")
-        for p in s["improvement"]:
-            ci = f"[{p['ci_low']:.2f}, {p['ci_high']:.2f}]"
-            print(f"  {score} P({p['x']} > {p['y']}) = {p['p']:.2f} {ci}")
+        result[score] = {"iqm": s["iqm"], "improvement": print_score(score, s)}
     return result
 
 

@@ -40,6 +40,18 @@ SWEEPS = {
 OUT = Path("docs/results/issue26-mql.json")
 
 
+def print_score(score: str, s: dict, involving: str | None = None) -> list[dict]:
+    """Print one score's IQMs with their CIs and its probabilities of improvement (only
+    those of method `involving`, if given); returns the printed probabilities."""
+    for m, r in s["iqm"].items():
+        print(f"  {score} IQM {m}: {r['iqm']:.3f} [{r['ci_low']:.3f}, {r['ci_high']:.3f}]")
+    shown = [p for p in s["improvement"] if involving is None or involving in (p["x"], p["y"])]
+    for p in shown:
+        ci = f"[{p['ci_low']:.2f}, {p['ci_high']:.2f}]"
+        print(f"  {score} P({p['x']} > {p['y']}) = {p['p']:.2f} {ci}")
+    return shown
+
+
 def main() -> None:
     result = {}
     for env, sweep in SWEEPS.items():
@@ -51,14 +63,7 @@ def main() -> None:
         fam: dict = {"normalised": out["normalised"], "mql_per_run": scores["mql"]}
         print(f"# {env} ({'normalised' if out['normalised'] else 'raw'} scores)")
         for score, s in out["scores"].items():
-            fam[score] = {"iqm": s["iqm"], "improvement": []}
-            for m, r in s["iqm"].items():
-                print(f"  {score} IQM {m}: {r['iqm']:.3f} [{r['ci_low']:.3f}, {r['ci_high']:.3f}]")
-            for p in s["improvement"]:
-                if "mql" in (p["x"], p["y"]):
-                    fam[score]["improvement"].append(p)
-                    ci = f"[{p['ci_low']:.2f}, {p['ci_high']:.2f}]"
-                    print(f"  {score} P({p['x']} > {p['y']}) = {p['p']:.2f} {ci}")
+            fam[score] = {"iqm": s["iqm"], "improvement": print_score(score, s, "mql")}
         result[env] = fam
     OUT.write_text(json.dumps(result, indent=1, default=float) + "\n")
     print(f"wrote {OUT}")
