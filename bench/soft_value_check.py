@@ -23,8 +23,8 @@ import numpy as np
 import torch
 
 from drat_cli.estimate import load_run
-from drat_cli.truth import RolloutSpec, SettableSim, mc_values
-from drat_cli.truth_policy import CheckpointPolicy, state_from_obs
+from drat_cli.truth import RolloutSpec, mc_values
+from drat_cli.truth_policy import CheckpointPolicy, rollout_starts
 
 
 class EntropyPolicy:
@@ -64,13 +64,8 @@ def main() -> None:
     gamma, scale = float(critic.discount), float(critic.reward_scale)
     dense = str(critic.reward_field) == "dense_reward"
     spec = RolloutSpec(gamma, scale, dense, RolloutSpec.length_for(gamma))
-    n, k = len(task_ids), int(args.rollouts)
-    sim = SettableSim(family, n * k)
-    sim.set_tasks(np.repeat(task_ids, k))
-    sim.reset(rng)
-    template = sim.get_state()[:n]
-    state = state_from_obs(family, obs.double().numpy(), np.zeros((n, int(family.state_dim))))
-    full = sim.with_family_state(template, state)
+    k = int(args.rollouts)
+    sim, full = rollout_starts(family, task_ids, obs.double().numpy(), k, rng)
     policy = EntropyPolicy(CheckpointPolicy(base.agent, z, 7))
     plain_step = sim.step
 

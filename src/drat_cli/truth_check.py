@@ -46,8 +46,8 @@ def true_value_check(base: Any, iteration: int) -> dict[str, float]:
 
     from drat_cli.device import to_device
     from drat_cli.transfer.windows import evaluate_windows
-    from drat_cli.truth import RolloutSpec, SettableSim, mc_values
-    from drat_cli.truth_policy import CheckpointPolicy, state_from_obs
+    from drat_cli.truth import RolloutSpec, mc_values
+    from drat_cli.truth_policy import CheckpointPolicy, rollout_starts
 
     seed = int(base.cfg.run.seed)
     rng = np.random.default_rng([seed, int(iteration), 17])
@@ -67,12 +67,7 @@ def true_value_check(base: Any, iteration: int) -> dict[str, float]:
         values = transfer.target.values(w, gamma)
     v_hat = w.v[:, 0].double().cpu().numpy()
     obs0 = win["obs"][:, 0].double().cpu().numpy()
-    sim = SettableSim(family, n * K)
-    sim.set_tasks(np.repeat(targets, K))
-    sim.reset(rng)
-    template = sim.get_state()[:n]
-    state0 = state_from_obs(family, obs0, np.zeros((n, int(family.state_dim))))
-    full = sim.with_family_state(template, state0)
+    sim, full = rollout_starts(family, targets, obs0, K, rng)
     z_by_task = torch.zeros(len(family.tasks), z.shape[-1])
     z_by_task[torch.as_tensor(targets)] = z.float().cpu()
     policy = CheckpointPolicy(base.agent, z_by_task, seed * 1000 + int(iteration))

@@ -51,3 +51,20 @@ def state_from_obs(family: Any, obs: np.ndarray, like_state: np.ndarray) -> np.n
     if int(family.obs_dim) == int(family.state_dim) - 1:
         return np.concatenate([np.asarray(like_state)[..., :1], obs], axis=-1)
     raise ConfigError(f"env {family.name!r}: its observations do not determine its state.")
+
+
+def rollout_starts(
+    family: Any, task_ids: np.ndarray, obs: np.ndarray, k: int, rng: np.random.Generator
+) -> tuple[Any, np.ndarray]:
+    """A simulator of `k` slots per start, under the starts' tasks, and the full simulator
+    states of the observations `obs[n]` (the rest of each state from a reset), for
+    `truth.mc_values(sim, policy, task_ids, full, k, ...)`."""
+    from drat_cli.truth import SettableSim
+
+    n = len(task_ids)
+    sim = SettableSim(family, n * int(k))
+    sim.set_tasks(np.repeat(task_ids, int(k)))
+    sim.reset(rng)
+    template = sim.get_state()[:n]
+    state = state_from_obs(family, obs, np.zeros((n, int(family.state_dim))))
+    return sim, sim.with_family_state(template, state)
